@@ -1,0 +1,3 @@
+from edgevr.cli import main
+
+raise SystemExit(main())

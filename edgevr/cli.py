@@ -1,0 +1,100 @@
+"""`edgevr run | bench | train | sweep | merge | eval | ablate | report | export | data`."""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import json
+import os
+import sys
+import warnings
+
+from edgevr.errors import EdgevrError
+
+# Modules that add their own sub-commands with add_parser(subparsers).
+COMMAND_MODULES = ["edgevr.bench", "edgevr.train", "edgevr.evaluate", "edgevr.export", "edgevr.synth"]
+
+
+def add_model_args(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--model", default="tiny-qwen2.5-vl", help="a preset name or a local checkpoint directory")
+    p.add_argument("--reasoner", default="random:0",
+                   help="a trained reasoner directory, random:SEED (seeded, non-zero hint), init, or none")
+    p.add_argument("--order", default="image_first", choices=["image_first", "prompt_first"])
+    p.add_argument("--ablation", default=None, choices=["duplicate_image", "no_original", "no_mlp"])
+    p.add_argument("--dtype", default="fp32", choices=["fp32", "bf16"])
+    p.add_argument("--quant", default="none", choices=["none", "bnb-int8", "bnb-nf4"],
+                   help="bitsandbytes weights for the torch backend")
+    p.add_argument("--seed", type=int, default=0, help="weight seed of a preset")
+
+
+def add_run_parser(sub) -> None:
+    p = sub.add_parser("run", help="answer one question about one image")
+    add_model_args(p)
+    p.add_argument("--image", required=True)
+    p.add_argument("--prompt", required=True)
+    p.add_argument("--mode", default="loop", choices=["baseline", "naive", "loop", "adaptive"])
+    p.add_argument("--tau", type=float, default=0.9, help="adaptive: answer from pass 1 when p(first token) >= tau")
+    p.add_argument("--max-new-tokens", type=int, default=32)
+    p.add_argument("--backend", default="torch", choices=["torch", "onnx"])
+    p.add_argument("--artifact", default=None, help="artifact directory for --backend onnx")
+    p.add_argument("--json", action="store_true", help="print one JSON object")
+    p.set_defaults(func=cmd_run)
+
+
+def cmd_run(args) -> int:
+    from edgevr.datasets import load_image
+
+    image = load_image(args.image)
+    if not args.prompt.strip():
+        raise EdgevrError("the prompt is empty")
+    if args.backend == "onnx":
+        from edgevr.deploy import run_artifact
+
+        res = run_artifact(args.artifact, image, args.prompt, mode=args.mode, tau=args.tau,
+                           max_new_tokens=args.max_new_tokens)
+        model, reasoner = args.artifact, "artifact"
+    else:
+        from edgevr.runtime import Engine
+
+        eng = Engine.load(args.model, reasoner=args.reasoner, dtype=args.dtype, order=args.order,
+                          ablation=args.ablation, quant=args.quant, seed=args.seed)
+        res = eng.answer(image, args.prompt, mode=args.mode, tau=args.tau, max_new_tokens=args.max_new_tokens)
+        model, reasoner = args.model, args.reasoner
+    if args.json:
+        print(json.dumps(dict(answer=res.answer, tokens=res.tokens, mode=res.mode, model=model, reasoner=reasoner,
+                              order=args.order, ablation=args.ablation, skipped_pass2=res.skipped_pass2,
+                              first_token_prob=res.first_token_prob,
+                              timings_ms={k: round(v, 3) for k, v in res.timings_ms.items()})))
+    else:
+        print(res.answer)
+    return 0
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="edgevr", description=__doc__)
+    sub = parser.add_subparsers(dest="command", required=True)
+    add_run_parser(sub)
+    for name in COMMAND_MODULES:
+        try:
+            mod = importlib.import_module(name)
+        except ModuleNotFoundError as e:
+            if e.name == name:
+                continue
+            raise
+        mod.add_parser(sub)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    os.environ.setdefault("HF_HUB_OFFLINE", "1")
+    os.environ.setdefault("TOKENIZERS_PARALLELISM", "false")
+    warnings.filterwarnings("ignore", category=FutureWarning)
+    args = build_parser().parse_args(argv)
+    try:
+        return int(args.func(args) or 0)
+    except EdgevrError as e:
+        print(f"edgevr: error: {e}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print("edgevr: interrupted", file=sys.stderr)
+        return 130

@@ -1,0 +1,297 @@
+"""Model presets: tiny/small random models of the real transformers classes, shape-only public shapes,
+and local checkpoint directories. Nothing here ever downloads."""
+
+from __future__ import annotations
+
+import json
+import os
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from edgevr.errors import EdgevrError
+
+QWEN_TEMPLATE = (
+    "{% for message in messages %}{% if loop.first and message['role'] != 'system' %}"
+    "<|im_start|>system\nYou are a helpful assistant.<|im_end|>\n{% endif %}"
+    "<|im_start|>{{ message['role'] }}\n{% if message['content'] is string %}{{ message['content'] }}"
+    "{% else %}{% for content in message['content'] %}{% if content['type'] == 'image' %}"
+    "<|vision_start|><|image_pad|><|vision_end|>{% elif content['type'] == 'text' %}{{ content['text'] }}"
+    "{% endif %}{% endfor %}{% endif %}<|im_end|>\n{% endfor %}"
+    "{% if add_generation_prompt %}<|im_start|>assistant\n{% endif %}"
+)
+GEMMA_TEMPLATE = (
+    "{{ bos_token }}{% for message in messages %}{% set role = 'model' if message['role'] == 'assistant' "
+    "else message['role'] %}<start_of_turn>{{ role }}\n{% if message['content'] is string %}"
+    "{{ message['content'] | trim }}{% else %}{% for item in message['content'] %}"
+    "{% if item['type'] == 'image' %}<start_of_image>{% elif item['type'] == 'text' %}{{ item['text'] | trim }}"
+    "{% endif %}{% endfor %}{% endif %}<end_of_turn>\n{% endfor %}"
+    "{% if add_generation_prompt %}<start_of_turn>model\n{% endif %}"
+)
+QWEN_SPECIALS = ["<|endoftext|>", "<|im_start|>", "<|im_end|>", "<|vision_start|>", "<|vision_end|>",
+                 "<|image_pad|>", "<|video_pad|>"]
+GEMMA_SPECIALS = ["<pad>", "<eos>", "<bos>", "<start_of_turn>", "<end_of_turn>", "<start_of_image>",
+                  "<end_of_image>", "<image_soft_token>"]
+
+
+@dataclass
+class Preset:
+    name: str
+    kind: str  # "qwen2_5_vl" | "gemma3" | "llava_ov_1_5"
+    text: dict
+    vision: dict
+    image: dict = field(default_factory=dict)  # image-processor settings
+    extra: dict = field(default_factory=dict)  # top-level config fields
+    shape_only: bool = False
+
+
+_QWEN_TINY_TEXT = dict(hidden_size=64, num_hidden_layers=2, num_attention_heads=4, num_key_value_heads=2,
+                       intermediate_size=128, rope_parameters=dict(rope_type="default", rope_theta=1e4,
+                                                                   mrope_section=[2, 3, 3]))
+_QWEN_TINY_VISION = dict(depth=2, hidden_size=64, intermediate_size=128, num_heads=4, patch_size=14,
+                         temporal_patch_size=2, spatial_merge_size=2, window_size=56, out_hidden_size=64,
+                         fullatt_block_indexes=[1])
+
+PRESETS = {
+    "tiny-qwen2.5-vl": Preset("tiny-qwen2.5-vl", "qwen2_5_vl", _QWEN_TINY_TEXT, _QWEN_TINY_VISION,
+                              image=dict(min_pixels=56 * 56, max_pixels=28 * 28 * 48)),
+    "small-qwen2.5-vl": Preset(
+        "small-qwen2.5-vl", "qwen2_5_vl",
+        dict(hidden_size=512, num_hidden_layers=12, num_attention_heads=8, num_key_value_heads=4,
+             intermediate_size=1408, rope_parameters=dict(rope_type="default", rope_theta=1e6,
+                                                          mrope_section=[8, 12, 12])),
+        dict(depth=8, hidden_size=384, intermediate_size=1024, num_heads=6, patch_size=14, temporal_patch_size=2,
+             spatial_merge_size=2, window_size=112, out_hidden_size=512, fullatt_block_indexes=[3, 7]),
+        image=dict(min_pixels=56 * 56, max_pixels=28 * 28 * 1280)),
+    "tiny-gemma3": Preset(
+        "tiny-gemma3", "gemma3",
+        dict(hidden_size=64, num_hidden_layers=2, num_attention_heads=4, num_key_value_heads=2, head_dim=16,
+             intermediate_size=128, layer_types=["sliding_attention", "full_attention"], sliding_window=16,
+             query_pre_attn_scalar=16),
+        dict(hidden_size=48, intermediate_size=96, num_hidden_layers=2, num_attention_heads=4, image_size=32,
+             patch_size=4),
+        image=dict(size=32), extra=dict(mm_tokens_per_image=16)),
+    "tiny-llava-ov-1.5": Preset(
+        "tiny-llava-ov-1.5", "llava_ov_1_5",
+        dict(model_type="qwen3", hidden_size=64, num_hidden_layers=2, num_attention_heads=4, num_key_value_heads=2,
+             head_dim=16, intermediate_size=128),
+        dict(depth=2, hidden_size=64, intermediate_size=128, num_heads=4, patch_size=14, spatial_merge_size=2,
+             out_hidden_size=64),
+        image=dict(min_pixels=56 * 56, max_pixels=28 * 28 * 48, temporal_patch_size=1)),
+    # The public checkpoints' shapes, never allocated: FLOP and memory accounting only.
+    "qwen2.5-vl-7b": Preset(
+        "qwen2.5-vl-7b", "qwen2_5_vl",
+        dict(hidden_size=3584, num_hidden_layers=28, num_attention_heads=28, num_key_value_heads=4,
+             intermediate_size=18944, vocab_size=152064,
+             rope_parameters=dict(rope_type="default", rope_theta=1e6, mrope_section=[16, 24, 24])),
+        dict(depth=32, hidden_size=1280, intermediate_size=3420, num_heads=16, patch_size=14, temporal_patch_size=2,
+             spatial_merge_size=2, window_size=112, out_hidden_size=3584, fullatt_block_indexes=[7, 15, 23, 31]),
+        image=dict(min_pixels=56 * 56, max_pixels=28 * 28 * 1280), shape_only=True),
+    "gemma3-4b": Preset(
+        "gemma3-4b", "gemma3",
+        dict(hidden_size=2560, num_hidden_layers=34, num_attention_heads=8, num_key_value_heads=4, head_dim=256,
+             intermediate_size=10240, vocab_size=262208, sliding_window=1024, query_pre_attn_scalar=256),
+        dict(hidden_size=1152, intermediate_size=4304, num_hidden_layers=27, num_attention_heads=16,
+             image_size=896, patch_size=14),
+        image=dict(size=896), extra=dict(mm_tokens_per_image=256), shape_only=True),
+    "llava-ov-1.5-4b": Preset(
+        "llava-ov-1.5-4b", "llava_ov_1_5",
+        dict(model_type="qwen3", hidden_size=2560, num_hidden_layers=36, num_attention_heads=32,
+             num_key_value_heads=8, head_dim=128, intermediate_size=9728, vocab_size=151936),
+        dict(depth=24, hidden_size=1024, intermediate_size=4096, num_heads=16, patch_size=14, spatial_merge_size=2,
+             out_hidden_size=2560),
+        image=dict(min_pixels=56 * 56, max_pixels=28 * 28 * 1280, temporal_patch_size=1), shape_only=True),
+}
+
+
+def build_tokenizer(kind: str):
+    """A byte-level tokenizer (256 byte tokens + the backbone's special tokens), built locally."""
+    from tokenizers import Tokenizer, decoders, models, pre_tokenizers
+    from transformers import PreTrainedTokenizerFast
+
+    byte_chars = pre_tokenizers.ByteLevel.alphabet()
+    vocab = {c: i for i, c in enumerate(sorted(byte_chars))}
+    tok = Tokenizer(models.BPE(vocab=vocab, merges=[]))
+    tok.pre_tokenizer = pre_tokenizers.ByteLevel(add_prefix_space=False)
+    tok.decoder = decoders.ByteLevel()
+    specials = QWEN_SPECIALS if kind in ("qwen2_5_vl", "llava_ov_1_5") else GEMMA_SPECIALS
+    tok.add_special_tokens(specials)
+    if kind == "gemma3":
+        return PreTrainedTokenizerFast(
+            tokenizer_object=tok, bos_token="<bos>", eos_token="<eos>", pad_token="<pad>",
+            chat_template=GEMMA_TEMPLATE,
+            extra_special_tokens=dict(boi_token="<start_of_image>", eoi_token="<end_of_image>",
+                                      image_token="<image_soft_token>"))
+    return PreTrainedTokenizerFast(tokenizer_object=tok, eos_token="<|im_end|>", pad_token="<|endoftext|>",
+                                   chat_template=QWEN_TEMPLATE)
+
+
+def build_image_processor(kind: str, settings: dict):
+    if kind == "gemma3":
+        from transformers.models.gemma3.image_processing_pil_gemma3 import Gemma3ImageProcessorPil
+
+        size = settings.get("size", 896)
+        return Gemma3ImageProcessorPil(size={"height": size, "width": size}, do_pan_and_scan=False)
+    from transformers.models.qwen2_vl.image_processing_pil_qwen2_vl import Qwen2VLImageProcessorPil
+
+    return Qwen2VLImageProcessorPil(min_pixels=settings.get("min_pixels", 56 * 56),
+                                    max_pixels=settings.get("max_pixels", 28 * 28 * 1280),
+                                    patch_size=14, temporal_patch_size=settings.get("temporal_patch_size", 2),
+                                    merge_size=2)
+
+
+def build_config(p: Preset, tokenizer=None):
+    """The transformers config of a preset; token ids come from the tokenizer when one is given."""
+    text = dict(p.text)
+    if tokenizer is not None:
+        text["vocab_size"] = len(tokenizer)
+    ids = (lambda t: tokenizer.convert_tokens_to_ids(t)) if tokenizer is not None else None
+    if p.kind == "qwen2_5_vl":
+        from transformers import Qwen2_5_VLConfig
+
+        extra = {}
+        if ids:
+            extra = dict(image_token_id=ids("<|image_pad|>"), video_token_id=ids("<|video_pad|>"),
+                         vision_start_token_id=ids("<|vision_start|>"), vision_end_token_id=ids("<|vision_end|>"))
+            text.update(bos_token_id=ids("<|endoftext|>"), eos_token_id=ids("<|im_end|>"),
+                        pad_token_id=ids("<|endoftext|>"))
+        return Qwen2_5_VLConfig(text_config=text, vision_config=dict(p.vision), **extra, **p.extra)
+    if p.kind == "gemma3":
+        from transformers import Gemma3Config
+
+        extra = {}
+        if ids:
+            extra = dict(image_token_id=ids("<image_soft_token>"), boi_token_id=ids("<start_of_image>"),
+                         eoi_token_id=ids("<end_of_image>"))
+            text.update(bos_token_id=ids("<bos>"), eos_token_id=ids("<eos>"), pad_token_id=ids("<pad>"))
+        vision = dict(p.vision, model_type="siglip_vision_model")
+        return Gemma3Config(text_config=text, vision_config=vision, **extra, **p.extra)
+    if p.kind == "llava_ov_1_5":
+        from transformers import LlavaOnevision15Config
+
+        extra = {}
+        if ids:
+            extra = dict(image_token_id=ids("<|image_pad|>"), video_token_id=ids("<|video_pad|>"),
+                         vision_start_token_id=ids("<|vision_start|>"), vision_end_token_id=ids("<|vision_end|>"))
+            text.update(bos_token_id=ids("<|endoftext|>"), eos_token_id=ids("<|im_end|>"),
+                        pad_token_id=ids("<|endoftext|>"))
+        return LlavaOnevision15Config(text_config=text, vision_config=dict(p.vision), **extra, **p.extra)
+    raise EdgevrError(f"unknown backbone kind {p.kind!r}")
+
+
+MODEL_CLASSES = {
+    "qwen2_5_vl": "Qwen2_5_VLForConditionalGeneration",
+    "gemma3": "Gemma3ForConditionalGeneration",
+    "llava_ov_1_5": "LlavaOnevision15ForConditionalGeneration",
+}
+MODEL_TYPES = {"qwen2_5_vl": "qwen2_5_vl", "gemma3": "gemma3", "llava_onevision1_5": "llava_ov_1_5"}
+
+
+def _model_class(kind: str):
+    import transformers
+
+    return getattr(transformers, MODEL_CLASSES[kind])
+
+
+def _reinit_random(model, seed: int) -> None:
+    """Seeded weights everywhere, including the ones transformers zero-initialises (Gemma's projector)."""
+    import torch
+
+    g = torch.Generator().manual_seed(seed)
+    with torch.no_grad():
+        for name, p in model.named_parameters():
+            if name.endswith("mm_input_projection_weight"):
+                p.copy_(torch.randn(p.shape, generator=g) * p.shape[0] ** -0.5)
+
+
+def load_preset(name: str, seed: int = 0, dtype: str = "fp32"):
+    """(model, tokenizer, image_processor, kind) for a tiny/small preset, with seeded random weights."""
+    import torch
+
+    p = PRESETS[name]
+    if p.shape_only:
+        raise EdgevrError(f"preset {name!r} is shape-only (FLOP/memory accounting); run it with --flops-only, "
+                          f"or pass --model /path/to/checkpoint for real weights")
+    tok = build_tokenizer(p.kind)
+    cfg = build_config(p, tok)
+    cfg._attn_implementation = "sdpa"
+    torch.manual_seed(seed)
+    model = _model_class(p.kind)(cfg)
+    _reinit_random(model, seed)
+    model.generation_config.eos_token_id = cfg.get_text_config().eos_token_id
+    model.generation_config.pad_token_id = cfg.get_text_config().pad_token_id
+    model = model.to(torch_dtype(dtype)).eval()
+    return model, tok, build_image_processor(p.kind, p.image), p.kind
+
+
+def shape_only_model(name: str):
+    """The preset's model on the meta device: real module structure, no memory."""
+    import torch
+
+    p = PRESETS[name]
+    cfg = build_config(p)
+    cfg._attn_implementation = "sdpa"
+    with torch.device("meta"):
+        model = _model_class(p.kind)(cfg)
+    return model.eval(), p.kind
+
+
+def torch_dtype(name: str):
+    import torch
+
+    table = {"fp32": torch.float32, "bf16": torch.bfloat16, "fp16": torch.float16}
+    if name not in table:
+        raise EdgevrError(f"unknown dtype {name!r}; use one of {', '.join(table)}")
+    return table[name]
+
+
+def load_checkpoint(path: str, dtype: str = "fp32"):
+    """A local checkpoint directory (config.json, safetensors weights, tokenizer, preprocessor config)."""
+    import torch  # noqa: F401
+    from transformers import AutoTokenizer
+
+    d = Path(path)
+    if not d.is_dir():
+        raise EdgevrError(f"model {path!r} is neither a preset ({', '.join(PRESETS)}) nor a local directory")
+    cfg_file = d / "config.json"
+    if not cfg_file.is_file():
+        raise EdgevrError(f"checkpoint {path} is incomplete: no config.json")
+    try:
+        model_type = json.loads(cfg_file.read_text()).get("model_type")
+    except json.JSONDecodeError as e:
+        raise EdgevrError(f"checkpoint {path}: config.json is not valid JSON ({e})") from None
+    if model_type not in MODEL_TYPES:
+        raise EdgevrError(f"checkpoint {path}: model_type {model_type!r} is not supported "
+                          f"(supported: {', '.join(MODEL_TYPES)})")
+    kind = MODEL_TYPES[model_type]
+    if not any(d.glob("*.safetensors")):
+        raise EdgevrError(f"checkpoint {path} is incomplete: no *.safetensors weights")
+    if not ((d / "tokenizer.json").is_file() or (d / "tokenizer_config.json").is_file()):
+        raise EdgevrError(f"checkpoint {path} is incomplete: no tokenizer files")
+    os.environ.setdefault("HF_HUB_OFFLINE", "1")
+    try:
+        model = _model_class(kind).from_pretrained(str(d), dtype=torch_dtype(dtype), local_files_only=True,
+                                                   use_safetensors=True, attn_implementation="sdpa")
+        tok = AutoTokenizer.from_pretrained(str(d), local_files_only=True)
+    except (OSError, ValueError) as e:
+        raise EdgevrError(f"checkpoint {path} could not be loaded: {str(e).splitlines()[0]}") from None
+    if tok.chat_template is None:
+        tmpl = d / "chat_template.jinja"
+        tmpl_json = d / "chat_template.json"
+        if tmpl.is_file():
+            tok.chat_template = tmpl.read_text()
+        elif tmpl_json.is_file():
+            tok.chat_template = json.loads(tmpl_json.read_text())["chat_template"]
+        else:
+            tok.chat_template = GEMMA_TEMPLATE if kind == "gemma3" else QWEN_TEMPLATE
+    settings = {}
+    pp = d / "preprocessor_config.json"
+    if pp.is_file():
+        pc = json.loads(pp.read_text())
+        if kind == "gemma3":
+            settings["size"] = pc.get("size", {}).get("height", 896)
+        else:
+            size = pc.get("size", {})
+            settings = dict(min_pixels=pc.get("min_pixels", size.get("shortest_edge", 56 * 56)),
+                            max_pixels=pc.get("max_pixels", size.get("longest_edge", 28 * 28 * 1280)),
+                            temporal_patch_size=pc.get("temporal_patch_size", 2 if kind == "qwen2_5_vl" else 1))
+    return model.eval(), tok, build_image_processor(kind, settings), kind

@@ -1,0 +1,60 @@
+"""The one definition of the two-pass token sequence.
+
+pass 1 = the plain model's prompt: the chat template over [image, question] (image_first) or
+         [question, image] (prompt_first), ending with the generation prompt.
+pass 2 = pass 1 + [second image span] + ANSWER_CUE, token for token, so pass 1's KV cache is an exact
+         prefix of pass 2. The second span is filled with the re-encoded image (or, for `duplicate_image`,
+         the original again). `no_original` is the one layout that breaks the prefix: pass 2 is pass 1's
+         tokens with the re-encoded image in the only image span.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+from edgevr.errors import EdgevrError
+
+ORDERS = ("image_first", "prompt_first")
+ABLATIONS = ("duplicate_image", "no_original", "no_mlp")
+ANSWER_CUE = "\n"
+ORIGINAL, REENCODED = "original", "reencoded"
+
+
+@dataclass
+class Plan:
+    pass1_ids: list[int]
+    pass2_ids: list[int] | None  # None for the baseline (one pass)
+    pass2_images: list[str]  # what fills each image span of pass 2, in order
+    needs_reasoner: bool
+    prefix_reuse: bool  # pass2_ids[:len(pass1_ids)] == pass1_ids and pass 1's images are unchanged
+
+    @property
+    def suffix_ids(self) -> list[int]:
+        return self.pass2_ids[len(self.pass1_ids):]
+
+
+def build_plan(bb, prompt: str, image, order: str = "image_first", ablation: str | None = None,
+               baseline: bool = False) -> Plan:
+    """`image` is the backbone's ImageInput of the frame (only its token count matters here)."""
+    if not prompt or not prompt.strip():
+        raise EdgevrError("the prompt is empty")
+    if order not in ORDERS:
+        raise EdgevrError(f"unknown order {order!r}; use one of {', '.join(ORDERS)}")
+    if ablation is not None and ablation not in ABLATIONS:
+        raise EdgevrError(f"unknown ablation {ablation!r}; use one of {', '.join(ABLATIONS)}")
+    content = [{"type": "image"}, {"type": "text", "text": prompt}]
+    if order == "prompt_first":
+        content.reverse()
+    pass1 = bb.encode_text(bb.expand_images(bb.chat_prompt(content), [image]))
+    limit = getattr(bb.text_config, "max_position_embeddings", None)
+    if limit is not None and 2 * len(pass1) > limit:
+        raise EdgevrError(f"the prompt is too long: {len(pass1)} tokens with the image, the model's context "
+                          f"is {limit} and the loop needs room for a second image")
+    if baseline:
+        return Plan(pass1, None, [], needs_reasoner=False, prefix_reuse=True)
+    if ablation == "no_original":
+        return Plan(pass1, list(pass1), [REENCODED], needs_reasoner=True, prefix_reuse=False)
+    suffix = bb.encode_text(bb.image_span(image.n_tokens) + ANSWER_CUE)
+    second = ORIGINAL if ablation == "duplicate_image" else REENCODED
+    return Plan(pass1, pass1 + suffix, [ORIGINAL, second], needs_reasoner=second == REENCODED,
+                prefix_reuse=True)
