@@ -13,6 +13,9 @@ from PIL import Image
 from edgevr.errors import EdgevrError
 
 
+LORA_TARGETS = r".*language_model.*\.(q_proj|k_proj|v_proj|o_proj|gate_proj|up_proj|down_proj)$"
+
+
 @dataclass
 class ImageInput:
     """One preprocessed image: the model's tensors for it and how many LLM tokens it becomes."""
@@ -65,6 +68,20 @@ class Backbone:
         return flat
 
     # --- LoRA ----------------------------------------------------------------------------------------------
+    def add_lora(self, rank: int = 8, alpha: int = 32, dropout: float = 0.05, path: str | None = None):
+        """peft LoRA on every linear layer of the language model (or load a saved adapter from `path`)."""
+        from peft import LoraConfig, PeftModel, get_peft_model
+
+        if path is not None:
+            self.peft_model = PeftModel.from_pretrained(self.model, path, is_trainable=False)
+        else:
+            cfg = LoraConfig(r=rank, lora_alpha=alpha, lora_dropout=dropout, target_modules=LORA_TARGETS)
+            self.peft_model = get_peft_model(self.model, cfg)
+        return self.peft_model
+
+    def lora_parameters(self):
+        return [p for n, p in self.model.named_parameters() if "lora_" in n]
+
     @contextlib.contextmanager
     def lora(self, on: bool):
         """LoRA adapters on (pass 1) or off (pass 2); a no-op without adapters."""

@@ -23,6 +23,7 @@ class Result:
     timings_ms: dict = field(default_factory=dict)
     skipped_pass2: bool = False
     first_token_prob: float | None = None
+    logits: list | None = None  # per generated token, (vocab,) fp32; only when asked for (keep_logits)
 
 
 class Stopwatch:
@@ -43,21 +44,28 @@ def image_states(bb, hidden: torch.Tensor, ids: torch.Tensor, image_index: int =
     return hidden[is_img & (block == image_index + 1)]
 
 
-def hint_fn(bb, reasoner, z: torch.Tensor, image, n_before: int = 0):
+def hint_fn(bb, reasoner, z: torch.Tensor, image, n_before: int = 0, stats: dict | None = None):
     """The patch-embedding transform that adds r(z) to one image's patches; patches of images before it
-    in the same encoder call (n_before of them) pass through."""
+    in the same encoder call (n_before of them) pass through. `stats` gets the mean hint/patch norms."""
     pt, ps = bb.patch_map(image)
 
     def fn(pe: torch.Tensor) -> torch.Tensor:
-        hinted = reasoner.add_hint(z, pe[n_before:n_before + image.n_patches], pt, ps)
+        mine = pe[n_before:n_before + image.n_patches]
+        if stats is None:
+            hinted = reasoner.add_hint(z, mine, pt, ps)
+        else:
+            h = reasoner.hint(z, pt, ps)
+            stats["hint_norm"] = float(h.detach().norm(dim=-1).mean())
+            stats["patch_norm"] = float(mine.detach().float().norm(dim=-1).mean())
+            hinted = (mine.float() + h).to(mine.dtype)
         return torch.cat([pe[:n_before], hinted, pe[n_before + image.n_patches:]])
 
     return fn
 
 
-def reencode(bb, reasoner, image, z: torch.Tensor) -> torch.Tensor:
+def reencode(bb, reasoner, image, z: torch.Tensor, stats: dict | None = None) -> torch.Tensor:
     """H_v' = f_VE(x_v + r(z)): the image re-encoded with the hint at its patch embeddings."""
-    with bb.hinted(hint_fn(bb, reasoner, z, image)):
+    with bb.hinted(hint_fn(bb, reasoner, z, image, stats=stats)):
         return bb.encode([image])
 
 
@@ -70,10 +78,11 @@ def decode(bb, tokens: list[int]) -> str:
     return bb.tokenizer.decode(tokens, skip_special_tokens=True).strip()
 
 
-def _generate(bb, ids: torch.Tensor, images, max_new_tokens: int) -> list[int]:
+def _generate(bb, ids: torch.Tensor, images, max_new_tokens: int):
     out = bb.model.generate(**bb.hf_inputs(ids, images), max_new_tokens=max_new_tokens, do_sample=False,
-                            num_beams=1, temperature=None, top_p=None, top_k=None)
-    return out[0, ids.shape[1]:].tolist()
+                            num_beams=1, temperature=None, top_p=None, top_k=None, output_logits=True,
+                            return_dict_in_generate=True)
+    return out.sequences[0, ids.shape[1]:].tolist(), [x[0].float() for x in out.logits]
 
 
 @torch.no_grad()
@@ -84,8 +93,8 @@ def run_naive(bb, reasoner, image, plan: Plan, max_new_tokens: int = 16) -> Resu
     ids1 = torch.tensor([plan.pass1_ids])
     if plan.pass2_ids is None:
         with sw("generate"), bb.lora(True):
-            tokens = _generate(bb, ids1, [image], max_new_tokens)
-        return Result(tokens, decode(bb, tokens), "baseline", sw.ms)
+            tokens, logits = _generate(bb, ids1, [image], max_new_tokens)
+        return Result(tokens, decode(bb, tokens), "baseline", sw.ms, logits=logits)
     z = None
     if plan.needs_reasoner:
         if reasoner is None:
@@ -98,14 +107,66 @@ def run_naive(bb, reasoner, image, plan: Plan, max_new_tokens: int = 16) -> Resu
     n_before = image.n_patches * plan.pass2_images.index(REENCODED) if REENCODED in plan.pass2_images else 0
     with sw("pass2"), bb.lora(False):
         if z is None:
-            tokens = _generate(bb, ids2, images, max_new_tokens)
+            tokens, logits = _generate(bb, ids2, images, max_new_tokens)
         else:
             with bb.hinted(hint_fn(bb, reasoner, z, image, n_before)):
-                tokens = _generate(bb, ids2, images, max_new_tokens)
-    return Result(tokens, decode(bb, tokens), "naive", sw.ms)
+                tokens, logits = _generate(bb, ids2, images, max_new_tokens)
+    return Result(tokens, decode(bb, tokens), "naive", sw.ms, logits=logits)
 
 
 def pass2_image_embeds(plan: Plan, original: torch.Tensor, reencoded: torch.Tensor | None) -> torch.Tensor:
     """The image embeddings of pass 2's spans, in order."""
     parts = {ORIGINAL: original, REENCODED: reencoded}
     return torch.cat([parts[k] for k in plan.pass2_images])
+
+
+def _pad_right(rows: list[list[int]], pad: int) -> tuple[torch.Tensor, torch.Tensor]:
+    n = max(len(r) for r in rows)
+    ids = torch.tensor([r + [pad] * (n - len(r)) for r in rows])
+    mask = torch.tensor([[1] * len(r) + [0] * (n - len(r)) for r in rows])
+    return ids, mask
+
+
+def forward_full(bb, ids: torch.Tensor, mask: torch.Tensor, grids, image_embeds) -> torch.Tensor:
+    """Whole (right-padded) sequences through the LLM, no cache: final hidden states (B, L, d)."""
+    pos = bb.positions(ids, grids, attention_mask=mask)
+    m = bb.masks(ids, mask, None, ids.shape[1]) if bb.kind == "gemma3" else mask
+    hidden, _ = bb.llm(bb.embed(ids, image_embeds), pos, m)
+    return hidden
+
+
+def two_pass_loss(bb, reasoner, images, plans: list[Plan], answers: list[list[int]], reduction: str = "mean"):
+    """Training forward of the loop (Algorithm 1): pass 1 with LoRA on, re-encode with the hint through the
+    frozen encoder, pass 2 with LoRA off over prompt + images + answer; cross-entropy on answer tokens only.
+    Returns (loss, stats): stats has n_tokens (answer tokens) and the first sample's mean hint and
+    patch-embedding norms. reduction="sum" gives the summed token loss (for exact gradient accumulation)."""
+    pad = bb.tokenizer.pad_token_id or 0
+    with torch.no_grad():
+        h_v = bb.encode(images)
+    per_image = torch.split(h_v, [im.n_tokens for im in images])
+    stats = {}
+    second = list(per_image)
+    if plans[0].needs_reasoner:
+        ids1, m1 = _pad_right([p.pass1_ids for p in plans], pad)
+        with bb.lora(True):
+            hidden1 = forward_full(bb, ids1, m1, images, h_v)
+        z = [image_states(bb, hidden1[b], ids1[b]) for b in range(len(plans))]
+        with bb.lora(False):
+            for b, im in enumerate(images):
+                if plans[b].pass2_images[-1] == REENCODED:
+                    second[b] = reencode(bb, reasoner, im, z[b], stats=stats if b == 0 else None)
+    rows = [p.pass2_ids + a for p, a in zip(plans, answers)]
+    ids2, m2 = _pad_right(rows, pad)
+    labels = torch.full_like(ids2, -100)
+    for b, (p, a) in enumerate(zip(plans, answers)):
+        labels[b, len(p.pass2_ids):len(p.pass2_ids) + len(a)] = torch.tensor(a)
+    parts = {ORIGINAL: per_image, REENCODED: second}
+    embeds = torch.cat([parts[k][b] for b, p in enumerate(plans) for k in p.pass2_images])
+    grids = [im for b, im in enumerate(images) for _ in plans[b].pass2_images]
+    with bb.lora(False):
+        hidden2 = forward_full(bb, ids2, m2, grids, embeds)
+    logits = bb.logits(hidden2[:, :-1]).float()
+    loss = torch.nn.functional.cross_entropy(logits.reshape(-1, logits.shape[-1]), labels[:, 1:].reshape(-1),
+                                             ignore_index=-100, reduction=reduction)
+    stats["n_tokens"] = int((labels[:, 1:] != -100).sum())
+    return loss, stats

@@ -32,8 +32,10 @@ def _pad_left(rows: list[list[int]], pad: int) -> tuple[torch.Tensor, torch.Tens
 
 
 class Engine:
-    def __init__(self, bb, reasoner=None, order: str = "image_first", ablation: str | None = None):
+    def __init__(self, bb, reasoner=None, order: str = "image_first", ablation: str | None = None,
+                 keep_logits: bool = False):
         self.bb, self.reasoner, self.order, self.ablation = bb, reasoner, order, ablation
+        self.keep_logits = keep_logits
         self.pad_id = bb.tokenizer.pad_token_id if bb.tokenizer.pad_token_id is not None else 0
 
     @classmethod
@@ -138,14 +140,11 @@ class Engine:
         else:
             lay_final = Batch(lay.ids[:, :lay.L1], lay.mask[:, :lay.L1], lay.positions[..., :lay.L1], lay.L1)
         with sw("decode"):
-            tokens = self._greedy(logits, results_cache, lay_final, max_new_tokens)
-        out = []
-        done_mode = mode
-        for b in range(B):
-            r = Result(tokens[b], decode(bb, tokens[b]), done_mode, dict(sw.ms), skipped_pass2=not run_pass2,
-                       first_token_prob=float(probs[b]))
-            out.append(r)
-        return out
+            tokens, step_logits = self._greedy(logits, results_cache, lay_final, max_new_tokens)
+        return [Result(tokens[b], decode(bb, tokens[b]), mode, dict(sw.ms), skipped_pass2=not run_pass2,
+                       first_token_prob=float(probs[b]),
+                       logits=[x[b] for x in step_logits[:len(tokens[b])]] if self.keep_logits else None)
+                for b in range(B)]
 
     def _greedy(self, logits, cache, lay: Batch, max_new_tokens: int) -> list[list[int]]:
         bb, B = self.bb, logits.shape[0]
@@ -155,7 +154,10 @@ class Engine:
         mask = lay.mask
         out = [[] for _ in range(B)]
         alive = torch.ones(B, dtype=torch.bool)
+        kept = []
         for step in range(max_new_tokens):
+            if self.keep_logits:
+                kept.append(logits)
             nxt = logits.argmax(-1)
             for b in range(B):
                 if alive[b]:
@@ -173,4 +175,4 @@ class Engine:
                 m = bb.masks(ids, mask, cache, q_len=1)
             hidden, cache = bb.llm(x, pos, m, cache=cache, use_cache=True)
             logits = bb.logits(hidden[:, -1]).float()
-        return out
+        return out, kept

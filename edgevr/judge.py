@@ -1,0 +1,126 @@
+"""Scoring Mementos-style image-sequence descriptions against a reference description.
+
+Two scorers:
+  - an LLM judge (the paper's LLM-as-judge protocol): the judge model reads both descriptions
+    and replies with a 1-5 score; HttpJudge talks to any OpenAI-compatible server.
+  - overlap_score, a deterministic ROUGE-L F1 for offline runs. It is a text overlap
+    (not the paper's metric) and must be reported as such.
+"""
+
+import json
+import re
+import urllib.error
+import urllib.request
+from dataclasses import dataclass
+from typing import Protocol
+
+from edgevr.answers import parse_judge_score
+from edgevr.errors import EdgevrError
+
+OVERLAP_METRIC = "text overlap, ROUGE-L F1 (not the paper's metric)"
+
+JUDGE_SYSTEM = "You are a strict, fair evaluator of image-sequence descriptions."
+
+JUDGE_PROMPT = """\
+You are given the ground-truth description of a sequence of images and a description written by a model.
+Rate how well the model description matches the ground truth: the objects, people, actions, their order,
+and what happens overall. Penalise hallucinated objects or events and missing key events.
+
+Scale:
+5 - fully consistent with the ground truth, no hallucinations
+4 - mostly consistent, minor omissions or small errors
+3 - partially consistent, some key events missing or wrong
+2 - mostly inconsistent, few correct elements
+1 - unrelated or completely wrong
+
+Ground truth:
+{reference}
+
+Model description:
+{prediction}
+
+Reply with one line in the form "Score: N" where N is an integer from 1 to 5."""
+
+
+class Judge(Protocol):
+    def score(self, prediction: str, reference: str) -> int | None: ...
+
+
+def build_judge_prompt(prediction: str, reference: str) -> str:
+    return JUDGE_PROMPT.format(prediction=prediction.strip(), reference=reference.strip())
+
+
+def _tokens(text: str) -> list[str]:
+    return re.findall(r"[a-z0-9]+", text.lower())
+
+
+def _lcs(a: list[str], b: list[str]) -> int:
+    prev = [0] * (len(b) + 1)
+    for x in a:
+        cur = [0]
+        for j, y in enumerate(b):
+            cur.append(prev[j] + 1 if x == y else max(prev[j + 1], cur[j]))
+        prev = cur
+    return prev[-1]
+
+
+def overlap_score(prediction: str, reference: str) -> float:
+    """ROUGE-L F1 over lower-cased word tokens, in [0, 1]; 0 when either side has no words."""
+    p, r = _tokens(prediction), _tokens(reference)
+    if not p or not r:
+        return 0.0
+    lcs = _lcs(p, r)
+    if lcs == 0:
+        return 0.0
+    precision, recall = lcs / len(p), lcs / len(r)
+    return 2 * precision * recall / (precision + recall)
+
+
+def _endpoint(url: str) -> str:
+    url = url.rstrip("/")
+    if url.endswith("/chat/completions"):
+        return url
+    if url.endswith("/v1"):
+        return url + "/chat/completions"
+    return url + "/v1/chat/completions"
+
+
+@dataclass
+class HttpJudge:
+    """An OpenAI-compatible /v1/chat/completions judge at temperature 0. url may be the server
+    root ("http://host:8000"), its /v1, or the full endpoint."""
+
+    url: str
+    model: str
+    api_key: str | None = None
+    timeout: float = 60.0
+    max_tokens: int = 32
+
+    def complete(self, prompt: str) -> str:
+        endpoint = _endpoint(self.url)
+        body = json.dumps({
+            "model": self.model,
+            "messages": [{"role": "system", "content": JUDGE_SYSTEM}, {"role": "user", "content": prompt}],
+            "temperature": 0,
+            "max_tokens": self.max_tokens,
+        }).encode()
+        headers = {"Content-Type": "application/json"}
+        if self.api_key:
+            headers["Authorization"] = f"Bearer {self.api_key}"
+        req = urllib.request.Request(endpoint, data=body, headers=headers, method="POST")
+        try:
+            with urllib.request.urlopen(req, timeout=self.timeout) as resp:
+                raw = resp.read()
+        except urllib.error.HTTPError as e:
+            detail = " ".join(e.read().decode("utf-8", "replace").split())[:200]
+            raise EdgevrError(f"judge {endpoint}: HTTP {e.code} {detail}".rstrip()) from None
+        except (urllib.error.URLError, TimeoutError, OSError) as e:
+            reason = getattr(e, "reason", e)
+            raise EdgevrError(f"judge {endpoint}: cannot connect: {reason}") from None
+        try:
+            return json.loads(raw)["choices"][0]["message"]["content"] or ""
+        except (ValueError, KeyError, IndexError, TypeError):
+            raise EdgevrError(f"judge {endpoint}: response is not a chat completion: {raw[:200]!r}") from None
+
+    def score(self, prediction: str, reference: str) -> int | None:
+        return parse_judge_score(self.complete(build_judge_prompt(prediction, reference)))

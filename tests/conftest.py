@@ -1,0 +1,27 @@
+import os
+
+os.environ.setdefault("HF_HUB_OFFLINE", "1")
+os.environ.setdefault("TOKENIZERS_PARALLELISM", "false")
+
+import numpy as np  # noqa: E402
+import pytest  # noqa: E402
+from PIL import Image  # noqa: E402
+
+TINY = ["tiny-qwen2.5-vl", "tiny-gemma3", "tiny-llava-ov-1.5"]
+
+
+def random_image(seed: int = 0, size=(120, 90)) -> Image.Image:
+    rng = np.random.RandomState(seed)
+    return Image.fromarray(rng.randint(0, 255, (size[1], size[0], 3), dtype=np.uint8))
+
+
+def tiny_backbone(name: str):
+    """A fresh tiny backbone (cheap: well under a second); tests that add LoRA or hooks get their own."""
+    from edgevr.backbones import load_backbone
+
+    return load_backbone(name)
+
+
+@pytest.fixture(params=TINY)
+def tiny_name(request):
+    return request.param
