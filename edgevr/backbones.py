@@ -77,6 +77,7 @@ class Backbone:
         else:
             cfg = LoraConfig(r=rank, lora_alpha=alpha, lora_dropout=dropout, target_modules=LORA_TARGETS)
             self.peft_model = get_peft_model(self.model, cfg)
+        self.peft_model.eval()  # new LoRA modules start in train mode: no dropout unless a trainer asks
         return self.peft_model
 
     def lora_parameters(self):

@@ -92,7 +92,7 @@ def run_naive(bb, reasoner, image, plan: Plan, max_new_tokens: int = 16) -> Resu
     sw = Stopwatch()
     ids1 = torch.tensor([plan.pass1_ids])
     if plan.pass2_ids is None:
-        with sw("generate"), bb.lora(True):
+        with sw("generate"), bb.lora(False):  # the plain model
             tokens, logits = _generate(bb, ids1, [image], max_new_tokens)
         return Result(tokens, decode(bb, tokens), "baseline", sw.ms, logits=logits)
     z = None

@@ -65,7 +65,7 @@ class Engine:
         if mode == "naive":
             return [run_naive(self.bb, self.reasoner, im, pl, max_new_tokens) for im, pl in prepped]
         if mode == "adaptive" and len(prepped) > 1:  # each sample takes its own branch
-            return [self._fast([im], [pl], mode, tau, max_new_tokens, Stopwatch()) for im, pl in prepped]
+            return [self._fast([im], [pl], mode, tau, max_new_tokens, Stopwatch())[0] for im, pl in prepped]
         if mode != "baseline" and any(p.needs_reasoner for p in plans) and self.reasoner is None:
             raise EdgevrError("this mode needs a reasoner: pass --reasoner DIR or random:SEED")
         return self._fast(imgs, plans, mode, tau, max_new_tokens, sw)
@@ -105,15 +105,14 @@ class Engine:
         per_image = torch.split(h_v, [im.n_tokens for im in imgs])
         lora = bb.peft_model is not None
         need_z = mode != "baseline" and plans[0].needs_reasoner
-        cache = DynamicCache()
-        with sw("pass1"), bb.lora(True):
-            hidden1, cache = self._prefill(lay.ids[:, :lay.L1], lay.mask[:, :lay.L1], lay.positions[..., :lay.L1],
-                                           h_v, cache, 0)
-        if lora:  # pass 1's cache holds adapter K/V: pass 2 needs the adapter-free prefix (one more prefill)
+        prefix = (lay.ids[:, :lay.L1], lay.mask[:, :lay.L1], lay.positions[..., :lay.L1], h_v)
+        hidden1 = None
+        if need_z or not lora:
+            with sw("pass1"), bb.lora(True):
+                hidden1, cache = self._prefill(*prefix, DynamicCache(), 0)
+        if lora:  # pass 1's cache holds adapter K/V: the plain prefix (and pass 2) need an adapter-free one
             with sw("pass1_no_lora"), bb.lora(False):
-                cache = DynamicCache()
-                hidden_plain, cache = self._prefill(lay.ids[:, :lay.L1], lay.mask[:, :lay.L1],
-                                                    lay.positions[..., :lay.L1], h_v, cache, 0)
+                hidden_plain, cache = self._prefill(*prefix, DynamicCache(), 0)
         else:
             hidden_plain = hidden1
         logits = bb.logits(hidden_plain[:, -1]).float()
@@ -139,7 +138,7 @@ class Engine:
             logits, results_cache = bb.logits(hidden2[:, -1]).float(), cache2
         else:
             lay_final = Batch(lay.ids[:, :lay.L1], lay.mask[:, :lay.L1], lay.positions[..., :lay.L1], lay.L1)
-        with sw("decode"):
+        with sw("decode"), bb.lora(False):
             tokens, step_logits = self._greedy(logits, results_cache, lay_final, max_new_tokens)
         return [Result(tokens[b], decode(bb, tokens[b]), mode, dict(sw.ms), skipped_pass2=not run_pass2,
                        first_token_prob=float(probs[b]),

@@ -1,0 +1,113 @@
+"""The fast loop is exact: the same greedy tokens as the reference loop (two full passes through the
+transformers model), logits within 1e-4, for every backbone, both orders, the ablations, batches, LoRA."""
+
+import pytest
+import torch
+from conftest import TINY, random_image, tiny_backbone
+
+from edgevr.reasoner import resolve_reasoner
+from edgevr.runtime import Engine
+from edgevr.sequence import ORDERS
+
+PROMPTS = ["What is the person on the left doing?", "Is anyone waiting?", "Describe the scene in detail, please."]
+
+
+def _close(a, b):
+    assert a.tokens == b.tokens
+    assert len(a.logits) == len(b.logits) == len(a.tokens)
+    for x, y in zip(a.logits, b.logits):
+        assert (x - y).abs().max() <= 1e-4
+
+
+@pytest.mark.parametrize("name", TINY)
+@pytest.mark.parametrize("order", ORDERS)
+def test_loop_equals_naive(name, order):
+    bb = tiny_backbone(name)
+    eng = Engine(bb, resolve_reasoner("random:7", bb), order=order, keep_logits=True)
+    for seed, prompt in enumerate(PROMPTS):
+        img = random_image(seed, size=(80 + 30 * seed, 60 + 20 * seed))
+        _close(eng.answer(img, prompt, "loop", max_new_tokens=6), eng.answer(img, prompt, "naive", max_new_tokens=6))
+
+
+@pytest.mark.parametrize("name", TINY)
+@pytest.mark.parametrize("ablation", ["duplicate_image", "no_original", "no_mlp"])
+def test_ablations_equal_naive(name, ablation):
+    bb = tiny_backbone(name)
+    eng = Engine(bb, resolve_reasoner(None if ablation == "duplicate_image" else "random:3", bb,
+                                      no_mlp=ablation == "no_mlp"), ablation=ablation, keep_logits=True)
+    img = random_image(11)
+    _close(eng.answer(img, PROMPTS[0], "loop", max_new_tokens=5), eng.answer(img, PROMPTS[0], "naive", max_new_tokens=5))
+
+
+@pytest.mark.parametrize("name", TINY)
+def test_baseline_equals_transformers_generate(name):
+    bb = tiny_backbone(name)
+    eng = Engine(bb, keep_logits=True)
+    img = random_image(5)
+    ours = eng.answer(img, PROMPTS[1], "baseline", max_new_tokens=6)
+    from edgevr.loop import prepare, run_naive
+
+    im, plan = prepare(bb, img, PROMPTS[1], "image_first", None, baseline=True)
+    _close(ours, run_naive(bb, None, im, plan, max_new_tokens=6))
+
+
+@pytest.mark.parametrize("name", TINY)
+def test_batch_equals_one_by_one(name):
+    bb = tiny_backbone(name)
+    eng = Engine(bb, resolve_reasoner("random:2", bb), keep_logits=True)
+    imgs = [random_image(s) for s in range(3)]
+    batch = eng.answer_batch(imgs, PROMPTS, "loop", max_new_tokens=5)
+    for img, prompt, b in zip(imgs, PROMPTS, batch):
+        _close(b, eng.answer(img, prompt, "loop", max_new_tokens=5))
+
+
+def test_adaptive_tau_extremes():
+    bb = tiny_backbone("tiny-qwen2.5-vl")
+    eng = Engine(bb, resolve_reasoner("random:1", bb))
+    img = random_image(3)
+    loop, base = eng.answer(img, PROMPTS[0], "loop", max_new_tokens=6), eng.answer(img, PROMPTS[0], "baseline",
+                                                                                   max_new_tokens=6)
+    always = eng.answer(img, PROMPTS[0], "adaptive", tau=1.0, max_new_tokens=6)
+    never = eng.answer(img, PROMPTS[0], "adaptive", tau=0.0, max_new_tokens=6)
+    assert always.tokens == loop.tokens and not always.skipped_pass2
+    assert never.tokens == base.tokens and never.skipped_pass2
+    mid = eng.answer(img, PROMPTS[0], "adaptive", tau=never.first_token_prob - 1e-6, max_new_tokens=6)
+    assert mid.skipped_pass2
+
+
+def test_adaptive_mixed_batch_takes_each_branch():
+    bb = tiny_backbone("tiny-gemma3")
+    eng = Engine(bb, resolve_reasoner("random:1", bb))
+    imgs = [random_image(s) for s in range(3)]
+    probs = [eng.answer(i, p, "baseline", max_new_tokens=1).first_token_prob for i, p in zip(imgs, PROMPTS)]
+    tau = sorted(probs)[1]
+    out = eng.answer_batch(imgs, PROMPTS, "adaptive", tau=tau, max_new_tokens=4)
+    assert [r.skipped_pass2 for r in out] == [p > tau for p in probs]
+    for img, prompt, r in zip(imgs, PROMPTS, out):
+        ref = eng.answer(img, prompt, "baseline" if r.skipped_pass2 else "loop", max_new_tokens=4)
+        assert r.tokens == ref.tokens
+
+
+@pytest.mark.parametrize("name", ["tiny-qwen2.5-vl", "tiny-gemma3"])
+def test_loop_with_lora_equals_naive(name):
+    bb = tiny_backbone(name)
+    bb.add_lora()
+    torch.manual_seed(0)
+    with torch.no_grad():
+        for p in bb.lora_parameters():
+            p.normal_(0, 0.2)  # non-zero adapters, so pass 1 really differs from pass 2
+    eng = Engine(bb, resolve_reasoner("random:4", bb), keep_logits=True)
+    img = random_image(8)
+    loop = eng.answer(img, PROMPTS[2], "loop", max_new_tokens=5)
+    _close(loop, eng.answer(img, PROMPTS[2], "naive", max_new_tokens=5))
+    assert "pass1_no_lora" in loop.timings_ms
+
+
+def test_loop_output_depends_on_the_hint():
+    bb = tiny_backbone("tiny-gemma3")
+    img = random_image(1)
+    a = Engine(bb, resolve_reasoner("random:1", bb), keep_logits=True).answer(img, PROMPTS[0], max_new_tokens=3)
+    b = Engine(bb, resolve_reasoner("init", bb), keep_logits=True).answer(img, PROMPTS[0], max_new_tokens=3)
+    c = Engine(bb, None, ablation="duplicate_image", keep_logits=True).answer(img, PROMPTS[0], max_new_tokens=3)
+    assert (a.logits[0] - b.logits[0]).abs().max() > 1e-3
+    assert torch.equal(b.logits[0], c.logits[0])  # zero hint == the original image twice
