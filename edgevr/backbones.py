@@ -131,8 +131,13 @@ class Backbone:
     def lm(self):
         return self.model.model.language_model
 
+    @property
+    def device(self) -> torch.device:
+        return self.model.get_input_embeddings().weight.device
+
     def embed(self, ids: torch.Tensor, image_embeds: torch.Tensor | None) -> torch.Tensor:
         """Token embeddings with the image embeddings scattered into the image-token positions, in order."""
+        ids = ids.to(self.device)
         safe = ids.clamp(max=self.model.get_input_embeddings().num_embeddings - 1)
         x = self.model.get_input_embeddings()(safe)
         if image_embeds is not None:
@@ -151,6 +156,11 @@ class Backbone:
         return attention_mask
 
     def llm(self, embeds, positions, attention_mask, cache=None, use_cache=False):
+        positions = positions.to(self.device)
+        if isinstance(attention_mask, dict):
+            attention_mask = {k: v.to(self.device) for k, v in attention_mask.items()}
+        elif attention_mask is not None:
+            attention_mask = attention_mask.to(self.device)
         out = self.lm(inputs_embeds=embeds, position_ids=positions, attention_mask=attention_mask, cache=cache,
                       use_cache=use_cache, return_dict=True)
         return out.last_hidden_state, out.cache if use_cache else None
@@ -185,8 +195,8 @@ class QwenLikeBackbone(Backbone):
         return ImageInput(dict(t), n_patches // 4, n_patches)
 
     def _cat(self, images: list[ImageInput]):
-        pv = torch.cat([im.tensors["pixel_values"] for im in images]).to(self.model.dtype)
-        return pv, torch.cat([im.tensors["image_grid_thw"] for im in images])
+        pv = torch.cat([im.tensors["pixel_values"] for im in images]).to(self.device, self.model.dtype)
+        return pv, torch.cat([im.tensors["image_grid_thw"] for im in images]).to(self.device)
 
     def encode(self, images):
         pv, grid = self._cat(images)
@@ -198,6 +208,7 @@ class QwenLikeBackbone(Backbone):
 
     def hf_inputs(self, ids, images):
         pv, grid = self._cat(images)
+        ids = ids.to(self.device)
         return dict(input_ids=ids, pixel_values=pv, image_grid_thw=grid,
                     mm_token_type_ids=(ids == self.image_token_id).int(), attention_mask=torch.ones_like(ids))
 
@@ -256,7 +267,7 @@ class Gemma3Backbone(Backbone):
                           self.patches_side ** 2)
 
     def encode(self, images):
-        pv = torch.cat([im.tensors["pixel_values"] for im in images]).to(self.model.dtype)
+        pv = torch.cat([im.tensors["pixel_values"] for im in images]).to(self.device, self.model.dtype)
         feats = self.model.model.get_image_features(pv, return_dict=True).pooler_output
         return feats.reshape(-1, feats.shape[-1])
 
@@ -266,7 +277,8 @@ class Gemma3Backbone(Backbone):
         return tok.flatten(), torch.zeros(self.patches_side ** 2, dtype=torch.long)
 
     def hf_inputs(self, ids, images):
-        pv = torch.cat([im.tensors["pixel_values"] for im in images]).to(self.model.dtype)
+        pv = torch.cat([im.tensors["pixel_values"] for im in images]).to(self.device, self.model.dtype)
+        ids = ids.to(self.device)
         return dict(input_ids=ids, pixel_values=pv, token_type_ids=(ids == self.image_token_id).long(),
                     attention_mask=torch.ones_like(ids))
 
@@ -301,7 +313,8 @@ def _as_mask(m: torch.Tensor, attn_impl: str, dtype) -> torch.Tensor:
 ADAPTERS = {"qwen2_5_vl": QwenBackbone, "gemma3": Gemma3Backbone, "llava_ov_1_5": OneVision15Backbone}
 
 
-def load_backbone(model: str, dtype: str = "fp32", seed: int = 0, quant: str = "none") -> Backbone:
+def load_backbone(model: str, dtype: str = "fp32", seed: int = 0, quant: str = "none",
+                  device: str = "cpu") -> Backbone:
     """A preset name or a local checkpoint directory."""
     from edgevr import presets
 
@@ -315,4 +328,8 @@ def load_backbone(model: str, dtype: str = "fp32", seed: int = 0, quant: str = "
         m = quantize_bnb(m, quant)
     for p in m.parameters():
         p.requires_grad_(False)
+    if device != "cpu":
+        if device == "cuda" and not torch.cuda.is_available():
+            raise EdgevrError("--device cuda: no CUDA device is available to torch (is this a CPU build?)")
+        m = m.to(device)
     return ADAPTERS[kind](m, tok, ip, name=model)

@@ -39,7 +39,7 @@ class Stopwatch:
 
 def image_states(bb, hidden: torch.Tensor, ids: torch.Tensor, image_index: int = 0) -> torch.Tensor:
     """Final-layer states at the tokens of the image_index-th image span of one sequence: (n_tokens, d)."""
-    is_img = ids == bb.image_token_id
+    is_img = ids.to(hidden.device) == bb.image_token_id
     block = torch.cumsum((is_img & ~torch.nn.functional.pad(is_img, (1, 0))[:-1]).long(), 0)
     return hidden[is_img & (block == image_index + 1)]
 
@@ -47,7 +47,7 @@ def image_states(bb, hidden: torch.Tensor, ids: torch.Tensor, image_index: int =
 def hint_fn(bb, reasoner, z: torch.Tensor, image, n_before: int = 0, stats: dict | None = None):
     """The patch-embedding transform that adds r(z) to one image's patches; patches of images before it
     in the same encoder call (n_before of them) pass through. `stats` gets the mean hint/patch norms."""
-    pt, ps = bb.patch_map(image)
+    pt, ps = (t.to(z.device) for t in bb.patch_map(image))
 
     def fn(pe: torch.Tensor) -> torch.Tensor:
         mine = pe[n_before:n_before + image.n_patches]

@@ -45,8 +45,8 @@ class Preset:
 
 
 _QWEN_TINY_TEXT = dict(hidden_size=64, num_hidden_layers=2, num_attention_heads=4, num_key_value_heads=2,
-                       intermediate_size=128, rope_parameters=dict(rope_type="default", rope_theta=1e4,
-                                                                   mrope_section=[2, 3, 3]))
+                       intermediate_size=128, max_position_embeddings=4096,
+                       rope_parameters=dict(rope_type="default", rope_theta=1e4, mrope_section=[2, 3, 3]))
 _QWEN_TINY_VISION = dict(depth=2, hidden_size=64, intermediate_size=128, num_heads=4, patch_size=14,
                          temporal_patch_size=2, spatial_merge_size=2, window_size=56, out_hidden_size=64,
                          fullatt_block_indexes=[1])
@@ -66,14 +66,14 @@ PRESETS = {
         "tiny-gemma3", "gemma3",
         dict(hidden_size=64, num_hidden_layers=2, num_attention_heads=4, num_key_value_heads=2, head_dim=16,
              intermediate_size=128, layer_types=["sliding_attention", "full_attention"], sliding_window=16,
-             query_pre_attn_scalar=16),
+             query_pre_attn_scalar=16, max_position_embeddings=4096),
         dict(hidden_size=48, intermediate_size=96, num_hidden_layers=2, num_attention_heads=4, image_size=32,
              patch_size=4),
         image=dict(size=32), extra=dict(mm_tokens_per_image=16)),
     "tiny-llava-ov-1.5": Preset(
         "tiny-llava-ov-1.5", "llava_ov_1_5",
         dict(model_type="qwen3", hidden_size=64, num_hidden_layers=2, num_attention_heads=4, num_key_value_heads=2,
-             head_dim=16, intermediate_size=128),
+             head_dim=16, intermediate_size=128, max_position_embeddings=4096),
         dict(depth=2, hidden_size=64, intermediate_size=128, num_heads=4, patch_size=14, spatial_merge_size=2,
              out_hidden_size=64),
         image=dict(min_pixels=56 * 56, max_pixels=28 * 28 * 48, temporal_patch_size=1)),

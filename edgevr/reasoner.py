@@ -138,7 +138,8 @@ def check_compatible(r: VisualReasoner, bb) -> None:
 
 
 def resolve_reasoner(spec: str | None, bb, no_mlp: bool = False) -> VisualReasoner | None:
-    """'random:SEED', 'init' (untrained), a directory, or None."""
+    """'random:SEED', 'init' (untrained), a directory, or None. A directory's lora/ adapter, if any, is loaded
+    into bb (bb.add_lora), so the engine runs pass 1 with it and pass 2 without."""
     if spec is None or spec == "none":
         return None
     if spec.startswith("random:"):
@@ -152,6 +153,9 @@ def resolve_reasoner(spec: str | None, bb, no_mlp: bool = False) -> VisualReason
     else:
         r = load_reasoner(spec)
         check_compatible(r, bb)
+        lora = Path(spec) / "lora"  # a stage-2 run's LoRA adapter (pass 1 only) travels with its reasoner
+        if (lora / "adapter_config.json").is_file() and bb.peft_model is None:
+            bb.add_lora(path=str(lora))
         if no_mlp and not r.cfg.no_mlp:
             raise EdgevrError(f"reasoner {spec} has a gated MLP; the no_mlp ablation needs one trained without")
     return r.eval()

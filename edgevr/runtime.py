@@ -40,13 +40,14 @@ class Engine:
 
     @classmethod
     def load(cls, model: str, reasoner: str | None = "random:0", dtype: str = "fp32", order="image_first",
-             ablation=None, quant: str = "none", seed: int = 0) -> "Engine":
+             ablation=None, quant: str = "none", seed: int = 0, device: str = "cpu") -> "Engine":
         from edgevr.backbones import load_backbone
         from edgevr.reasoner import resolve_reasoner
 
-        bb = load_backbone(model, dtype=dtype, seed=seed, quant=quant)
+        bb = load_backbone(model, dtype=dtype, seed=seed, quant=quant, device=device)
         spec = None if ablation == "duplicate_image" else reasoner
-        return cls(bb, resolve_reasoner(spec, bb, no_mlp=ablation == "no_mlp"), order, ablation)
+        r = resolve_reasoner(spec, bb, no_mlp=ablation == "no_mlp")
+        return cls(bb, r.to(bb.device) if r is not None else None, order, ablation)
 
     # --- public -------------------------------------------------------------------------------------------
     def answer(self, image, prompt: str, mode: str = "loop", tau: float = 0.9, max_new_tokens: int = 32) -> Result:
