@@ -205,6 +205,17 @@ def time_mode(answer_batch, images, prompts, mode, cfg: BenchConfig) -> dict:
     return out
 
 
+def hf_generate(eng, images, prompts, mode=None, tau=None, max_new_tokens=8):
+    """transformers' own generate on the plain prompt (the baseline's reference), one sample at a time."""
+    from edgevr.loop import prepare, run_naive
+
+    out = []
+    for im, p in zip(images, prompts):
+        img, plan = prepare(eng.bb, im, p, eng.order, None, baseline=True)
+        out.append(run_naive(eng.bb, None, img, plan, max_new_tokens))
+    return out
+
+
 def machine_info(device: str) -> dict:
     import os
 
@@ -250,6 +261,9 @@ def run_bench(cfg: BenchConfig, command: str = "") -> dict:
             r["tflops_per_sample"] = count_flops(eng, images, prompts, m, cfg.tau,
                                                  cfg.max_new_tokens) / 1e12 / cfg.batch_size
             report["modes"][m] = r
+        if "baseline" in cfg.modes:  # the reference for "our baseline is not slower than transformers'"
+            report["hf_generate"] = time_mode(lambda ims, ps, **kw: hf_generate(eng, ims, ps, **kw), images,
+                                              prompts, "hf_generate", cfg)
     add_ratios(report)
     return report
 
@@ -279,6 +293,10 @@ def table(report: dict) -> str:
         rows.append(f"| {m} | {f('latency_ms_p50', '{:.1f}')} | {f('latency_ms_p90', '{:.1f}')} | "
                     f"{f('samples_per_s')} | {f('tflops_per_sample', '{:.4f}')} | {f('latency_vs_baseline')} | "
                     f"{f('flops_vs_baseline')} | {f('peak_mem_mb', '{:.0f}')} | {st} |")
+    hf = report.get("hf_generate")
+    if hf:
+        rows.append(f"\ntransformers generate (plain prompt, same model): p50 {hf['latency_ms_p50']:.1f} ms, "
+                    f"p90 {hf['latency_ms_p90']:.1f} ms")
     return "\n".join(rows)
 
 

@@ -1,0 +1,238 @@
+"""Time the fused reasoner kernel against PyTorch on the same math; builds nothing.
+
+CPU (default): edgevr._C fp32/bf16 vs eager PyTorch (kernels.reasoner_reference) vs torch.compile of it, at a small
+shape and the Qwen2.5-VL-7B shape (d=3584, T=299, n=4, V=1280, P=4T). Reports the median ms, GFLOP/s, the
+fraction of a measured matmul roofline (torch.matmul fp32 GFLOP/s of a big square GEMM) and the max-abs error
+against an fp64 reference.
+
+--device cuda: edgevr._C_cuda (no torch needed) with weights resident on the GPU, after a parity check against an
+fp64 numpy reference on the CPU: the kernel's error must be <= 2x that of the same math in numpy at the working
+precision (fp32, or bf16 rounding after every op). Exits 1 if parity fails.
+
+  python benchmarks/bench_kernels.py [--device cpu|cuda] [--json PATH] [--shapes small,7b] [--no-compile]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import platform
+import statistics
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+from edgevr import kernels_np  # noqa: E402
+
+SHAPES = {  # name: (T, d, n, V, reps)
+    "small": (64, 512, 4, 256, 20),
+    "7b": (299, 3584, 4, 1280, 3),
+}
+KEYS = ("w1", "b1", "w2", "b2", "wp", "bp", "wg", "bg", "wu", "bu")
+
+
+def flops(T, d, n, V):
+    H = 2 * d
+    return 2 * T * (d * H + H * H + H * d + d * d + d * n * V)
+
+
+def median_s(fn, reps, warmup=1, sync=None):
+    for _ in range(warmup):
+        fn()
+    times = []
+    for _ in range(reps):
+        t = time.perf_counter()
+        fn()
+        if sync:
+            sync()
+        times.append(time.perf_counter() - t)
+    return statistics.median(times)
+
+
+def make_inputs(T, d, n, V, seed=0):
+    """fp32 numpy inputs at nn.Linear scale; a Qwen-like 2x2 merge map (patch p -> token p // n, slot p % n)."""
+    rng = np.random.default_rng(seed)
+    H = 2 * d
+
+    def lin(o, i):
+        b = i**-0.5
+        return rng.uniform(-b, b, (o, i)).astype(np.float32), rng.uniform(-b, b, o).astype(np.float32)
+
+    w = {}
+    for name, (o, i) in zip(("1", "2", "p", "g", "u"), [(H, d), (H, H), (d, H), (d, d), (n * V, d)]):
+        w["w" + name], w["b" + name] = lin(o, i)
+    z = rng.standard_normal((T, d), dtype=np.float32)
+    pe = 0.05 * rng.standard_normal((n * T, V), dtype=np.float32)  # small next to the hint: its errors show
+    tok, slot = np.repeat(np.arange(T), n), np.tile(np.arange(n), T)
+    return z, w, tok, slot, pe
+
+
+def to_bf16_bits(a):
+    """Round-to-nearest-even fp32 -> bf16 bits (uint16)."""
+    u = np.ascontiguousarray(a, dtype=np.float32).view(np.uint32).astype(np.uint64)
+    return ((u + 0x7FFF + ((u >> 16) & 1)) >> 16).astype(np.uint16)
+
+
+def from_bf16_bits(b):
+    return (b.astype(np.uint32) << 16).view(np.float32)
+
+
+_erf = np.frompyfunc(math.erf, 1, 1)
+
+
+def reference_np(z, w, tok, slot, pe, dtype):
+    """The op in numpy: 'fp64', 'fp32', or 'bf16' (fp32 math, every intermediate rounded to bf16 like eager bf16)."""
+    work = np.float64 if dtype == "fp64" else np.float32
+    q = (lambda x: from_bf16_bits(to_bf16_bits(x))) if dtype == "bf16" else (lambda x: x.astype(work))
+    z, pe = q(z), q(pe)
+    w = {k: q(v) for k, v in w.items()}
+
+    def lin(x, k):
+        return q(q(x @ w["w" + k].T) + w["b" + k])
+
+    x = lin(z, "1")
+    h = q(0.5 * x * (1 + _erf(x / math.sqrt(2)).astype(work)))
+    m = lin(lin(h, "2"), "p")
+    r = q(q(1 / (1 + np.exp(-lin(z, "g")))) * m)
+    u = lin(r, "u").reshape(z.shape[0], -1, pe.shape[1])
+    return q(pe + u[tok, slot]).astype(np.float64)
+
+
+def fp32_roofline():
+    import torch
+
+    a, b = torch.randn(2048, 2048), torch.randn(2048, 2048)
+    s = median_s(lambda: torch.matmul(a, b), 5, warmup=2)
+    return 2 * 2048**3 / s / 1e9
+
+
+def bench_cpu(shapes, use_compile):
+    import torch
+
+    from edgevr import kernels
+
+    if not kernels.HAVE_C:
+        sys.exit("edgevr._C is not built: pip install -e .")
+    roof = fp32_roofline()
+    rows = []
+    for name in shapes:
+        T, d, n, V, reps = SHAPES[name]
+        z, w, tok, slot, pe = make_inputs(T, d, n, V)
+        fl = flops(T, d, n, V)
+        targs = [torch.from_numpy(z)] + [torch.from_numpy(w[k]) for k in KEYS]
+        targs += [torch.from_numpy(tok), torch.from_numpy(slot), torch.from_numpy(pe)]
+        want = kernels.reasoner_reference(*[a.double() if a.is_floating_point() else a for a in targs]).numpy()
+        compiled = torch.compile(kernels.reasoner_reference) if use_compile else None
+        for dtype in ("fp32", "bf16"):
+            tt = [a.to(torch.bfloat16) if dtype == "bf16" and a.is_floating_point() else a for a in targs]
+            na = [kernels._np(a) for a in tt]
+            out = np.empty_like(na[-1])
+            impls = {
+                "edgevr._C": lambda: kernels_np._C.reasoner_fused_out(*na, out),
+                "torch eager": lambda: kernels.reasoner_reference(*tt),
+            }
+            if compiled is not None:
+                impls["torch.compile"] = lambda: compiled(*tt)
+            for impl, fn in impls.items():
+                t0 = time.perf_counter()
+                res = fn()  # warm-up (and compilation) run, also used for the error
+                first = time.perf_counter() - t0
+                if isinstance(res, np.ndarray):
+                    res = torch.from_numpy(res).view(torch.bfloat16 if dtype == "bf16" else torch.float32)
+                err = float(np.abs(res.double().numpy() - want).max())
+                s = median_s(fn, reps, warmup=0)
+                rows.append(dict(shape=name, T=T, d=d, n=n, V=V, impl=impl, dtype=dtype, ms=s * 1e3,
+                                 gflops=fl / s / 1e9, roofline_frac=fl / s / 1e9 / roof, max_err_vs_fp64=err,
+                                 first_call_s=first))
+                print(f"  {name} {impl} {dtype}: {s * 1e3:.1f} ms", file=sys.stderr)
+    return rows, {"roofline": "torch.matmul fp32 2048^3", "roofline_gflops": roof, "torch": torch.__version__,
+                  "threads": torch.get_num_threads()}
+
+
+def bench_cuda(shapes):
+    cuda = kernels_np._C_cuda
+    if cuda is None:
+        sys.exit("edgevr._C_cuda is not built: EDGEVR_CUDA=ON pip install -e .")
+    if cuda.device_count() == 0:
+        sys.exit("edgevr._C_cuda: no CUDA device")
+    rows, ok = [], True
+    for name in shapes:
+        T, d, n, V, reps = SHAPES[name]
+        reps = max(reps, 20)
+        z, w, tok, slot, pe = make_inputs(T, d, n, V)
+        fl = flops(T, d, n, V)
+        want = reference_np(z, w, tok, slot, pe, "fp64")
+        for dtype in ("fp32", "bf16"):
+            cv = to_bf16_bits if dtype == "bf16" else (lambda a: a)
+            arrs = [cv(z)] + [cv(w[k]) for k in KEYS] + [tok, slot, cv(pe)]
+            t0 = time.perf_counter()
+            got = kernels_np.reasoner_fused_np(arrs[0], dict(zip(KEYS, arrs[1:11])), tok, slot, arrs[-1],
+                                               device="cuda")
+            host_s = time.perf_counter() - t0
+            got = from_bf16_bits(got) if dtype == "bf16" else got
+            err = float(np.abs(got.astype(np.float64) - want).max())
+            ref_err = float(np.abs(reference_np(z, w, tok, slot, pe, dtype) - want).max())
+            passed = err <= 2 * max(ref_err, 1e-7)
+            ok &= passed
+            ptrs = []
+            for a in arrs:
+                ptrs.append(cuda.malloc(a.nbytes))
+                cuda.to_device(a, ptrs[-1])
+            out_ptr = cuda.malloc(arrs[-1].nbytes)
+            run = lambda: cuda.reasoner_fused_ptr(*ptrs, out_ptr, T=T, d=d, H=2 * d, n=n, V=V, P=len(tok),
+                                                  bf16=dtype == "bf16", idx64=True)
+            s = median_s(run, reps, warmup=2, sync=cuda.synchronize)
+            for p in ptrs + [out_ptr]:
+                cuda.free(p)
+            rows.append(dict(shape=name, T=T, d=d, n=n, V=V, impl="edgevr._C_cuda", dtype=dtype, ms=s * 1e3,
+                             gflops=fl / s / 1e9, roofline_frac=None, max_err_vs_fp64=err,
+                             numpy_ref_err=ref_err, parity_ok=passed, host_path_ms=host_s * 1e3))
+            print(f"  {name} cuda {dtype}: {s * 1e3:.2f} ms, err {err:.3g} (numpy {dtype} {ref_err:.3g})",
+                  file=sys.stderr)
+    return rows, {"parity_ok": ok}
+
+
+def markdown(rows):
+    lines = ["| shape | impl | dtype | ms | GFLOP/s | roofline | max err vs fp64 |", "|---|---|---|---:|---:|---:|---:|"]
+    for r in rows:
+        frac = "" if r["roofline_frac"] is None else f"{r['roofline_frac']:.2f}"
+        lines.append(f"| {r['shape']} | {r['impl']} | {r['dtype']} | {r['ms']:.2f} | {r['gflops']:.1f} | {frac} | "
+                     f"{r['max_err_vs_fp64']:.2e} |")
+    return "\n".join(lines)
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--device", choices=["cpu", "cuda"], default="cpu")
+    ap.add_argument("--shapes", default="small,7b")
+    ap.add_argument("--no-compile", action="store_true", help="skip torch.compile (CPU)")
+    ap.add_argument("--json", help="write the results here")
+    a = ap.parse_args(argv)
+    shapes = [s for s in a.shapes.split(",") if s]
+    for s in shapes:
+        if s not in SHAPES:
+            ap.error(f"unknown shape {s!r}; choose from {', '.join(SHAPES)}")
+    if a.device == "cpu":
+        rows, meta = bench_cpu(shapes, not a.no_compile)
+    else:
+        rows, meta = bench_cuda(shapes)
+    meta.update(device=a.device, machine=platform.processor() or platform.machine(), cpus=_cpu_count())
+    print(markdown(rows))
+    if a.json:
+        Path(a.json).parent.mkdir(parents=True, exist_ok=True)
+        Path(a.json).write_text(json.dumps({"meta": meta, "rows": rows}, indent=2) + "\n")
+    return 0 if meta.get("parity_ok", True) else 1
+
+
+def _cpu_count():
+    import os
+
+    return len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count()
+
+
+if __name__ == "__main__":
+    sys.exit(main())
