@@ -72,10 +72,30 @@ def peak_mb(device: str) -> float:
 
 
 # --- FLOPs -----------------------------------------------------------------------------------------------
+_SDPA_CPU_REGISTERED = False
+
+
+def register_cpu_attention_flops() -> None:
+    """torch counts sdpa's CUDA kernels but not its CPU flash kernel, so on CPU attention would be counted
+    only where sdpa happens to take its math path (an explicit mask, say): count every call, densely."""
+    global _SDPA_CPU_REGISTERED
+    if _SDPA_CPU_REGISTERED:
+        return
+    import torch
+    from torch.utils.flop_counter import register_flop_formula, sdpa_flop_count
+
+    @register_flop_formula(torch.ops.aten._scaled_dot_product_flash_attention_for_cpu)
+    def _sdpa_cpu(query, key, value, *args, out_shape=None, **kwargs) -> int:
+        return sdpa_flop_count(query, key, value)  # shapes
+
+    _SDPA_CPU_REGISTERED = True
+
+
 def count_flops(engine, images, prompts, mode: str, tau: float, max_new_tokens: int) -> float:
     """FLOPs of one call, counted by torch's FlopCounterMode on the executed model (our fused op included)."""
     from torch.utils.flop_counter import FlopCounterMode
 
+    register_cpu_attention_flops()
     with FlopCounterMode(display=False) as fc:
         engine.answer_batch(images, prompts, mode=mode, tau=tau, max_new_tokens=max_new_tokens)
     return float(fc.get_total_flops())
@@ -121,6 +141,7 @@ def flops_by_extrapolation(name: str, modes: list[str], image_size: tuple, max_n
     from edgevr.reasoner import resolve_reasoner
     from edgevr.runtime import Engine
 
+    register_cpu_attention_flops()
     full = presets.PRESETS[name]
     n_text = full.text["num_hidden_layers"]
     n_window, n_full = vision_kinds(name)

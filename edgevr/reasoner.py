@@ -10,6 +10,7 @@ from pathlib import Path
 import torch
 from torch import nn
 
+from edgevr import kernels  # registers the fused op and its FLOP formula before any FlopCounterMode opens
 from edgevr.errors import EdgevrError
 
 FORMAT_VERSION = 1
@@ -75,8 +76,6 @@ class VisualReasoner(nn.Module):
     def add_hint(self, z, patch_embeds, patch_token, patch_slot) -> torch.Tensor:
         """patch_embeds + hint, in the patch embeddings' dtype. Uses the fused kernel for inference on CPU."""
         if not self.training and not torch.is_grad_enabled():
-            from edgevr import kernels
-
             if kernels.can_fuse(z, patch_embeds):
                 out = kernels.fused_reasoner(z.float(), self.weights(), patch_token, patch_slot,
                                              patch_embeds.float(), no_mlp=self.cfg.no_mlp)
