@@ -11,8 +11,11 @@ import warnings
 
 from edgevr.errors import EdgevrError
 
-# Modules that add their own sub-commands with add_parser(subparsers).
-COMMAND_MODULES = ["edgevr.bench", "edgevr.train", "edgevr.evaluate", "edgevr.export", "edgevr.synth"]
+# Sub-command -> the module that adds it with add_parser(subparsers). Only the chosen command's module is
+# imported (train/export pull in torch; `edgevr run --backend onnx` and `--help` should not wait for it).
+COMMANDS = {"bench": "edgevr.bench", "train": "edgevr.train", "sweep": "edgevr.train", "merge": "edgevr.train",
+            "eval": "edgevr.evaluate", "ablate": "edgevr.evaluate", "report": "edgevr.evaluate",
+            "export": "edgevr.export", "data": "edgevr.synth"}
 
 
 def add_model_args(p: argparse.ArgumentParser) -> None:
@@ -70,11 +73,13 @@ def cmd_run(args) -> int:
     return 0
 
 
-def build_parser() -> argparse.ArgumentParser:
+def build_parser(argv: list[str] | None = None) -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="edgevr", description=__doc__)
     sub = parser.add_subparsers(dest="command", required=True)
     add_run_parser(sub)
-    for name in COMMAND_MODULES:
+    chosen = next((a for a in (argv or []) if not a.startswith("-")), None)
+    names = [COMMANDS[chosen]] if chosen in COMMANDS else ([] if chosen == "run" else list(COMMANDS.values()))
+    for name in dict.fromkeys(names):
         importlib.import_module(name).add_parser(sub)
     return parser
 
@@ -89,7 +94,8 @@ def main(argv: list[str] | None = None) -> int:
     warnings.filterwarnings("ignore", category=FutureWarning)
     warnings.filterwarnings("ignore", category=DeprecationWarning)
     warnings.showwarning = _warn_one_line
-    args = build_parser().parse_args(argv)
+    argv = sys.argv[1:] if argv is None else argv
+    args = build_parser(argv).parse_args(argv)
     try:
         return int(args.func(args) or 0)
     except EdgevrError as e:

@@ -21,11 +21,9 @@ NAVIGATION = ["eval", "--task", "navigation", "--episodes", "2", "--max-steps", 
 
 
 @pytest.fixture
-def cli(monkeypatch):
-    """edgevr.cli.main with only our sub-commands registered (the others need not be importable here)."""
+def cli():
     import edgevr.cli
 
-    monkeypatch.setattr(edgevr.cli, "COMMAND_MODULES", ["edgevr.evaluate"])
     return edgevr.cli.main
 
 
