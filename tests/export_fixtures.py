@@ -1,0 +1,34 @@
+"""Artifacts shared by test_export.py and test_deploy.py: each tiny preset exported once per test session."""
+
+import atexit
+import functools
+import shutil
+import tempfile
+from pathlib import Path
+
+from conftest import tiny_backbone
+
+ROOT = Path(tempfile.mkdtemp(prefix="edgevr-artifacts-"))
+atexit.register(shutil.rmtree, ROOT, True)
+
+
+@functools.cache
+def models(name: str, order: str = "image_first", ablation: str | None = None):
+    """(backbone, reasoner, torch Engine) with keep_logits, the reference the artifacts are checked against."""
+    from edgevr.reasoner import resolve_reasoner
+    from edgevr.runtime import Engine
+
+    bb = tiny_backbone(name)
+    reasoner = resolve_reasoner("random:0", bb)
+    return bb, reasoner, Engine(bb, reasoner, order=order, ablation=ablation, keep_logits=True)
+
+
+@functools.cache
+def artifact(name: str, quant: str = "none", order: str = "image_first", ablation: str | None = None) -> Path:
+    from edgevr.export import ExportConfig, export_artifact
+
+    bb, reasoner, _ = models(name, order, ablation)
+    out = ROOT / f"{name}-{quant}-{order}-{ablation}"
+    export_artifact(ExportConfig(model=name, out=str(out), quant=quant, order=order, ablation=ablation,
+                                 fixture_tokens=6), bb=bb, reasoner=reasoner, progress=False)
+    return out

@@ -1,0 +1,153 @@
+"""`edgevr export`: the artifact reproduces the torch loop (fp32 exactly, int8/int4 within the gate), the
+vision graph takes any resolution, quantisation reaches the weights it should, and a failing gate leaves
+nothing behind."""
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+from conftest import TINY, random_image
+from export_fixtures import artifact, models
+
+from edgevr.cli import main
+from edgevr.deploy import DeployEngine
+
+PROMPT = "Where should the robot go?"
+
+
+@pytest.mark.parametrize("name", TINY)
+def test_fp32_artifact_gives_the_torch_loops_tokens(name):
+    art = artifact(name)
+    m = json.loads((art / "manifest.json").read_text())
+    rep = m["validation"]
+    assert rep["passed"] and rep["exact_tokens"] and rep["max_dlogits"] <= 1e-3
+    assert rep["image_embeds_rel"] < 1e-5 and rep["reencoded_rel"] < 1e-5
+    assert set(m["sha256"]) >= set(m["files"].values())
+    bb, _, eng = models(name)
+    dep = DeployEngine(art, keep_logits=True)
+    img = random_image(7, (100, 75))
+    for mode, tau in [("baseline", 0.9), ("loop", 0.9), ("adaptive", 0.0), ("adaptive", 1.0)]:
+        ref = eng.answer(img, PROMPT, mode=mode, tau=tau, max_new_tokens=6)
+        got = dep.answer(img, PROMPT, mode=mode, tau=tau, max_new_tokens=6)
+        assert got.tokens == ref.tokens, mode
+        assert got.answer == ref.answer
+        assert got.skipped_pass2 == ref.skipped_pass2
+        assert got.first_token_prob == pytest.approx(ref.first_token_prob, abs=1e-5)
+        assert max(np.abs(g - r.numpy()).max() for g, r in zip(got.logits, ref.logits)) < 1e-4
+    assert dep.answer(img, PROMPT, mode="adaptive", tau=0.0).skipped_pass2  # answered from pass 1
+    stages = dep.answer(img, PROMPT, mode="loop", max_new_tokens=2).timings_ms
+    assert {"vision", "pass1", "reasoner+reencode", "pass2", "decode"} <= set(stages)
+
+
+def test_other_layouts_export_and_match():
+    """prompt_first with no_original: pass 2 cannot reuse pass 1's cache, the runtime re-prefills."""
+    art = artifact("tiny-qwen2.5-vl", order="prompt_first", ablation="no_original")
+    m = json.loads((art / "manifest.json").read_text())
+    assert (m["order"], m["ablation"]) == ("prompt_first", "no_original") and m["validation"]["exact_tokens"]
+    _, _, eng = models("tiny-qwen2.5-vl", "prompt_first", "no_original")
+    img = random_image(3, (80, 120))
+    assert DeployEngine(art).answer(img, PROMPT, max_new_tokens=5).tokens == \
+        eng.answer(img, PROMPT, max_new_tokens=5).tokens
+
+
+@pytest.mark.parametrize("quant", ["int8", "int4"])
+@pytest.mark.parametrize("name", TINY)
+def test_quantised_artifacts_run_within_their_thresholds(name, quant):
+    art = artifact(name, quant)
+    m = json.loads((art / "manifest.json").read_text())
+    rep, b = m["validation"], m["quantization"]["bytes"]
+    assert rep["passed"] and not rep["failures"]
+    assert rep["max_rel_dlogits"] <= rep["thresholds"]["max_rel_dlogits"]
+    assert rep["token_agreement"] >= rep["thresholds"]["min_agreement"]
+    assert rep["max_rel_dlogits"] > 1e-5  # really quantised
+    # every decoder MatMul with a weight (7 per layer + lm_head) is MatMulNBits; none left as MatMul/Gemm
+    assert b["decoder"]["quantized_ops"] == 2 * 7 + 1 and b["decoder"]["unquantized_matmuls"] == 0
+    assert b["vision"]["quantized_ops"] == 0  # the vision encoder stays fp32 unless --vision-quant int8
+    ratio = b["quantized_ratio_vs_fp16"]
+    assert ratio <= (0.33 if quant == "int4" else 0.6)
+    res = DeployEngine(art).answer(random_image(1), PROMPT, max_new_tokens=4)
+    assert 1 <= len(res.tokens) <= 4 and not res.skipped_pass2
+
+
+def test_dynamic_resolution_one_vision_graph_any_grid():
+    for name in ("tiny-qwen2.5-vl", "tiny-llava-ov-1.5"):
+        bb, reasoner, _ = models(name)
+        dep = DeployEngine(artifact(name))
+        grids = set()
+        for i, size in enumerate([(120, 90), (200, 60), (64, 150)]):
+            img = random_image(i, size)
+            px, im = dep.proc(img), bb.preprocess(img)
+            grids.add(px.grid)
+            hint = np.random.RandomState(i).randn(px.n_patches, bb.vision_width).astype(np.float32)
+            with torch.no_grad(), bb.hinted(lambda pe: pe + torch.from_numpy(hint)):
+                ref = bb.encode([im]).numpy()
+            got = dep.encode(px, hint)
+            assert got.shape == ref.shape == (im.n_tokens, bb.llm_width)
+            assert np.abs(got - ref).max() / np.abs(ref).max() < 1e-5
+        assert len(grids) == 3
+
+
+def test_vision_int8_and_asymmetric_int4_hqq_options(tmp_path):
+    from edgevr.export import ExportConfig, export_artifact
+
+    bb, reasoner, _ = models("tiny-gemma3")
+    cfg = ExportConfig(model="tiny-gemma3", out=str(tmp_path / "a"), quant="int4", int4_sym=False, hqq=True,
+                       vision_quant="int8", fixture_tokens=4)
+    m = export_artifact(cfg, bb=bb, reasoner=reasoner, progress=False)
+    b = m["quantization"]["bytes"]
+    assert m["quantization"]["hqq"] and not m["quantization"]["symmetric"]
+    assert b["vision"]["quantized_ops"] > 0 and b["decoder"]["quantized_ops"] == 15
+    assert 0 < m["validation"]["image_embeds_rel"] <= 0.05
+
+
+def test_fp32_gate_failure_exits_nonzero_and_leaves_no_directory(tmp_path, capsys):
+    out = tmp_path / "art"
+    rc = main(["export", "--model", "tiny-gemma3", "--out", str(out), "--max-dlogits", "1e-12",
+               "--fixture-tokens", "2"])
+    assert rc == 2
+    assert "failed validation" in capsys.readouterr().err
+    assert not out.exists() and list(tmp_path.iterdir()) == []
+
+
+def test_quantised_gate_failure_keeps_the_report(tmp_path, capsys):
+    out = tmp_path / "art"
+    rc = main(["export", "--model", "tiny-gemma3", "--out", str(out), "--quant", "int8", "--max-rel-dlogits",
+               "1e-9", "--fixture-tokens", "2"])
+    assert rc == 2 and "outside the validation thresholds" in capsys.readouterr().err
+    rep = json.loads((out / "manifest.json").read_text())["validation"]
+    assert rep["passed"] is False and rep["failures"] and rep["thresholds"]["max_rel_dlogits"] == 1e-9
+
+
+def test_export_refuses_to_overwrite_without_force(tmp_path, capsys):
+    (tmp_path / "art").mkdir()
+    assert main(["export", "--model", "tiny-gemma3", "--out", str(tmp_path / "art")]) == 2
+    assert "--force" in capsys.readouterr().err
+
+
+def test_export_all_int4_recipe_on_a_tiny_preset(tmp_path):
+    root = Path(__file__).resolve().parents[1]
+    env = dict(os.environ, EDGEVR=f"{sys.executable} -m edgevr", PYTHONPATH=str(root))
+    r = subprocess.run(["bash", str(root / "export" / "export_all_int4.sh"), str(tmp_path),
+                        "tiny=tiny-qwen2.5-vl"], env=env, capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0, r.stderr[-2000:]
+    m = json.loads((tmp_path / "tiny-int4" / "manifest.json").read_text())
+    assert m["quantization"]["llm"] == "int4" and m["quantization"]["int4_block"] == 32 and m["validation"]["passed"]
+
+
+def test_large_graphs_use_one_external_data_file(tmp_path, monkeypatch):
+    """Real checkpoints exceed protobuf's 2 GiB: their graphs keep the weights in PATH.data, hashed like the rest."""
+    from edgevr import export
+
+    monkeypatch.setattr(export, "_is_large", lambda module: True)
+    bb, reasoner, _ = models("tiny-gemma3")
+    m = export.export_artifact(export.ExportConfig(model="tiny-gemma3", out=str(tmp_path / "a"), quant="int4",
+                                                   fixture_tokens=3), bb=bb, reasoner=reasoner, progress=False)
+    names = {p.name for p in (tmp_path / "a").iterdir()}
+    assert {"decoder.onnx.data", "vision.onnx.data"} <= names and not any(n.endswith(".scratch") for n in names)
+    assert {"decoder.onnx.data", "vision.onnx.data"} <= set(m["sha256"])
+    assert m["validation"]["passed"] and m["quantization"]["bytes"]["decoder"]["quantized_ops"] == 15
