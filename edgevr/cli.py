@@ -51,11 +51,13 @@ def cmd_run(args) -> int:
     if not args.prompt.strip():
         raise EdgevrError("the prompt is empty")
     if args.backend == "onnx":
-        from edgevr.deploy import run_artifact
+        from edgevr.deploy import load_manifest, run_artifact
 
         res = run_artifact(args.artifact, image, args.prompt, mode=args.mode, tau=args.tau,
                            max_new_tokens=args.max_new_tokens)
+        manifest = load_manifest(args.artifact)
         model, reasoner = args.artifact, "artifact"
+        args.order, args.ablation = manifest.get("order", args.order), manifest.get("ablation", args.ablation)
     else:
         from edgevr.runtime import Engine
 

@@ -3,38 +3,13 @@ and the reference (naive) loop itself: two full passes through the transformers 
 
 from __future__ import annotations
 
-import time
-from contextlib import contextmanager
-from dataclasses import dataclass, field
-
 import torch
 
 from edgevr.errors import EdgevrError
+from edgevr.result import Result, Stopwatch  # noqa: F401  (Result is re-exported)
 from edgevr.sequence import ORIGINAL, REENCODED, Plan, build_plan
 
 MODES = ("baseline", "naive", "loop", "adaptive")
-
-
-@dataclass
-class Result:
-    tokens: list[int]
-    answer: str
-    mode: str
-    timings_ms: dict = field(default_factory=dict)
-    skipped_pass2: bool = False
-    first_token_prob: float | None = None
-    logits: list | None = None  # per generated token, (vocab,) fp32; only when asked for (keep_logits)
-
-
-class Stopwatch:
-    def __init__(self):
-        self.ms: dict[str, float] = {}
-
-    @contextmanager
-    def __call__(self, stage: str):
-        t = time.perf_counter()
-        yield
-        self.ms[stage] = self.ms.get(stage, 0.0) + (time.perf_counter() - t) * 1e3
 
 
 def image_states(bb, hidden: torch.Tensor, ids: torch.Tensor, image_index: int = 0) -> torch.Tensor:

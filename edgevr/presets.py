@@ -246,7 +246,6 @@ def torch_dtype(name: str):
 
 def load_checkpoint(path: str, dtype: str = "fp32"):
     """A local checkpoint directory (config.json, safetensors weights, tokenizer, preprocessor config)."""
-    import torch  # noqa: F401
     from transformers import AutoTokenizer
 
     d = Path(path)

@@ -11,7 +11,7 @@ from transformers import DynamicCache
 
 from edgevr.errors import EdgevrError
 from edgevr.loop import MODES, Result, Stopwatch, decode, image_states, prepare, reencode, run_naive
-from edgevr.sequence import ORIGINAL, REENCODED
+from edgevr.sequence import REENCODED
 
 
 @dataclass

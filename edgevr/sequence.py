@@ -35,7 +35,8 @@ class Plan:
 
 def build_plan(bb, prompt: str, image, order: str = "image_first", ablation: str | None = None,
                baseline: bool = False) -> Plan:
-    """`image` is the backbone's ImageInput of the frame (only its token count matters here)."""
+    """`bb` is the text side of a model: chat_prompt, expand_images, image_span, encode_text and max_positions
+    (the torch Backbone, or the deploy runtime's tokenizer-only Text). `image` needs only `.n_tokens`."""
     if not prompt or not prompt.strip():
         raise EdgevrError("the prompt is empty")
     if order not in ORDERS:
@@ -46,7 +47,7 @@ def build_plan(bb, prompt: str, image, order: str = "image_first", ablation: str
     if order == "prompt_first":
         content.reverse()
     pass1 = bb.encode_text(bb.expand_images(bb.chat_prompt(content), [image]))
-    limit = getattr(bb.text_config, "max_position_embeddings", None)
+    limit = bb.max_positions
     if limit is not None and 2 * len(pass1) > limit:
         raise EdgevrError(f"the prompt is too long: {len(pass1)} tokens with the image, the model's context "
                           f"is {limit} and the loop needs room for a second image")

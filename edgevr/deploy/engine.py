@@ -4,9 +4,6 @@ algorithm as edgevr.runtime.Engine._fast for one sample."""
 
 from __future__ import annotations
 
-import time
-from contextlib import contextmanager
-from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -16,30 +13,9 @@ from edgevr.deploy.artifact import load_manifest
 from edgevr.deploy.preprocess import build_processor, mrope_positions
 from edgevr.deploy.text import REENCODED, Text
 from edgevr.errors import EdgevrError
+from edgevr.result import Result, Stopwatch
 
 MODES = ("baseline", "loop", "adaptive")
-
-
-@dataclass
-class DeployResult:
-    tokens: list[int]
-    answer: str
-    mode: str
-    timings_ms: dict = field(default_factory=dict)
-    skipped_pass2: bool = False
-    first_token_prob: float | None = None
-    logits: list | None = None  # per generated token, (vocab,) fp32; only with keep_logits
-
-
-class Stopwatch:
-    def __init__(self):
-        self.ms: dict[str, float] = {}
-
-    @contextmanager
-    def __call__(self, stage: str):
-        t = time.perf_counter()
-        yield
-        self.ms[stage] = self.ms.get(stage, 0.0) + (time.perf_counter() - t) * 1e3
 
 
 def providers_for(device: str) -> list[str]:
@@ -210,7 +186,7 @@ class DeployEngine:
 
     # --- the loop ----------------------------------------------------------------------------------------------
     def answer(self, image, prompt: str, mode: str = "loop", tau: float = 0.9, max_new_tokens: int = 32,
-               force_tokens: list[int] | None = None) -> DeployResult:
+               force_tokens: list[int] | None = None) -> Result:
         """force_tokens (validation): decode by feeding these tokens instead of the argmax (teacher forcing);
         `tokens` is still each step's argmax, so it can be compared step by step against a reference."""
         if mode not in MODES:
@@ -250,7 +226,7 @@ class DeployEngine:
             final_ids, final_pos = ids, pos
         with sw("decode"):
             tokens, kept = self._greedy(logits, cache, final_ids, final_pos, max_new_tokens, force_tokens)
-        return DeployResult(tokens, self.text.decode(tokens), mode, dict(sw.ms), skipped_pass2=not run_pass2,
+        return Result(tokens, self.text.decode(tokens), mode, dict(sw.ms), skipped_pass2=not run_pass2,
                             first_token_prob=prob, logits=kept if self.keep_logits else None)
 
     def _greedy(self, logits, cache, ids, pos, max_new_tokens, forced=None):
@@ -279,7 +255,7 @@ def _have_cuda_kernel() -> bool:
 
 
 def run_artifact(artifact, image, prompt: str, mode: str = "loop", tau: float = 0.9, max_new_tokens: int = 32,
-                 device: str = "auto") -> DeployResult:
+                 device: str = "auto") -> Result:
     if artifact is None:
         raise EdgevrError("--backend onnx needs --artifact DIR (make one with `edgevr export`)")
     return DeployEngine(artifact, device=device).answer(image, prompt, mode=mode, tau=tau,
