@@ -91,7 +91,10 @@ class Engine:
         chunk = ids[:, start:]
         x = bb.embed(chunk, image_embeds)
         p = pos[..., start:]
-        m = bb.masks(ids, mask, cache, q_len=chunk.shape[1]) if bb.kind == "gemma3" else mask
+        if bb.kind == "gemma3":  # bidirectional image blocks: always our full-sequence masks
+            m = bb.masks(ids, mask, cache, q_len=chunk.shape[1])
+        else:  # no padding: let sdpa take its causal fast path instead of an explicit mask
+            m = None if bool(mask.all()) else mask
         hidden, cache = bb.llm(x, p, m, cache=cache, use_cache=True)
         return hidden, cache
 
