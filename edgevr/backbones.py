@@ -104,16 +104,6 @@ class Backbone:
     def encode_text(self, text: str) -> list[int]:
         return self.tokenizer(text, add_special_tokens=False)["input_ids"]
 
-    def expand_images(self, text: str, images: list[ImageInput]) -> str:
-        """Replace each image placeholder of the chat template by the image's full token span."""
-        parts = text.split(self.placeholder)
-        if len(parts) - 1 != len(images):
-            raise EdgevrError(f"prompt has {len(parts) - 1} image placeholders for {len(images)} images")
-        out = parts[0]
-        for img, rest in zip(images, parts[1:]):
-            out += self.image_span(img.n_tokens) + rest
-        return out
-
     # --- vision ------------------------------------------------------------------------------------------------
     @property
     def vision_width(self) -> int:

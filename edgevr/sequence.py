@@ -33,9 +33,20 @@ class Plan:
         return self.pass2_ids[len(self.pass1_ids):]
 
 
+def expand_images(text: str, placeholder: str, image_span, images) -> str:
+    """Replace each image placeholder of a rendered chat template by the image's full token span."""
+    parts = text.split(placeholder)
+    if len(parts) - 1 != len(images):
+        raise EdgevrError(f"prompt has {len(parts) - 1} image placeholders for {len(images)} images")
+    out = parts[0]
+    for img, rest in zip(images, parts[1:]):
+        out += image_span(img.n_tokens) + rest
+    return out
+
+
 def build_plan(bb, prompt: str, image, order: str = "image_first", ablation: str | None = None,
                baseline: bool = False) -> Plan:
-    """`bb` is the text side of a model: chat_prompt, expand_images, image_span, encode_text and max_positions
+    """`bb` is the text side of a model: chat_prompt, placeholder, image_span, encode_text and max_positions
     (the torch Backbone, or the deploy runtime's tokenizer-only Text). `image` needs only `.n_tokens`."""
     if not prompt or not prompt.strip():
         raise EdgevrError("the prompt is empty")
@@ -46,7 +57,7 @@ def build_plan(bb, prompt: str, image, order: str = "image_first", ablation: str
     content = [{"type": "image"}, {"type": "text", "text": prompt}]
     if order == "prompt_first":
         content.reverse()
-    pass1 = bb.encode_text(bb.expand_images(bb.chat_prompt(content), [image]))
+    pass1 = bb.encode_text(expand_images(bb.chat_prompt(content), bb.placeholder, bb.image_span, [image]))
     limit = bb.max_positions
     if limit is not None and 2 * len(pass1) > limit:
         raise EdgevrError(f"the prompt is too long: {len(pass1)} tokens with the image, the model's context "

@@ -60,14 +60,9 @@ class Text:
     def max_positions(self) -> int | None:
         return self.seq.get("max_positions")
 
-    def expand_images(self, text: str, images) -> str:
-        parts = text.split(self.seq["placeholder"])
-        if len(parts) - 1 != len(images):
-            raise EdgevrError(f"prompt has {len(parts) - 1} image placeholders for {len(images)} images")
-        out = parts[0]
-        for img, rest in zip(images, parts[1:]):
-            out += self.span(img.n_tokens) + rest
-        return out
+    @property
+    def placeholder(self) -> str:
+        return self.seq["placeholder"]
 
     def plan(self, prompt: str, n_tokens: int, order: str = "image_first", ablation: str | None = None,
              baseline: bool = False) -> Plan:
