@@ -13,7 +13,6 @@ import jinja2.ext
 from jinja2.sandbox import ImmutableSandboxedEnvironment
 from tokenizers import Tokenizer
 
-from edgevr.errors import EdgevrError
 from edgevr.sequence import REENCODED, Plan, build_plan  # noqa: F401  (REENCODED re-exported)
 
 
