@@ -2,7 +2,7 @@
 
 vision.onnx   pixels (+ host-computed index tensors for Qwen's dynamic resolution) + an additive `hint` at the
               patch embeddings -> image embeddings at LLM width. Qwen/OneVision attention is rewritten as sdpa
-              with a block-diagonal (window) mask, so one graph takes any grid.
+              (Qwen's window blocks batched over host-computed padded windows), so one graph takes any grid.
 decoder.onnx  inputs_embeds, position ids ((3, 1, T) for M-RoPE), bool attention mask(s), past KV -> last-token
               logits, final hidden states, present KV (the fast loop's pass-1 cache reuse, on ORT).
 embed_tokens.npy, reasoner.npz (the fused kernel's weights), tokenizer.json, chat_template.jinja,
@@ -80,17 +80,23 @@ class ExportConfig:
 
 
 # --- graphs ------------------------------------------------------------------------------------------------------
-def _vit_attention(attn, x, cos, sin, mask):
-    """Qwen2.5-VL / RICE vision attention on (1, P, V) with an optional bool (P, P) mask, instead of the stock
-    per-segment split (`lengths.tolist()`, untraceable)."""
+def _vit_attention(attn, x, cos, sin, windows=None):
+    """Qwen2.5-VL / RICE vision attention on (1, P, V), instead of the stock per-segment split
+    (`lengths.tolist()`, untraceable): over all P patches, or with windows = (gather, valid, scatter) from
+    edgevr.deploy.preprocess.window_layout, batched over the padded (n_windows, W) windows."""
     from transformers.models.qwen2_5_vl.modeling_qwen2_5_vl import apply_rotary_pos_emb_vision
 
     h, dim = attn.num_heads, attn.dim
     q, k, v = attn.qkv(x).reshape(-1, 3, h, dim // h).permute(1, 0, 2, 3).unbind(0)
     q, k = apply_rotary_pos_emb_vision(q, k, cos, sin)
-    q, k, v = (t.transpose(0, 1)[None] for t in (q, k, v))
-    o = F.scaled_dot_product_attention(q, k, v, attn_mask=mask, scale=attn.scaling)
-    return attn.proj(o.transpose(1, 2).reshape(1, -1, dim))
+    if windows is None:
+        q, k, v = (t.transpose(0, 1)[None] for t in (q, k, v))
+        o = F.scaled_dot_product_attention(q, k, v, scale=attn.scaling)
+        return attn.proj(o.transpose(1, 2).reshape(1, -1, dim))
+    gather, valid, scatter = windows
+    q, k, v = (t[gather].transpose(1, 2) for t in (q, k, v))  # (n_windows, heads, W, head_dim)
+    o = F.scaled_dot_product_attention(q, k, v, attn_mask=valid[:, None, None, :], scale=attn.scaling)
+    return attn.proj(o.transpose(1, 2).reshape(-1, dim)[scatter][None])
 
 
 class QwenVision(nn.Module):
@@ -101,17 +107,17 @@ class QwenVision(nn.Module):
         super().__init__()
         self.visual = visual
 
-    def forward(self, pixel_values, hint, vision_pos, window_index, reverse_index, window_seg):
+    def forward(self, pixel_values, hint, vision_pos, window_index, reverse_index, window_gather, window_valid,
+                window_scatter):
         v = self.visual
         dim, unit = v.config.hidden_size, v.spatial_merge_unit
         x = v.patch_embed(pixel_values) + hint
         x = x.reshape(-1, unit, dim)[window_index].reshape(1, -1, dim)
         cos, sin = v.rotary_emb(x, vision_pos)
         cos, sin = (t.reshape(-1, unit, t.shape[-1])[window_index].reshape(-1, t.shape[-1]) for t in (cos, sin))
-        window = window_seg[:, None] == window_seg[None, :]
+        windows = window_gather, window_valid, window_scatter
         for i, blk in enumerate(v.blocks):
-            mask = None if i in v.fullatt_block_indexes else window
-            x = x + _vit_attention(blk.attn, blk.norm1(x), cos, sin, mask)
+            x = x + _vit_attention(blk.attn, blk.norm1(x), cos, sin, None if i in v.fullatt_block_indexes else windows)
             x = x + blk.mlp(blk.norm2(x))
         m = v.merger
         return m.mlp(m.ln_q(x).reshape(1, -1, m.hidden_size))[0][reverse_index]
@@ -134,7 +140,7 @@ class OneVision15Vision(nn.Module):
         cos, sin = torch.cat([freqs.cos(), cos]), torch.cat([freqs.sin(), sin])
         x = v.pre_layernorm(x)[None]
         for blk in v.blocks:
-            x = x + _vit_attention(blk.attn, blk.norm1(x), cos, sin, None)
+            x = x + _vit_attention(blk.attn, blk.norm1(x), cos, sin)
             x = x + blk.mlp(blk.norm2(x))
         m = v.merger
         x = m.norm(x[:, 1:]).reshape(1, -1, m.hidden_size)
@@ -241,13 +247,16 @@ def vision_module(bb):
 def export_vision(bb, proc, image, path: Path, cfg: ExportConfig) -> None:
     px = proc(image)
     feeds = {**px.feeds, "hint": np.zeros((px.n_patches, bb.vision_width), dtype=np.float32)}
-    order = {"qwen2_5_vl": ["pixel_values", "hint", "vision_pos", "window_index", "reverse_index", "window_seg"],
+    order = {"qwen2_5_vl": ["pixel_values", "hint", "vision_pos", "window_index", "reverse_index", "window_gather",
+                            "window_valid", "window_scatter"],
              "llava_ov_1_5": ["pixel_values", "hint", "vision_pos"], "gemma3": ["pixel_values", "hint"]}[bb.kind]
     if bb.kind == "gemma3":
         dynamic = {"image_embeds": {}}
     else:
         dynamic = {"pixel_values": {0: "patches"}, "hint": {0: "patches"}, "vision_pos": {0: "patches"},
-                   "window_index": {0: "tokens"}, "reverse_index": {0: "tokens"}, "window_seg": {0: "patches"},
+                   "window_index": {0: "tokens"}, "reverse_index": {0: "tokens"},
+                   "window_gather": {0: "windows", 1: "window_len"}, "window_valid": {0: "windows", 1: "window_len"},
+                   "window_scatter": {0: "patches"},
                    "image_embeds": {0: "tokens"}}
         dynamic = {k: v for k, v in dynamic.items() if k in order or k == "image_embeds"}
     args = tuple(torch.from_numpy(np.ascontiguousarray(feeds[n])) for n in order)

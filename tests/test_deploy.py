@@ -18,7 +18,8 @@ from PIL import Image
 from edgevr.cli import main
 from edgevr.deploy import DeployEngine, load_manifest
 from edgevr.deploy.engine import gemma_masks
-from edgevr.deploy.preprocess import build_processor, mrope_positions, vision_positions, window_index
+from edgevr.deploy.preprocess import (build_processor, mrope_positions, vision_positions, window_index,
+                                      window_layout)
 from edgevr.deploy.text import Text
 from edgevr.errors import EdgevrError
 from edgevr.export import preprocess_section, sequence_section
@@ -62,6 +63,10 @@ def test_vision_index_tensors_equal_transformers():
             assert np.array_equal(order, ref_idx.numpy())
             ref_seg = np.searchsorted(cu.numpy()[1:-1], np.arange(gh * gw), side="right")
             assert np.array_equal(seg[:, None] == seg[None, :], ref_seg[:, None] == ref_seg[None, :])
+            gather, valid, scatter = window_layout(seg)  # the padded windows hold exactly the segments
+            slot_window = np.repeat(np.arange(len(gather)), gather.shape[1])[scatter]
+            assert np.array_equal(gather.reshape(-1)[scatter], np.arange(gh * gw)) and valid.sum() == gh * gw
+            assert np.array_equal(slot_window[:, None] == slot_window[None, :], ref_seg[:, None] == ref_seg[None, :])
 
 
 def test_mrope_positions_equal_get_rope_index():

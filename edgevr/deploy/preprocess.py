@@ -93,6 +93,18 @@ def window_index(gh: int, gw: int, merge: int, window_size: int, patch: int) -> 
     return order.astype(np.int64), seg.astype(np.int64)
 
 
+def window_layout(seg: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Padded per-window layout of the window-ordered patch sequence (seg: window_index's segment ids): the
+    (n_windows, W) patch index of every slot (padding slots point at patch 0), which slots are real patches,
+    and each patch's flat slot in (n_windows * W), W the largest window."""
+    _, starts, counts = np.unique(seg, return_index=True, return_counts=True)
+    slots = np.arange(counts.max())
+    valid = slots < counts[:, None]
+    gather = np.where(valid, starts[:, None] + slots, 0)
+    scatter = (np.arange(len(counts))[:, None] * len(slots) + slots)[valid]
+    return gather.astype(np.int64), valid, scatter.astype(np.int64)
+
+
 @dataclass
 class QwenProcessor:
     """Qwen2VLImageProcessorPil (also LLaVA-OneVision-1.5's), plus the vision tower's index tensors."""
@@ -117,8 +129,9 @@ class QwenProcessor:
         feeds = {"pixel_values": pv, "vision_pos": vision_positions(gh, gw, self.merge_size)}
         if self.window_size:
             order, seg = window_index(gh, gw, self.merge_size, self.window_size, self.patch_size)
+            gather, valid, scatter = window_layout(seg)
             feeds.update(window_index=order, reverse_index=np.argsort(order, kind="stable").astype(np.int64),
-                         window_seg=seg)
+                         window_seg=seg, window_gather=gather, window_valid=valid, window_scatter=scatter)
         n = gh * gw
         return Pixels(feeds, (1, gh, gw), n // self.merge_size ** 2, n)
 
