@@ -63,3 +63,17 @@ def test_flops_only_on_the_7b_shapes_needs_no_weights(monkeypatch, capsys):
     assert seen["name"] == "qwen2.5-vl-7b" and "| loop | 2.000 | 2.000 |" in out
     pct = float(out.split("(")[1].split("%")[0])
     assert 1.0 < pct < 1.7  # the paper's reasoner share at the 7B shapes
+
+
+def test_bench_on_the_onnx_backend(tmp_path, capsys):
+    from export_fixtures import artifact
+
+    out = tmp_path / "onnx.json"
+    code = main(["bench", "--backend", "onnx", "--artifact", str(artifact("tiny-qwen2.5-vl")), "--image-size",
+                 "112x84", "--reps", "2", "--warmup", "0", "--max-new-tokens", "3", "--json", str(out)])
+    assert code == 0
+    r = json.loads(out.read_text())
+    assert r["backend"] == "onnx" and set(r["modes"]) == {"baseline", "loop", "adaptive"}  # naive is torch-only
+    assert {"vision", "pass1", "reasoner+reencode", "pass2", "decode"} <= set(r["modes"]["loop"]["stages_ms"])
+    assert r["modes"]["loop"]["latency_vs_baseline"] > 0
+    assert main(["bench", "--backend", "onnx", "--artifact", str(tmp_path / "missing")]) == 2
