@@ -24,6 +24,7 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 from torch import nn
+from transformers import AttentionInterface
 
 from edgevr.deploy.artifact import FORMAT, MANIFEST_VERSION, hash_files
 from edgevr.errors import EdgevrError
@@ -176,6 +177,20 @@ class _GraphCache:
         return self.past[0][0].shape[2]
 
 
+def _graph_attention(module, q, k, v, mask, scaling=None, **kwargs):
+    """The decoder graph's attention: query heads grouped onto their K/V head by a reshape (no repeat_kv copies),
+    the additive mask Decoder builds once for all layers; MatMul/Softmax that ORT fuses well."""
+    b, h, t, hd = q.shape
+    kvh = k.shape[1]
+    s = torch.matmul(q.reshape(b, kvh, -1, hd), k.transpose(2, 3)) * scaling
+    s = s.reshape(b, kvh, h // kvh, t, -1) + mask[:, :, None]
+    o = torch.matmul(torch.softmax(s, dim=-1).reshape(b, kvh, h // kvh * t, -1), v)
+    return o.reshape(b, h, t, hd).transpose(1, 2), None
+
+
+AttentionInterface.register("edgevr_graph", _graph_attention)
+
+
 class Decoder(nn.Module):
     def __init__(self, bb):
         super().__init__()
@@ -184,8 +199,15 @@ class Decoder(nn.Module):
 
     def forward(self, inputs_embeds, position_ids, attention_mask, sliding_mask, *past):
         cache = _GraphCache([(past[2 * i], past[2 * i + 1]) for i in range(self.n_layers)])
-        masks = {"full_attention": attention_mask, "sliding_attention": sliding_mask}
-        hidden, _ = self.bb.llm(inputs_embeds, position_ids, masks, cache=cache, use_cache=True)
+        neg = torch.finfo(inputs_embeds.dtype).min
+        masks = {"full_attention": torch.where(attention_mask, 0.0, neg),
+                 "sliding_attention": torch.where(sliding_mask, 0.0, neg)}
+        config, impl = self.lm.config, self.lm.config._attn_implementation
+        config._attn_implementation = "edgevr_graph"
+        try:
+            hidden, _ = self.bb.llm(inputs_embeds, position_ids, masks, cache=cache, use_cache=True)
+        finally:
+            config._attn_implementation = impl
         logits = self.bb.logits(hidden[:, -1:])[:, 0]  # 3-D through lm_head: MatMul, not Gemm
         return (logits, hidden, *[t for kv in cache.present for t in kv])
 

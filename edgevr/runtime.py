@@ -95,7 +95,7 @@ class Engine:
             m = bb.masks(ids, mask, cache, q_len=chunk.shape[1])
         else:  # no padding: let sdpa take its causal fast path instead of an explicit mask
             m = None if bool(mask.all()) else mask
-        hidden, cache = bb.llm(x, p, m, cache=cache, use_cache=True)
+        hidden, cache = bb.llm(x, p, m, cache=cache, use_cache=cache is not None)
         return hidden, cache
 
     def _fast(self, imgs, plans, mode, tau, max_new_tokens, sw) -> list[Result]:
@@ -111,9 +111,9 @@ class Engine:
         need_z = mode != "baseline" and plans[0].needs_reasoner
         prefix = (lay.ids[:, :lay.L1], lay.mask[:, :lay.L1], lay.positions[..., :lay.L1], h_v)
         hidden1 = None
-        if need_z or not lora:
+        if need_z or not lora:  # with LoRA this pass only yields z: its adapter K/V are not kept
             with sw("pass1"), bb.lora(True):
-                hidden1, cache = self._prefill(*prefix, DynamicCache(), 0)
+                hidden1, cache = self._prefill(*prefix, None if lora else DynamicCache(), 0)
         if lora:  # pass 1's cache holds adapter K/V: the plain prefix (and pass 2) need an adapter-free one
             with sw("pass1_no_lora"), bb.lora(False):
                 hidden_plain, cache = self._prefill(*prefix, DynamicCache(), 0)
