@@ -178,8 +178,9 @@ class _GraphCache:
 
 
 def _graph_attention(module, q, k, v, mask, scaling=None, **kwargs):
-    """The decoder graph's attention: query heads grouped onto their K/V head by a reshape (no repeat_kv copies),
-    the additive mask Decoder builds once for all layers; MatMul/Softmax that ORT fuses well."""
+    """The decoder graph's attention: query heads grouped onto their K/V head by a reshape (no repeat_kv copies)
+    and the additive mask Decoder builds once for all layers; ORT folds the K transpose and the scale into the
+    first MatMul."""
     b, h, t, hd = q.shape
     kvh = k.shape[1]
     s = torch.matmul(q.reshape(b, kvh, -1, hd), k.transpose(2, 3)) * scaling

@@ -37,6 +37,9 @@ class Graph:
     def __init__(self, path: Path, providers: list[str], threads: int = 0):
         opts = ort.SessionOptions()
         opts.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
+        # masked softmax scores underflow to denormals, which this class of CPU handles ~6x slower; flushing
+        # them changes attention weights of ~1e-45 only (the export gate's logits/tokens are unaffected)
+        opts.add_session_config_entry("session.set_denormal_as_zero", "1")
         if threads:
             opts.intra_op_num_threads = threads
         try:
