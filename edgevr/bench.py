@@ -382,9 +382,7 @@ def cmd_bench(args) -> int:
                       batch_size=args.batch_size, dtype=args.dtype, device=args.device, warmup=args.warmup,
                       reps=args.reps, max_new_tokens=args.max_new_tokens, tau=args.tau, backend=args.backend,
                       artifact=args.artifact)
-    command = "edgevr " + " ".join(sys.argv[1:]) if sys.argv and sys.argv[0].endswith("edgevr") else \
-        "edgevr bench " + " ".join(f"--{k.replace('_', '-')} {v}" for k, v in vars(args).items()
-                                   if k not in ("func", "command") and v not in (None, False))
+    command = args.command_line
     if args.flops_only:
         report = flops_report(cfg, command)
     else:

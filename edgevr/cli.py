@@ -98,6 +98,7 @@ def main(argv: list[str] | None = None) -> int:
     warnings.showwarning = _warn_one_line
     argv = sys.argv[1:] if argv is None else argv
     args = build_parser(argv).parse_args(argv)
+    args.command_line = "edgevr " + " ".join(argv)
     try:
         return int(args.func(args) or 0)
     except EdgevrError as e:

@@ -89,12 +89,6 @@ def run_naive(bb, reasoner, image, plan: Plan, max_new_tokens: int = 16) -> Resu
     return Result(tokens, decode(bb, tokens), "naive", sw.ms, logits=logits)
 
 
-def pass2_image_embeds(plan: Plan, original: torch.Tensor, reencoded: torch.Tensor | None) -> torch.Tensor:
-    """The image embeddings of pass 2's spans, in order."""
-    parts = {ORIGINAL: original, REENCODED: reencoded}
-    return torch.cat([parts[k] for k in plan.pass2_images])
-
-
 def _pad_right(rows: list[list[int]], pad: int) -> tuple[torch.Tensor, torch.Tensor]:
     n = max(len(r) for r in rows)
     ids = torch.tensor([r + [pad] * (n - len(r)) for r in rows])

@@ -11,9 +11,10 @@ import onnxruntime as ort
 
 from edgevr.deploy.artifact import load_manifest
 from edgevr.deploy.preprocess import build_processor, mrope_positions
-from edgevr.deploy.text import REENCODED, Text
+from edgevr.deploy.text import Text
 from edgevr.errors import EdgevrError
 from edgevr.result import Result, Stopwatch
+from edgevr.sequence import REENCODED
 
 MODES = ("baseline", "loop", "adaptive")
 

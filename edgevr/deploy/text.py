@@ -13,7 +13,7 @@ import jinja2.ext
 from jinja2.sandbox import ImmutableSandboxedEnvironment
 from tokenizers import Tokenizer
 
-from edgevr.sequence import REENCODED, Plan, build_plan  # noqa: F401  (REENCODED re-exported)
+from edgevr.sequence import Plan, build_plan
 
 
 def _raise(message):
