@@ -1,22 +1,21 @@
-"""The two-pass loop's steps, shared by the reference path, the fast runtime, the trainer and the exporter,
-and the reference (naive) loop itself: two full passes through the transformers model."""
+"""The two-pass loop's torch steps, shared by the torch backend, the trainer and the exporter's gate, and the
+reference (naive) loop itself: two full passes through the transformers model."""
 
 from __future__ import annotations
 
+import numpy as np
 import torch
 
+from edgevr import index
 from edgevr.errors import EdgevrError
 from edgevr.result import Result, Stopwatch  # noqa: F401  (Result is re-exported)
-from edgevr.sequence import ORIGINAL, REENCODED, Plan, build_plan
-
-MODES = ("baseline", "naive", "loop", "adaptive")
+from edgevr.sequence import MODES, ORIGINAL, REENCODED, Plan, build_plan  # noqa: F401
 
 
-def image_states(bb, hidden: torch.Tensor, ids: torch.Tensor, image_index: int = 0) -> torch.Tensor:
+def image_states(bb, hidden: torch.Tensor, ids, image_index: int = 0) -> torch.Tensor:
     """Final-layer states at the tokens of the image_index-th image span of one sequence: (n_tokens, d)."""
-    is_img = ids.to(hidden.device) == bb.image_token_id
-    block = torch.cumsum((is_img & ~torch.nn.functional.pad(is_img, (1, 0))[:-1]).long(), 0)
-    return hidden[is_img & (block == image_index + 1)]
+    rows = index.span_rows(np.asarray(torch.as_tensor(ids).cpu()), bb.image_token_id, image_index)
+    return hidden[torch.from_numpy(rows).to(hidden.device)]
 
 
 def hint_fn(bb, reasoner, z: torch.Tensor, image, n_before: int = 0, stats: dict | None = None):
@@ -49,10 +48,6 @@ def prepare(bb, image, prompt: str, order: str, ablation: str | None, baseline: 
     return img, build_plan(bb, prompt, img, order=order, ablation=ablation, baseline=baseline)
 
 
-def decode(bb, tokens: list[int]) -> str:
-    return bb.tokenizer.decode(tokens, skip_special_tokens=True).strip()
-
-
 def _generate(bb, ids: torch.Tensor, images, max_new_tokens: int):
     out = bb.model.generate(**bb.hf_inputs(ids, images), max_new_tokens=max_new_tokens, do_sample=False,
                             num_beams=1, temperature=None, top_p=None, top_k=None, output_logits=True,
@@ -69,7 +64,7 @@ def run_naive(bb, reasoner, image, plan: Plan, max_new_tokens: int = 16) -> Resu
     if plan.pass2_ids is None:
         with sw("generate"), bb.lora(False):  # the plain model
             tokens, logits = _generate(bb, ids1, [image], max_new_tokens)
-        return Result(tokens, decode(bb, tokens), "baseline", sw.ms, logits=logits)
+        return Result(tokens, bb.decode(tokens), "baseline", sw.ms, logits=logits)
     z = None
     if plan.needs_reasoner:
         if reasoner is None:
@@ -86,7 +81,7 @@ def run_naive(bb, reasoner, image, plan: Plan, max_new_tokens: int = 16) -> Resu
         else:
             with bb.hinted(hint_fn(bb, reasoner, z, image, n_before)):
                 tokens, logits = _generate(bb, ids2, images, max_new_tokens)
-    return Result(tokens, decode(bb, tokens), "naive", sw.ms, logits=logits)
+    return Result(tokens, bb.decode(tokens), "naive", sw.ms, logits=logits)
 
 
 def _pad_right(rows: list[list[int]], pad: int) -> tuple[torch.Tensor, torch.Tensor]:
@@ -98,9 +93,9 @@ def _pad_right(rows: list[list[int]], pad: int) -> tuple[torch.Tensor, torch.Ten
 
 def forward_full(bb, ids: torch.Tensor, mask: torch.Tensor, grids, image_embeds) -> torch.Tensor:
     """Whole (right-padded) sequences through the LLM, no cache: final hidden states (B, L, d)."""
-    pos = bb.positions(ids, grids, attention_mask=mask)
-    m = bb.masks(ids, mask, None, ids.shape[1]) if bb.kind == "gemma3" else mask
-    hidden, _ = bb.llm(bb.embed(ids, image_embeds), pos, m)
+    ids_np, mask_np = ids.numpy(), mask.numpy()
+    pos = torch.from_numpy(bb.positions(ids_np, mask_np, grids))
+    hidden, _ = bb.llm(bb.embed(ids, image_embeds), pos, bb.attention(ids_np, mask_np, ids.shape[1]))
     return hidden
 
 

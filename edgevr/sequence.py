@@ -14,6 +14,7 @@ from dataclasses import dataclass
 
 from edgevr.errors import EdgevrError
 
+MODES = ("baseline", "naive", "loop", "adaptive")
 ORDERS = ("image_first", "prompt_first")
 ABLATIONS = ("duplicate_image", "no_original", "no_mlp")
 ANSWER_CUE = "\n"

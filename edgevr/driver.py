@@ -1,0 +1,265 @@
+"""The two-pass loop, written once, over a small backend protocol (torch-free).
+
+preprocess -> encode the originals once -> pass-1 prefill -> adaptive decision -> z at the image tokens ->
+reasoner + hint -> re-encode -> pass-2 suffix prefill on pass 1's cache (or the whole pass 2 for
+`no_original`) -> greedy decode. `edgevr.runtime.TorchBackend` and `edgevr.deploy.engine.OnnxBackend` implement
+the protocol; the naive reference (edgevr.loop.run_naive) stays an independent oracle on transformers' own
+forward/generate. Batches of B samples are left-padded per segment: [pad][pass 1][pad][suffix].
+"""
+
+from __future__ import annotations
+
+import contextlib
+from dataclasses import dataclass
+from typing import Any, Callable, Protocol
+
+import numpy as np
+
+from edgevr import index
+from edgevr.errors import EdgevrError
+from edgevr.framecache import FrameCache, image_digest, sizeof
+from edgevr.result import Result, Stopwatch
+from edgevr.sequence import MODES, ORIGINAL, REENCODED, Plan, build_plan  # noqa: F401
+
+FAST_MODES = ("baseline", "loop", "adaptive")
+
+
+@dataclass
+class Seq:
+    """The token layout of a batch; pass 1 is the first L1 columns. Grows by one column per decode step."""
+
+    ids: np.ndarray  # (B, L) int64
+    mask: np.ndarray  # (B, L) 1 = real token
+    positions: np.ndarray  # (B, L) or (3, B, L)
+    L1: int
+
+    def head(self, n: int) -> "Seq":
+        return Seq(self.ids[:, :n], self.mask[:, :n], self.positions[..., :n], min(self.L1, n))
+
+
+class Backend(Protocol):
+    """What the driver needs from a runtime. Arrays it hands back (embeddings, hidden states, logits, caches)
+    are the backend's own (torch tensors, numpy arrays, OrtValues); the driver only passes them on."""
+
+    text: Any  # the text side edgevr.sequence.build_plan reads, plus decode(tokens) -> str
+    eos_ids: set
+    pad_id: int
+    image_token_id: int
+    has_lora: bool
+
+    def sync(self) -> None: ...  # make device work visible to the clock
+    def preprocess(self, image) -> Any: ...  # -> an image with .n_tokens, .n_patches
+    def positions(self, ids: np.ndarray, mask: np.ndarray, images: list) -> np.ndarray: ...
+    def encode(self, images: list) -> list: ...  # per image: (n_tokens, d) embeddings
+    def reencode(self, image, z) -> Any: ...  # the image encoded with r(z) added at its patch embeddings
+    def has_reasoner(self) -> bool: ...
+    def cat(self, embeds: list) -> Any: ...
+    def new_cache(self) -> Any: ...
+    def fork(self, cache) -> Any: ...  # an independent copy the next prefill may extend
+    def lora(self, on: bool) -> contextlib.AbstractContextManager: ...
+    # columns [start, stop) of seq on top of cache (None: keep no cache) -> (hidden, last-column logits, cache)
+    def prefill(self, seq: Seq, start: int, stop: int, image_embeds, cache) -> tuple: ...
+    def rows(self, hidden, b: int, rows: np.ndarray) -> Any: ...  # hidden[b, rows]
+    def host(self, logits) -> tuple[list[int], list[float]]: ...  # per row: argmax and max probability
+    def step(self, seq: Seq, tokens: list[int], cache) -> tuple: ...  # one new column -> (logits, cache)
+    def row_logits(self, logits, b: int) -> Any: ...
+
+
+@dataclass
+class Call:
+    """One answer_batch call's options."""
+
+    mode: str = "loop"
+    tau: float = 0.9
+    max_new_tokens: int = 32
+    keep_logits: bool = False
+    force_tokens: list | None = None  # teacher forcing (export gate): feed these instead of the argmax
+    on_token: Callable[[int, int], None] | None = None  # (sample, token) as each token is decoded
+    should_stop: Callable[[], bool] | None = None  # checked before each decode step
+
+
+def pad_left(rows: list[list[int]], pad: int) -> tuple[np.ndarray, np.ndarray]:
+    n = max(len(r) for r in rows)
+    ids = np.array([[pad] * (n - len(r)) + r for r in rows], dtype=np.int64)
+    mask = np.array([[0] * (n - len(r)) + [1] * len(r) for r in rows], dtype=np.int64)
+    return ids, mask
+
+
+def layout(be: Backend, imgs: list, plans: list[Plan], pass2: bool) -> Seq:
+    """pass 1 alone, or pass 1 + the pass-2 suffix (prefix reuse), or pass 2 alone (no_original)."""
+    ids1, m1 = pad_left([p.pass1_ids for p in plans], be.pad_id)
+    spans = [[im] for im in imgs]
+    if not pass2:
+        ids, mask = ids1, m1
+    elif plans[0].prefix_reuse:
+        ids_s, m_s = pad_left([p.suffix_ids for p in plans], be.pad_id)
+        ids, mask = np.concatenate([ids1, ids_s], 1), np.concatenate([m1, m_s], 1)
+        spans = [[im] * len(p.pass2_images) for im, p in zip(imgs, plans)]
+    else:
+        ids, mask = ids1, m1
+    return Seq(ids, mask, be.positions(ids, mask, [im for row in spans for im in row]), ids1.shape[1])
+
+
+class Driver:
+    """The loop over one backend, with the engine's fixed settings (order, ablation) and an optional exact
+    frame cache (edgevr.framecache.FrameCache)."""
+
+    def __init__(self, backend: Backend, order: str = "image_first", ablation: str | None = None,
+                 frame_cache: FrameCache | None = None):
+        self.be, self.order, self.ablation, self.frame_cache = backend, order, ablation, frame_cache
+
+    def plan(self, img, prompt: str, baseline: bool) -> Plan:
+        abl = None if self.ablation == "no_mlp" else self.ablation  # no_mlp is a property of the reasoner
+        return build_plan(self.be.text, prompt, img, order=self.order, ablation=abl, baseline=baseline)
+
+    def answer_batch(self, images, prompts, call: Call) -> list[Result]:
+        if call.mode not in FAST_MODES:
+            raise EdgevrError(f"unknown mode {call.mode!r}; use one of {', '.join(FAST_MODES)}")
+        if len(images) != len(prompts) or not images:
+            raise EdgevrError(f"{len(images)} images for {len(prompts)} prompts")
+        if call.mode == "adaptive" and len(images) > 1:  # each sample takes its own branch
+            return [self.answer_batch([im], [p], call)[0] for im, p in zip(images, prompts)]
+        sw = Stopwatch(self.be.sync)
+        with sw("preprocess"):
+            digests = [image_digest(im) for im in images] if self.frame_cache is not None else None
+            imgs = [self._preprocess(im, digests, b) for b, im in enumerate(images)]
+            plans = [self.plan(im, p, baseline=call.mode == "baseline") for im, p in zip(imgs, prompts)]
+        if len({tuple(p.pass2_images) for p in plans}) > 1:
+            raise EdgevrError("all samples of a batch must use the same sequence layout")
+        if call.mode != "baseline" and plans[0].needs_reasoner and not self.be.has_reasoner():
+            raise EdgevrError("this mode needs a reasoner: pass --reasoner DIR or random:SEED")
+        return self._run(imgs, plans, digests, call, sw)
+
+    # --- stages ------------------------------------------------------------------------------------------------
+    def _preprocess(self, image, digests, b):
+        if digests is None:
+            return self.be.preprocess(image)
+        return self.frame_cache.get_or_make(("pixels", digests[b]), lambda: self.be.preprocess(image))
+
+    def _encode(self, imgs, digests) -> tuple[list, bool]:
+        """The originals, encoded once (per frame, with the frame cache)."""
+        if digests is None:
+            return self.be.encode(imgs), False
+        fc = self.frame_cache
+        got = [fc.get(("vision", d)) for d in digests]
+        todo = [b for b, g in enumerate(got) if g is None]
+        if todo:
+            for b, h in zip(todo, self.be.encode([imgs[b] for b in todo])):
+                got[b] = h
+                fc.put(("vision", digests[b]), h)
+        return got, not todo
+
+    def _prefix_key(self, plans, digests, seq: Seq):
+        """The question-independent prefix of pass 1: in image_first order, everything up to the end of the
+        image span (the LLM states there depend only on the tokens before them). None where nothing may be
+        reused: batches, LoRA (pass 1's adapter K/V are not pass 2's), prompt_first."""
+        if digests is None or len(plans) != 1 or self.be.has_lora or self.order != "image_first":
+            return None, 0
+        k = index.span_end(seq.ids[0, :seq.L1], self.be.image_token_id, 0)
+        return ("prefix", digests[0], tuple(int(t) for t in seq.ids[0, :k])), k
+
+    def _run(self, imgs, plans, digests, call: Call, sw: Stopwatch) -> list[Result]:
+        be, B = self.be, len(plans)
+        pass2_possible = call.mode != "baseline" and plans[0].pass2_ids is not None
+        with sw("layout"):
+            seq = layout(be, imgs, plans, pass2_possible)
+        with sw("vision"):
+            h_v, hit = self._encode(imgs, digests)
+        key, k = self._prefix_key(plans, digests, seq)
+        entry = self.frame_cache.get(key) if key is not None else None
+        hit = hit or entry is not None
+        logits, cache, z, entry = self._pass1(seq, h_v, pass2_possible and plans[0].needs_reasoner, key, k, entry,
+                                              sw)
+        _, probs = be.host(logits)
+        run_pass2 = pass2_possible and call.mode in ("loop", "adaptive")
+        if call.mode == "adaptive" and all(p > call.tau for p in probs):
+            run_pass2 = False
+        with be.lora(False):  # pass 2 and decoding are the plain model's
+            if run_pass2:
+                with sw("reasoner+reencode"):
+                    second = be.cat([self._second(imgs[b], h_v[b], z[b] if z else None, plans[b], entry, key)
+                                     for b in range(B)])
+                with sw("pass2"):
+                    if plans[0].prefix_reuse:
+                        _, logits, cache = be.prefill(seq, seq.L1, seq.ids.shape[1], second, cache)
+                    else:  # no_original: the re-encoded image replaces the original, nothing to reuse
+                        _, logits, cache = be.prefill(seq, 0, seq.ids.shape[1], second, be.new_cache())
+            else:
+                seq = seq.head(seq.L1)
+            tokens, kept = self._greedy(logits, cache, seq, call, sw)
+        return [Result(tokens[b], be.text.decode(tokens[b]), call.mode, dict(sw.ms), skipped_pass2=not run_pass2,
+                       first_token_prob=probs[b], spans=list(sw.spans), cache_hit=hit,
+                       logits=[be.row_logits(x, b) for x in kept[:len(tokens[b])]] if call.keep_logits else None)
+                for b in range(B)]
+
+    def _pass1(self, seq: Seq, h_v: list, need_z: bool, key, k: int, entry, sw: Stopwatch):
+        """Pass-1 prefill -> (last logits, the plain model's cache, z per sample or None, frame-cache entry)."""
+        be, B, L1, h_all = self.be, seq.ids.shape[0], seq.L1, self.be.cat(h_v)
+        z = None
+        if be.has_lora:
+            if need_z:  # pass 1 with the adapters only yields z: its K/V are not pass 2's
+                with sw("pass1"), be.lora(True):
+                    hidden1, _, _ = be.prefill(seq, 0, L1, h_all, None)
+                z = [self._z(hidden1, seq, b, 0) for b in range(B)]
+            with sw("pass1_no_lora"), be.lora(False):
+                _, logits, cache = be.prefill(seq, 0, L1, h_all, be.new_cache())
+        elif key is None:
+            with sw("pass1"):
+                hidden1, logits, cache = be.prefill(seq, 0, L1, h_all, be.new_cache())
+            z = [self._z(hidden1, seq, b, 0) for b in range(B)] if need_z else None
+        else:  # two chunks, split where the frame cache takes over: a hit and a miss compute the same thing
+            with sw("pass1"):
+                if entry is None:
+                    hidden_k, _, cache = be.prefill(seq, 0, k, h_all, be.new_cache())
+                    entry = {"z": self._z(hidden_k, seq, 0, 0), "cache": be.fork(cache), "reencoded": None}
+                    self.frame_cache.put(key, entry)
+                else:
+                    cache = be.fork(entry["cache"])
+                _, logits, cache = be.prefill(seq, k, L1, h_all, cache)
+            z = [entry["z"]]
+        return logits, cache, z, entry
+
+    def _z(self, hidden, seq: Seq, b: int, start: int):
+        """Final-layer states at row b's first image span; hidden holds columns start: of seq."""
+        rows = index.span_rows(seq.ids[b, :seq.L1], self.be.image_token_id, 0) - start
+        return self.be.rows(hidden, b, rows)
+
+    def _second(self, img, h_v, z, plan: Plan, entry, key):
+        """What fills pass 2's second image span: the original again, or the re-encoded image."""
+        if plan.pass2_images[-1] == ORIGINAL:
+            return h_v
+        assert plan.pass2_images[-1] == REENCODED
+        if entry is not None:
+            if entry["reencoded"] is None:
+                entry["reencoded"] = self.be.reencode(img, z)
+                self.frame_cache.add_bytes(key, sizeof(entry["reencoded"]))
+            return entry["reencoded"]
+        return self.be.reencode(img, z)
+
+    def _greedy(self, logits, cache, seq: Seq, call: Call, sw: Stopwatch):
+        be, B = self.be, seq.ids.shape[0]
+        forced = call.force_tokens
+        n = call.max_new_tokens if forced is None else len(forced)
+        out, kept = [[] for _ in range(B)], []
+        alive = [True] * B
+        for step in range(n):
+            if call.keep_logits:
+                kept.append(logits)
+            top, _ = be.host(logits)
+            for b in range(B):
+                if alive[b]:
+                    out[b].append(top[b])
+                    if call.on_token is not None:
+                        call.on_token(b, top[b])
+                    if forced is None and top[b] in be.eos_ids:
+                        alive[b] = False
+            if not any(alive) or step == n - 1 or (call.should_stop is not None and call.should_stop()):
+                break
+            feed = [forced[step]] * B if forced is not None else top
+            with sw("decode"):
+                pos = index.next_positions(seq.positions, 0)
+                seq = Seq(np.concatenate([seq.ids, np.array(feed, dtype=np.int64)[:, None]], 1),
+                          np.concatenate([seq.mask, np.ones((B, 1), dtype=np.int64)], 1),
+                          np.concatenate([seq.positions, pos], -1), seq.L1)
+                logits, cache = be.step(seq, feed, cache)
+        return out, kept
