@@ -12,6 +12,7 @@ validation report of the artifact against the torch loop).
 
 from __future__ import annotations
 
+import contextlib
 import json
 import math
 import shutil
@@ -80,87 +81,7 @@ class ExportConfig:
         return g
 
 
-# --- graphs ------------------------------------------------------------------------------------------------------
-def _vit_attention(attn, x, cos, sin, windows=None):
-    """Qwen2.5-VL / RICE vision attention on (1, P, V), instead of the stock per-segment split
-    (`lengths.tolist()`, untraceable): over all P patches, or with windows = (gather, valid, scatter) from
-    edgevr.deploy.preprocess.window_layout, batched over the padded (n_windows, W) windows."""
-    from transformers.models.qwen2_5_vl.modeling_qwen2_5_vl import apply_rotary_pos_emb_vision
-
-    h, dim = attn.num_heads, attn.dim
-    q, k, v = attn.qkv(x).reshape(-1, 3, h, dim // h).permute(1, 0, 2, 3).unbind(0)
-    q, k = apply_rotary_pos_emb_vision(q, k, cos, sin)
-    if windows is None:
-        q, k, v = (t.transpose(0, 1)[None] for t in (q, k, v))
-        o = F.scaled_dot_product_attention(q, k, v, scale=attn.scaling)
-        return attn.proj(o.transpose(1, 2).reshape(1, -1, dim))
-    gather, valid, scatter = windows
-    q, k, v = (t[gather].transpose(1, 2) for t in (q, k, v))  # (n_windows, heads, W, head_dim)
-    o = F.scaled_dot_product_attention(q, k, v, attn_mask=valid[:, None, None, :], scale=attn.scaling)
-    return attn.proj(o.transpose(1, 2).reshape(-1, dim)[scatter][None])
-
-
-class QwenVision(nn.Module):
-    """Qwen2.5-VL's vision tower for one image of any grid: window order, window segments and the rotary
-    positions come in as host-computed tensors (edgevr.deploy.preprocess)."""
-
-    def __init__(self, visual):
-        super().__init__()
-        self.visual = visual
-
-    def forward(self, pixel_values, hint, vision_pos, window_index, reverse_index, window_gather, window_valid,
-                window_scatter):
-        v = self.visual
-        dim, unit = v.config.hidden_size, v.spatial_merge_unit
-        x = v.patch_embed(pixel_values) + hint
-        x = x.reshape(-1, unit, dim)[window_index].reshape(1, -1, dim)
-        cos, sin = v.rotary_emb(x, vision_pos)
-        cos, sin = (t.reshape(-1, unit, t.shape[-1])[window_index].reshape(-1, t.shape[-1]) for t in (cos, sin))
-        windows = window_gather, window_valid, window_scatter
-        for i, blk in enumerate(v.blocks):
-            x = x + _vit_attention(blk.attn, blk.norm1(x), cos, sin, None if i in v.fullatt_block_indexes else windows)
-            x = x + blk.mlp(blk.norm2(x))
-        m = v.merger
-        return m.mlp(m.ln_q(x).reshape(1, -1, m.hidden_size))[0][reverse_index]
-
-
-class OneVision15Vision(nn.Module):
-    """LLaVA-OneVision-1.5's RICE ViT for one image of any grid: CLS prepended, full attention."""
-
-    def __init__(self, visual):
-        super().__init__()
-        self.visual = visual
-
-    def forward(self, pixel_values, hint, vision_pos):
-        v = self.visual
-        x = v.patch_embed(pixel_values) + hint
-        cos, sin = v.rotary_emb(x, vision_pos)
-        cls = v.cls_embeddings
-        freqs = torch.cat((cls.class_pos_emb, cls.class_pos_emb), dim=-1).to(cos.dtype)
-        x = torch.cat([cls.class_embedding[None].to(x.dtype), x])
-        cos, sin = torch.cat([freqs.cos(), cos]), torch.cat([freqs.sin(), sin])
-        x = v.pre_layernorm(x)[None]
-        for blk in v.blocks:
-            x = x + _vit_attention(blk.attn, blk.norm1(x), cos, sin)
-            x = x + blk.mlp(blk.norm2(x))
-        m = v.merger
-        x = m.norm(x[:, 1:]).reshape(1, -1, m.hidden_size)
-        return m.linear_fc2(m.act_fn(m.linear_fc1(x)))[0]
-
-
-class GemmaVision(nn.Module):
-    """SigLIP + Gemma's projector at the fixed image size; the hint goes in through the backbone's own hook."""
-
-    def __init__(self, bb):
-        super().__init__()
-        self.bb, self.model = bb, bb.model
-
-    def forward(self, pixel_values, hint):
-        with self.bb.hinted(lambda pe: pe + hint):
-            feats = self.model.model.get_image_features(pixel_values, return_dict=True).pooler_output
-        return feats.reshape(-1, feats.shape[-1])
-
-
+# --- graphs (the vision graph's wrapper is the adapter's: bb.vision_graph()) --------------------------------
 class _GraphCache:
     """Duck-typed transformers cache: past K/V come in as graph inputs, the concatenation goes out."""
 
@@ -189,7 +110,16 @@ def _graph_attention(module, q, k, v, mask, scaling=None, **kwargs):
     return o.reshape(b, h, t, hd).transpose(1, 2), None
 
 
-AttentionInterface.register("edgevr_graph", _graph_attention)
+@contextlib.contextmanager
+def graph_attention(bb):
+    """While tracing the decoder, its attention layers dispatch to _graph_attention (registered on first use)."""
+    AttentionInterface.register("edgevr_graph", _graph_attention)
+    config = bb.lm.config
+    impl, config._attn_implementation = config._attn_implementation, "edgevr_graph"
+    try:
+        yield
+    finally:
+        config._attn_implementation = impl
 
 
 class Decoder(nn.Module):
@@ -203,12 +133,7 @@ class Decoder(nn.Module):
         neg = torch.finfo(inputs_embeds.dtype).min
         masks = {"full_attention": torch.where(attention_mask, 0.0, neg),
                  "sliding_attention": torch.where(sliding_mask, 0.0, neg)}
-        config, impl = self.lm.config, self.lm.config._attn_implementation
-        config._attn_implementation = "edgevr_graph"
-        try:
-            hidden, _ = self.bb.llm(inputs_embeds, position_ids, masks, cache=cache, use_cache=True)
-        finally:
-            config._attn_implementation = impl
+        hidden, _ = self.bb.llm(inputs_embeds, position_ids, masks, cache=cache, use_cache=True)
         logits = self.bb.logits(hidden[:, -1:])[:, 0]  # 3-D through lm_head: MatMul, not Gemm
         return (logits, hidden, *[t for kv in cache.present for t in kv])
 
@@ -259,31 +184,14 @@ def _is_large(module) -> bool:
     return sum(p.numel() * p.element_size() for p in module.parameters()) > 1.5 * 2 ** 30
 
 
-def vision_module(bb):
-    if bb.kind == "qwen2_5_vl":
-        return QwenVision(bb.model.model.visual)
-    if bb.kind == "llava_ov_1_5":
-        return OneVision15Vision(bb.model.model.visual)
-    return GemmaVision(bb)
-
-
 def export_vision(bb, proc, image, path: Path, cfg: ExportConfig) -> None:
+    module, names, dynamic = bb.vision_graph()
     px = proc(image)
     feeds = {**px.feeds, "hint": np.zeros((px.n_patches, bb.vision_width), dtype=np.float32)}
-    order = {"qwen2_5_vl": ["pixel_values", "hint", "vision_pos", "window_index", "reverse_index", "window_gather",
-                            "window_valid", "window_scatter"],
-             "llava_ov_1_5": ["pixel_values", "hint", "vision_pos"], "gemma3": ["pixel_values", "hint"]}[bb.kind]
-    if bb.kind == "gemma3":
-        dynamic = {"image_embeds": {}}
-    else:
-        dynamic = {"pixel_values": {0: "patches"}, "hint": {0: "patches"}, "vision_pos": {0: "patches"},
-                   "window_index": {0: "tokens"}, "reverse_index": {0: "tokens"},
-                   "window_gather": {0: "windows", 1: "window_len"}, "window_valid": {0: "windows", 1: "window_len"},
-                   "window_scatter": {0: "patches"},
-                   "image_embeds": {0: "tokens"}}
-        dynamic = {k: v for k, v in dynamic.items() if k in order or k == "image_embeds"}
-    args = tuple(torch.from_numpy(np.ascontiguousarray(feeds[n])) for n in order)
-    _export(vision_module(bb), args, path, order, ["image_embeds"], dynamic, cfg)
+    if set(feeds) != set(names):
+        raise EdgevrError(f"the preprocessor's feeds {sorted(feeds)} are not the vision graph's inputs {sorted(names)}")
+    args = tuple(torch.from_numpy(np.ascontiguousarray(feeds[n])) for n in names)
+    _export(module, args, path, names, ["image_embeds"], dynamic, cfg)
 
 
 def export_decoder(bb, path: Path, cfg: ExportConfig) -> None:
@@ -292,7 +200,7 @@ def export_decoder(bb, path: Path, cfg: ExportConfig) -> None:
     T, S = 3, 4  # T >= 2 so the query length is not specialised to 1
     x = torch.randn(1, T, d)
     pos = torch.arange(S, S + T)[None]
-    if bb.kind == "qwen2_5_vl":
+    if bb.mrope:
         pos = pos[None].expand(3, -1, -1).contiguous()
     mask = torch.ones(1, 1, T, S + T, dtype=torch.bool).tril(S)
     past = [torch.randn(1, nkv, S, hd) for _ in range(2 * n)]
@@ -303,7 +211,8 @@ def export_decoder(bb, path: Path, cfg: ExportConfig) -> None:
                "hidden_states": {1: "q"}}
     dynamic.update({k: {2: "past"} for k in kv_names(n, "past")})
     dynamic.update({k: {2: "kv"} for k in kv_names(n, "present")})
-    _export(Decoder(bb), (x, pos, mask, mask.clone(), *past), path, names, outs, dynamic, cfg)
+    with graph_attention(bb):
+        _export(Decoder(bb), (x, pos, mask, mask.clone(), *past), path, names, outs, dynamic, cfg)
 
 
 # --- quantisation --------------------------------------------------------------------------------------------------
@@ -374,26 +283,6 @@ def weight_bytes(path: Path) -> dict:
 
 
 # --- tables, manifest --------------------------------------------------------------------------------------------
-def preprocess_section(bb) -> dict:
-    ip = bb.image_processor
-    for flag in ("do_convert_rgb", "do_resize", "do_rescale", "do_normalize"):
-        if getattr(ip, flag, True) is False:
-            raise EdgevrError(f"the image processor has {flag}=False; the deploy runtime supports the default "
-                              f"pipeline only")
-    common = dict(resample=int(ip.resample), rescale_factor=float(ip.rescale_factor),
-                  image_mean=[float(x) for x in ip.image_mean], image_std=[float(x) for x in ip.image_std])
-    if bb.kind == "gemma3":
-        if getattr(ip, "do_pan_and_scan", False):
-            raise EdgevrError("Gemma pan-and-scan is not supported by the deploy runtime")
-        return dict(kind="gemma", size=int(ip.size["height"]), patches_side=bb.patches_side,
-                    tokens_side=bb.tokens_side, **common)
-    vc = bb.config.vision_config
-    return dict(kind="qwen", min_pixels=int(ip.size["shortest_edge"]), max_pixels=int(ip.size["longest_edge"]),
-                patch_size=int(ip.patch_size), temporal_patch_size=int(ip.temporal_patch_size),
-                merge_size=int(ip.merge_size), window_size=int(getattr(vc, "window_size", 0) or 0)
-                if bb.kind == "qwen2_5_vl" else 0, **common)
-
-
 def sequence_section(bb) -> dict:
     from edgevr.sequence import ANSWER_CUE
 
@@ -411,10 +300,8 @@ def backbone_section(bb) -> dict:
     return dict(kind=bb.kind, name=bb.name, llm_width=bb.llm_width, vision_width=bb.vision_width, slots=bb.slots,
                 n_layers=tc.num_hidden_layers, n_kv_heads=tc.num_key_value_heads, head_dim=head_dim(bb),
                 vocab=int(bb.model.get_input_embeddings().num_embeddings), image_token_id=bb.image_token_id,
-                eos_ids=sorted(int(e) for e in bb.eos_ids), mrope=bb.kind == "qwen2_5_vl",
-                merge_size=int(getattr(bb.config.vision_config, "spatial_merge_size", 1)),
-                sliding_window=getattr(tc, "sliding_window", None) if bb.kind == "gemma3" else None,
-                params=int(sum(p.numel() for p in bb.model.parameters())))
+                eos_ids=sorted(int(e) for e in bb.eos_ids), params=int(sum(p.numel() for p in bb.model.parameters())),
+                **bb.attention_section())
 
 
 def write_tables(bb, reasoner, root: Path, quant: str) -> None:
@@ -440,7 +327,7 @@ def manifest(bb, reasoner, cfg: ExportConfig, sizes: dict) -> dict:
     return dict(format=FORMAT, version=MANIFEST_VERSION, edgevr_version=edgevr.__version__,
                 backbone=backbone_section(bb), order=cfg.order, ablation=cfg.ablation,
                 reasoner=dict(asdict(reasoner.cfg)) if reasoner is not None else None,
-                sequence=sequence_section(bb), preprocess=preprocess_section(bb), files=files,
+                sequence=sequence_section(bb), preprocess=bb.preprocess_section(), files=files,
                 opset=cfg.opset if cfg.exporter == "torchscript" else max(cfg.opset, 18), exporter=cfg.exporter,
                 quantization=dict(llm=cfg.quant, vision=cfg.vision_quant, int4_block=cfg.int4_block,
                                   symmetric=cfg.int4_sym, hqq=cfg.hqq, int8_method=cfg.int8_method,
@@ -460,15 +347,19 @@ def _rel(a, b) -> float:
     return float(np.linalg.norm(a - b) / max(np.linalg.norm(b), 1e-30))
 
 
+def _worst(*xs: float) -> float:
+    """max that keeps NaN (Python's max drops it depending on argument order)."""
+    return float(np.max(np.asarray(xs, dtype=np.float64)))
+
+
 def validate(bb, reasoner, root: Path, cfg: ExportConfig, fixtures=FIXTURES) -> dict:
     """The artifact vs the torch loop (Engine, mode loop, keep_logits) on fixture images: the artifact decodes
     teacher-forced on torch's greedy tokens, so every step compares logits after the same prefix: max |dlogits|,
     max relative L2, top-1 agreement per step; exact_tokens compares the free-running greedy tokens; image
     embeddings (original, and re-encoded with torch's own z) by relative L2."""
     from edgevr.deploy import DeployEngine
-    from edgevr.loop import forward_full, image_states, reencode
+    from edgevr.driver import layout
     from edgevr.runtime import Engine
-    from edgevr.sequence import build_plan
 
     eng = Engine(bb, reasoner, order=cfg.order, ablation=cfg.ablation, keep_logits=True)
     dep = DeployEngine(root, device="cpu", keep_logits=True, check_hashes=False)
@@ -482,35 +373,38 @@ def validate(bb, reasoner, root: Path, cfg: ExportConfig, fixtures=FIXTURES) -> 
         dl = [float(np.abs(g - r.numpy()).max()) for g, r in zip(got.logits, ref.logits)]
         rl = [_rel(g, r.numpy()) for g, r in zip(got.logits, ref.logits)]
         agree = float(np.mean([a == b for a, b in zip(got.tokens, ref.tokens)]))
-        # image embeddings: the original, and re-encoded with the torch loop's own z
-        im = bb.preprocess(img)
-        px = dep.proc(img)
+        # image embeddings: the original, and re-encoded with the torch loop's own z (the same steps the driver runs)
+        tb, ob = eng.backend, dep.backend
+        im, px = tb.preprocess(img), ob.preprocess(img)
         with torch.no_grad():
-            h_ref_t = bb.encode([im])
-            h_ref = h_ref_t.numpy()
-            e_rel = _rel(dep.encode(px), h_ref)
+            h_ref = tb.encode([im])
+            e_rel = _rel(ob.encode([px])[0], h_ref[0].numpy())
             r_rel = 0.0
             if reasoner is not None:
-                plan = build_plan(bb, prompt, im, order=cfg.order)
-                ids1 = torch.tensor([plan.pass1_ids])
-                h1 = forward_full(bb, ids1, torch.ones_like(ids1), [im], h_ref_t)
-                z = image_states(bb, h1[0], ids1[0])
-                r_ref = reencode(bb, reasoner, im, z).numpy()
-                r_rel = _rel(dep.encode(px, dep.hint(z.numpy(), px)), r_ref)
+                seq = layout(tb, [im], [eng.driver.plan(im, prompt, baseline=True)], pass2=False)
+                hidden, _, _ = tb.prefill(seq, 0, seq.L1, tb.cat(h_ref), None)
+                z = eng.driver._z(hidden, seq, 0, 0)
+                r_rel = _rel(ob.reencode(px, z.numpy()), tb.reencode(im, z).numpy())
         rep["cases"].append(dict(size=list(size), torch_tokens=ref.tokens, onnx_tokens=free.tokens,
-                                 max_dlogits=max(dl), max_rel_dlogits=max(rl), agreement=agree,
+                                 max_dlogits=_worst(*dl), max_rel_dlogits=_worst(*rl), agreement=agree,
                                  image_embeds_rel=e_rel, reencoded_rel=r_rel))
-        rep["max_dlogits"] = max(rep["max_dlogits"], max(dl))
-        rep["max_rel_dlogits"] = max(rep["max_rel_dlogits"], max(rl))
+        rep["max_dlogits"] = _worst(rep["max_dlogits"], *dl)
+        rep["max_rel_dlogits"] = _worst(rep["max_rel_dlogits"], *rl)
         rep["token_agreement"] += agree / len(fixtures)
         rep["exact_tokens"] &= ref.tokens == free.tokens
-        rep["image_embeds_rel"] = max(rep["image_embeds_rel"], e_rel)
-        rep["reencoded_rel"] = max(rep["reencoded_rel"], r_rel)
+        rep["image_embeds_rel"] = _worst(rep["image_embeds_rel"], e_rel)
+        rep["reencoded_rel"] = _worst(rep["reencoded_rel"], r_rel)
     return rep
 
 
 def check_gate(rep: dict, gate: dict, quant: str) -> list[str]:
     bad = []
+    measured = ("max_dlogits", "max_rel_dlogits", "token_agreement", "image_embeds_rel", "reencoded_rel")
+    nonfinite = [k for k in measured if not math.isfinite(rep[k])]
+    nonfinite += [f"case {i} {k}" for i, c in enumerate(rep["cases"]) for k in c
+                  if isinstance(c[k], float) and not math.isfinite(c[k])]
+    if nonfinite:
+        bad.append(f"non-finite {', '.join(nonfinite)} (NaN/inf weights or activations)")
     if quant == "none" and not rep["exact_tokens"]:
         bad.append("greedy tokens differ from the torch loop")
     if rep["max_dlogits"] > gate["max_dlogits"]:
@@ -566,7 +460,7 @@ def export_artifact(cfg: ExportConfig, bb=None, reasoner=None, progress: bool = 
     try:
         bar.update(1)
         stage("vision graph")
-        proc = build_processor(preprocess_section(bb))
+        proc = build_processor(bb.preprocess_section())
         export_vision(bb, proc, fixture_image(FIXTURES[0][0], 0), tmp / "vision.onnx", cfg)
         bar.update(1)
         stage("decoder graph")

@@ -1,6 +1,7 @@
 """The method on all three backbones: where the hint goes, the unmerge map, the sequence contract, what
 training may change, LoRA's two states, the reasoner's size and files."""
 
+import numpy as np
 import pytest
 import torch
 from conftest import TINY, random_image, tiny_backbone
@@ -79,6 +80,7 @@ def test_one_step_trains_only_reasoner_and_lora_through_the_frozen_encoder(name)
 @pytest.mark.parametrize("name", TINY)
 @pytest.mark.parametrize("order", ORDERS)
 def test_pass2_starts_with_pass1_ids_and_positions(name, order):
+    from edgevr.driver import layout
     from edgevr.runtime import Engine
 
     bb = tiny_backbone(name)
@@ -86,10 +88,10 @@ def test_pass2_starts_with_pass1_ids_and_positions(name, order):
     assert plan.pass2_ids[:len(plan.pass1_ids)] == plan.pass1_ids
     assert plan.suffix_ids.count(bb.image_token_id) == img.n_tokens
     assert plan.pass1_ids.count(bb.image_token_id) == img.n_tokens
-    ids1, ids2 = torch.tensor([plan.pass1_ids]), torch.tensor([plan.pass2_ids])
-    pos1, pos2 = bb.positions(ids1, [img]), bb.positions(ids2, [img, img])
-    assert torch.equal(pos2[..., :ids1.shape[1]], pos1)
-    assert torch.equal(Engine(bb).layout([img], [plan]).positions, pos2)
+    ids1, ids2 = np.array([plan.pass1_ids]), np.array([plan.pass2_ids])
+    pos1, pos2 = bb.positions(ids1, np.ones_like(ids1), [img]), bb.positions(ids2, np.ones_like(ids2), [img, img])
+    assert np.array_equal(pos2[..., :ids1.shape[1]], pos1)
+    assert np.array_equal(layout(Engine(bb).backend, [img], [plan], pass2=True).positions, pos2)
     # pass 1 is exactly the plain model's prompt
     base = prepare(bb, random_image(4), "Which person wants help?", order, None, True)[1]
     assert base.pass1_ids == plan.pass1_ids and base.pass2_ids is None

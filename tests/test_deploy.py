@@ -17,12 +17,10 @@ from PIL import Image
 
 from edgevr.cli import main
 from edgevr.deploy import DeployEngine, load_manifest
-from edgevr.deploy.engine import gemma_masks
-from edgevr.deploy.preprocess import (build_processor, mrope_positions, vision_positions, window_index,
-                                      window_layout)
+from edgevr.deploy.preprocess import build_processor, vision_positions, window_index, window_layout
 from edgevr.deploy.text import Text
 from edgevr.errors import EdgevrError
-from edgevr.export import preprocess_section, sequence_section
+from edgevr.export import sequence_section
 from edgevr.sequence import build_plan
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -38,7 +36,7 @@ def images():
 @pytest.mark.parametrize("name", TINY)
 def test_preprocessing_equals_the_transformers_processor(name):
     bb, _, _ = models(name)
-    proc = build_processor(preprocess_section(bb))
+    proc = build_processor(bb.preprocess_section())
     for img in images():
         px, im = proc(img), bb.preprocess(img)
         ref = im.tensors["pixel_values"].numpy()
@@ -67,29 +65,6 @@ def test_vision_index_tensors_equal_transformers():
             slot_window = np.repeat(np.arange(len(gather)), gather.shape[1])[scatter]
             assert np.array_equal(gather.reshape(-1)[scatter], np.arange(gh * gw)) and valid.sum() == gh * gw
             assert np.array_equal(slot_window[:, None] == slot_window[None, :], ref_seg[:, None] == ref_seg[None, :])
-
-
-def test_mrope_positions_equal_get_rope_index():
-    bb, _, _ = models("tiny-qwen2.5-vl")
-    for size in [(120, 90), (200, 60)]:
-        im = bb.preprocess(random_image(0, size))
-        plan = build_plan(bb, "Is the path clear?", im)
-        ids = torch.tensor([plan.pass2_ids])
-        ref = bb.positions(ids, [im, im], attention_mask=torch.ones_like(ids))
-        grid = tuple(im.tensors["image_grid_thw"][0].tolist())
-        assert np.array_equal(mrope_positions(ids[0].numpy(), bb.image_token_id, [grid, grid], 2), ref[:, 0].numpy())
-
-
-def test_gemma_masks_equal_the_backbones():
-    bb, _, _ = models("tiny-gemma3")
-    plan = build_plan(bb, "Who is closest?", bb.preprocess(random_image(0)))
-    ids = torch.tensor([plan.pass2_ids])
-    L, L1 = ids.shape[1], len(plan.pass1_ids)
-    for q_len in (L, L - L1, 1):
-        ref = bb.masks(ids, torch.ones_like(ids), None, q_len)
-        full, sliding = gemma_masks(ids[0].numpy(), q_len, bb.image_token_id, bb.text_config.sliding_window)
-        assert np.array_equal(full, ref["full_attention"].numpy())
-        assert np.array_equal(sliding, ref["sliding_attention"].numpy())
 
 
 @pytest.mark.parametrize("name", TINY)

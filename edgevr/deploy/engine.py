@@ -1,22 +1,24 @@
-"""The torch-free loop on onnxruntime: encode once, pass-1 prefill with a KV cache, the fused reasoner kernel,
-re-encode with the hint, a suffix-only pass-2 prefill on top of pass 1's cache, greedy decoding. The same
-algorithm as edgevr.runtime.Engine._fast for one sample."""
+"""The torch-free runtime on onnxruntime: the driver's backend protocol (edgevr.driver runs the loop) over the
+artifact's vision and decoder graphs, the token-embedding table and the fused reasoner kernel. Batch 1."""
 
 from __future__ import annotations
 
+import contextlib
 from pathlib import Path
 
 import numpy as np
 import onnxruntime as ort
 
+from edgevr import index
 from edgevr.deploy.artifact import load_manifest
-from edgevr.deploy.preprocess import build_processor, mrope_positions
+from edgevr.deploy.preprocess import build_processor
 from edgevr.deploy.text import Text
+from edgevr.driver import FAST_MODES, Call, Driver
 from edgevr.errors import EdgevrError
-from edgevr.result import Result, Stopwatch
-from edgevr.sequence import REENCODED
+from edgevr.framecache import FrameCache
+from edgevr.result import Result
 
-MODES = ("baseline", "loop", "adaptive")
+ATTENTION_KEYS = ("mrope", "bidirectional_images", "sliding_window", "merge_size")
 
 
 def providers_for(device: str) -> list[str]:
@@ -52,7 +54,9 @@ class Graph:
         self.cuda = self.sess.get_providers()[0] == "CUDAExecutionProvider"
 
     def run(self, feeds: dict, device_outputs: tuple = ()) -> dict:
-        feeds = {k: v for k, v in feeds.items() if k in self.inputs}  # the exporter drops unused inputs
+        unknown = set(feeds) - set(self.inputs)
+        if unknown:
+            raise EdgevrError(f"the graph takes no input {', '.join(sorted(unknown))} (artifact and runtime differ)")
         if not self.cuda:
             return dict(zip(self.outputs, self.sess.run(None, feeds)))
         io = self.sess.io_binding()
@@ -67,37 +71,26 @@ class Graph:
         return {n: (v if n in device_outputs else v.numpy()) for n, v in zip(self.outputs, io.get_outputs())}
 
 
-def causal_mask(start: int, q_len: int, total: int) -> np.ndarray:
-    q = np.arange(start, start + q_len)[:, None]
-    return (np.arange(total)[None, :] <= q)[None, None]
-
-
-def gemma_masks(ids: np.ndarray, q_len: int, image_token_id: int, window: int) -> tuple[np.ndarray, np.ndarray]:
-    """Gemma3Backbone.masks for one unpadded sequence: causal OR same image block, and the sliding window."""
-    L = len(ids)
-    is_img = ids == image_token_id
-    start = is_img & ~np.concatenate([[False], is_img[:-1]])
-    block = np.where(is_img, np.cumsum(start), 0)
-    q, k = np.arange(L - q_len, L), np.arange(L)
-    full = (k[None, :] <= q[:, None]) | ((block[q][:, None] == block[None, :]) & (block[q][:, None] > 0))
-    sliding = full & (q[:, None] - k[None, :] < window)
-    return full[None, None], sliding[None, None]
-
-
 def softmax_max(logits: np.ndarray) -> float:
     x = logits.astype(np.float64)
     e = np.exp(x - x.max())
     return float(e.max() / e.sum())
 
 
-class DeployEngine:
-    def __init__(self, artifact: str | Path, device: str = "auto", threads: int = 0, keep_logits: bool = False,
-                 check_hashes: bool = True, backbone: str | None = None, kernel_threads: int = 0):
+class OnnxBackend:
+    """edgevr.driver.Backend on the artifact's graphs, for one sample at a time."""
+
+    has_lora = False
+
+    def __init__(self, artifact: str | Path, device: str = "auto", threads: int = 0, check_hashes: bool = True,
+                 backbone: str | None = None, kernel_threads: int = 0):
         self.root, self.kernel_threads = Path(artifact), kernel_threads
         self.manifest = m = load_manifest(artifact, backbone=backbone, check_hashes=check_hashes)
         files, self.bb = m["files"], m["backbone"]
-        self.kind, self.keep_logits = self.bb["kind"], keep_logits
-        self.order, self.ablation = m.get("order", "image_first"), m.get("ablation")
+        missing = [k for k in ATTENTION_KEYS if k not in self.bb]
+        if missing:
+            raise EdgevrError(f"artifact {self.root}: the manifest's backbone section lacks {', '.join(missing)} "
+                              f"(exported by an older edgevr); re-export it")
         self.providers = providers_for(device)
         self.vision = Graph(self.root / files["vision"], self.providers, threads)
         self.decoder = Graph(self.root / files["decoder"], self.providers, threads)
@@ -106,13 +99,14 @@ class DeployEngine:
         if "reasoner" in files:  # absent for the duplicate_image ablation
             with np.load(self.root / files["reasoner"]) as f:
                 self.reasoner = {k: np.ascontiguousarray(f[k], dtype=np.float32) for k in f.files}
-        self.no_mlp = bool(m.get("reasoner", {}).get("no_mlp", False))
+        self.no_mlp = bool((m.get("reasoner") or {}).get("no_mlp", False))
         self.text = Text((self.root / files["tokenizer"]).read_text(), (self.root / files["chat_template"]).read_text(),
                          m["sequence"])
         self.proc = build_processor(m["preprocess"])
         self.n_layers = int(self.bb["n_layers"])
-        self.eos = set(self.bb["eos_ids"])
-        self.image_token = int(self.bb["image_token_id"])
+        self.eos_ids = set(self.bb["eos_ids"])
+        self.image_token_id = int(self.bb["image_token_id"])
+        self.pad_id = 0
         self._check_dims()
 
     def _check_dims(self) -> None:
@@ -127,14 +121,88 @@ class DeployEngine:
             raise EdgevrError(f"artifact {self.root}: files do not match the manifest's backbone dims "
                               f"({'; '.join(bad)})")
 
-    # --- stages ------------------------------------------------------------------------------------------------
-    def encode(self, px, hint: np.ndarray | None = None) -> np.ndarray:
+    # --- the protocol -------------------------------------------------------------------------------------------
+    def sync(self) -> None:
+        pass  # ORT's run returns when the work is done
+
+    def has_reasoner(self) -> bool:
+        return self.reasoner is not None
+
+    def lora(self, on: bool):
+        return contextlib.nullcontext()
+
+    def preprocess(self, image):
+        return self.proc(image)
+
+    def positions(self, ids, mask, images):
+        if self.bb["mrope"]:
+            return index.mrope_positions(ids, mask, self.image_token_id, [px.grid for px in images],
+                                         self.bb["merge_size"])
+        return index.linear_positions(mask)
+
+    def encode(self, images):
+        return [self.encode_one(px) for px in images]
+
+    def reencode(self, px, z):
+        return self.encode_one(px, self.hint(z, px))
+
+    def cat(self, embeds):
+        return np.concatenate(embeds) if len(embeds) > 1 else embeds[0]
+
+    def new_cache(self) -> dict:
+        shape = (1, self.bb["n_kv_heads"], 0, self.bb["head_dim"])
+        return {f"past_{kv}_{i}": np.zeros(shape, dtype=np.float32)
+                for i in range(self.n_layers) for kv in ("key", "value")}
+
+    def fork(self, cache: dict) -> dict:
+        return dict(cache)  # the arrays are never written in place: each run returns new ones
+
+    def prefill(self, seq, start, stop, image_embeds, cache):
+        if cache is None:
+            cache = self.new_cache()
+        x = self.embed(seq.ids[0, start:stop], image_embeds)
+        logits, hidden, cache = self._run(x, seq.positions[..., start:stop], cache, self._masks(seq, start, stop))
+        return hidden, logits, cache
+
+    def rows(self, hidden, b, rows):
+        return hidden[b, rows]
+
+    def host(self, logits):
+        return [int(np.argmax(logits[0]))], [softmax_max(logits[0])]
+
+    def step(self, seq, tokens, cache):
+        masks = index.decode_masks(seq.mask, self.bb["sliding_window"])
+        logits, _, cache = self._run(self.embed(np.asarray(tokens), None), seq.positions[..., -1:], cache, masks)
+        return logits, cache
+
+    def row_logits(self, logits, b):
+        return logits[b]
+
+    # --- graphs -------------------------------------------------------------------------------------------------
+    def _masks(self, seq, start: int, stop: int):
+        if self.bb["bidirectional_images"]:
+            return index.gemma_masks(seq.ids[:, :stop], seq.mask[:, :stop], stop - start, self.image_token_id,
+                                     self.bb["sliding_window"] or stop)
+        return (index.causal_mask(start, stop - start, stop),) * 2
+
+    def _run(self, x, pos, cache, masks):
+        full, sliding = masks
+        names = [f"present_{kv}_{i}" for i in range(self.n_layers) for kv in ("key", "value")]
+        feeds = {"inputs_embeds": x, "position_ids": np.ascontiguousarray(pos), "attention_mask": full, **cache}
+        if "sliding_mask" in self.decoder.inputs:
+            feeds["sliding_mask"] = sliding
+        out = self.decoder.run(feeds, device_outputs=tuple(names))
+        new = {n.replace("present_", "past_"): out[n] for n in names}
+        return out["logits"].astype(np.float32), out["hidden_states"], new
+
+    def encode_one(self, px, hint: np.ndarray | None = None) -> np.ndarray:
         """Image embeddings (n_tokens, d), with `hint` (n_patches, vision_width) added at the patch embeddings."""
         if hint is None:
             hint = np.zeros((px.n_patches, self.bb["vision_width"]), dtype=np.float32)
         return self.vision.run({**px.feeds, "hint": hint})["image_embeds"]
 
     def hint(self, z: np.ndarray, px) -> np.ndarray:
+        """r(z) unmerged onto the image's patches: (n_patches, vision_width)."""
         from edgevr.kernels_np import reasoner_fused_np
 
         if self.reasoner is None:
@@ -150,106 +218,50 @@ class DeployEngine:
         threads = self.kernel_threads or (1 if work < 1 << 24 else 0)  # OpenMP start-up costs more than tiny work
         return reasoner_fused_np(z, w, pt, ps, zeros, no_mlp=self.no_mlp, num_threads=threads)
 
-    def embed(self, ids: list[int], image_embeds: np.ndarray | None) -> np.ndarray:
+    def embed(self, ids, image_embeds: np.ndarray | None) -> np.ndarray:
         ids = np.asarray(ids, dtype=np.int64)
-        x = np.asarray(self.embed_table[np.minimum(ids, self.embed_table.shape[0] - 1)], dtype=np.float32)
+        if ids.size and (ids.min() < 0 or ids.max() >= self.embed_table.shape[0]):
+            raise EdgevrError(f"token id outside the vocabulary (0..{self.embed_table.shape[0] - 1})")
+        x = np.asarray(self.embed_table[ids], dtype=np.float32)
         if image_embeds is not None:
-            at = np.flatnonzero(ids == self.image_token)
+            at = np.flatnonzero(ids == self.image_token_id)
             x[at] = image_embeds[:len(at)]
         return x[None]
 
-    def positions(self, ids: list[int], grids: list) -> np.ndarray:
-        if self.bb.get("mrope"):
-            return mrope_positions(np.asarray(ids), self.image_token, grids, self.bb["merge_size"])[:, None]
-        return np.arange(len(ids), dtype=np.int64)[None]
 
-    def empty_cache(self) -> dict:
-        shape = (1, self.bb["n_kv_heads"], 0, self.bb["head_dim"])
-        return {f"past_{kv}_{i}": np.zeros(shape, dtype=np.float32)
-                for i in range(self.n_layers) for kv in ("key", "value")}
+class DeployEngine:
+    """Answers with the loop on an artifact. Settings (order, ablation) come from the artifact's manifest."""
 
-    def step(self, all_ids: np.ndarray, x: np.ndarray, pos: np.ndarray, cache: dict):
-        """Run the last x.shape[1] tokens of all_ids on top of cache: (last logits, hidden states, new cache)."""
-        q_len, total = x.shape[1], len(all_ids)
-        if self.kind == "gemma3":
-            full, sliding = gemma_masks(all_ids, q_len, self.image_token, self.bb["sliding_window"])
-        else:
-            full = sliding = causal_mask(total - q_len, q_len, total)
-        names = [f"present_{kv}_{i}" for i in range(self.n_layers) for kv in ("key", "value")]
-        out = self.decoder.run({"inputs_embeds": x, "position_ids": pos, "attention_mask": full,
-                                "sliding_mask": sliding, **cache}, device_outputs=tuple(names))
-        new = {n.replace("present_", "past_"): out[n] for n in names}
-        return out["logits"][0].astype(np.float32), out["hidden_states"][0], new
+    def __init__(self, artifact: str | Path, device: str = "auto", threads: int = 0, keep_logits: bool = False,
+                 check_hashes: bool = True, backbone: str | None = None, kernel_threads: int = 0,
+                 frame_cache: FrameCache | None = None):
+        self.backend = be = OnnxBackend(artifact, device, threads, check_hashes, backbone, kernel_threads)
+        self.manifest, self.proc, self.keep_logits = be.manifest, be.proc, keep_logits
+        self.order, self.ablation = self.manifest.get("order", "image_first"), self.manifest.get("ablation")
+        self.driver = Driver(be, self.order, self.ablation, frame_cache)
+        self.encode, self.hint = be.encode_one, be.hint
 
-    def image_states(self, hidden: np.ndarray, ids: list[int]) -> np.ndarray:
-        """Final-layer states at the first image span's tokens (edgevr.loop.image_states)."""
-        ids = np.asarray(ids)
-        is_img = ids == self.image_token
-        block = np.cumsum(is_img & ~np.concatenate([[False], is_img[:-1]]))
-        return hidden[is_img & (block == 1)]
+    @property
+    def frame_cache(self) -> FrameCache | None:
+        return self.driver.frame_cache
 
-    # --- the loop ----------------------------------------------------------------------------------------------
     def answer(self, image, prompt: str, mode: str = "loop", tau: float = 0.9, max_new_tokens: int = 32,
-               force_tokens: list[int] | None = None) -> Result:
+               force_tokens: list[int] | None = None, on_token=None, should_stop=None) -> Result:
         """force_tokens (validation): decode by feeding these tokens instead of the argmax (teacher forcing);
         `tokens` is still each step's argmax, so it can be compared step by step against a reference."""
-        if mode not in MODES:
-            raise EdgevrError(f"unknown mode {mode!r} for the onnx backend; use one of {', '.join(MODES)}")
-        sw = Stopwatch()
-        abl = None if self.ablation == "no_mlp" else self.ablation
-        with sw("preprocess"):
-            px = self.proc(image)
-            plan = self.text.plan(prompt, px.n_tokens, self.order, abl, baseline=mode == "baseline")
-        with sw("layout"):
-            ids1, L1 = plan.pass1_ids, len(plan.pass1_ids)
-            if plan.pass2_ids is None or not plan.prefix_reuse:
-                ids, pos = ids1, self.positions(ids1, [px.grid])
-            else:
-                ids, pos = plan.pass2_ids, self.positions(plan.pass2_ids, [px.grid, px.grid])
-            ids = np.asarray(ids, dtype=np.int64)
-        with sw("vision"):
-            h_v = self.encode(px)
-        with sw("pass1"):
-            logits, hidden1, cache = self.step(ids[:L1], self.embed(ids1, h_v), pos[..., :L1], self.empty_cache())
-        prob = softmax_max(logits)
-        run_pass2 = mode in ("loop", "adaptive") and plan.pass2_ids is not None
-        if mode == "adaptive" and prob > tau:
-            run_pass2 = False
-        final_ids, final_pos = ids[:L1], pos[..., :L1]
-        if run_pass2:
-            with sw("reasoner+reencode"):
-                if plan.pass2_images[-1] == REENCODED:
-                    second = self.encode(px, self.hint(self.image_states(hidden1, ids1), px))
-                else:
-                    second = h_v
-            with sw("pass2"):
-                if plan.prefix_reuse:
-                    logits, _, cache = self.step(ids, self.embed(ids[L1:], second), pos[..., L1:], cache)
-                else:  # no_original: the re-encoded image replaces the original, nothing to reuse
-                    logits, _, cache = self.step(ids, self.embed(ids, second), pos, self.empty_cache())
-            final_ids, final_pos = ids, pos
-        with sw("decode"):
-            tokens, kept = self._greedy(logits, cache, final_ids, final_pos, max_new_tokens, force_tokens)
-        return Result(tokens, self.text.decode(tokens), mode, dict(sw.ms), skipped_pass2=not run_pass2,
-                            first_token_prob=prob, logits=kept if self.keep_logits else None)
+        if mode not in FAST_MODES:
+            raise EdgevrError(f"unknown mode {mode!r} for the onnx backend; use one of {', '.join(FAST_MODES)}")
+        call = Call(mode, tau, max_new_tokens, self.keep_logits, force_tokens, on_token, should_stop)
+        return self.driver.answer_batch([image], [prompt], call)[0]
 
-    def _greedy(self, logits, cache, ids, pos, max_new_tokens, forced=None):
-        last = int(pos[..., -1].max())
-        n = max_new_tokens if forced is None else len(forced)
-        out, kept = [], []
-        for step in range(n):
-            if self.keep_logits:
-                kept.append(logits)
-            nxt = int(np.argmax(logits))
-            out.append(nxt)
-            if forced is not None:
-                nxt = forced[step]
-            if step == n - 1 or (forced is None and nxt in self.eos):
-                break
-            ids = np.append(ids, -1)
-            p = np.full(pos.shape[:-1] + (1,), last + 1 + step, dtype=np.int64)
-            logits, _, cache = self.step(ids, self.embed([nxt], None), p, cache)
-        return out, kept
+    def answer_batch(self, images, prompts, mode="loop", tau=0.9, max_new_tokens=32, on_token=None,
+                     should_stop=None) -> list[Result]:
+        """One sample at a time (the graphs run batch 1); on_token gets each sample's index in the batch."""
+        out = []
+        for b, (im, p) in enumerate(zip(images, prompts)):
+            tok = None if on_token is None else (lambda _, t, b=b: on_token(b, t))
+            out.append(self.answer(im, p, mode, tau, max_new_tokens, on_token=tok, should_stop=should_stop))
+        return out
 
 
 def _have_cuda_kernel() -> bool:

@@ -9,6 +9,7 @@ from dataclasses import dataclass
 import numpy as np
 from PIL import Image
 
+from edgevr import index
 from edgevr.errors import EdgevrError
 
 
@@ -131,14 +132,12 @@ class QwenProcessor:
             order, seg = window_index(gh, gw, self.merge_size, self.window_size, self.patch_size)
             gather, valid, scatter = window_layout(seg)
             feeds.update(window_index=order, reverse_index=np.argsort(order, kind="stable").astype(np.int64),
-                         window_seg=seg, window_gather=gather, window_valid=valid, window_scatter=scatter)
+                         window_gather=gather, window_valid=valid, window_scatter=scatter)
         n = gh * gw
         return Pixels(feeds, (1, gh, gw), n // self.merge_size ** 2, n)
 
     def patch_map(self, px: Pixels) -> tuple[np.ndarray, np.ndarray]:
-        p = np.arange(px.n_patches, dtype=np.int64)
-        unit = self.merge_size ** 2
-        return p // unit, p % unit
+        return index.merge_patch_map(px.n_patches, self.merge_size ** 2)
 
 
 @dataclass
@@ -161,10 +160,7 @@ class GemmaProcessor:
                       self.tokens_side ** 2, p * p)
 
     def patch_map(self, px: Pixels) -> tuple[np.ndarray, np.ndarray]:
-        k = self.patches_side // self.tokens_side
-        i, j = np.meshgrid(np.arange(self.patches_side), np.arange(self.patches_side), indexing="ij")
-        tok = (i // k) * self.tokens_side + j // k
-        return tok.reshape(-1).astype(np.int64), np.zeros(self.patches_side ** 2, dtype=np.int64)
+        return index.pool_patch_map(self.patches_side, self.tokens_side)
 
 
 def build_processor(cfg: dict):
@@ -176,28 +172,3 @@ def build_processor(cfg: dict):
     if kind == "gemma":
         return GemmaProcessor(**cfg)
     raise EdgevrError(f"unknown image processor kind {kind!r} in the artifact")
-
-
-# --- LLM positions ---------------------------------------------------------------------------------------------
-def mrope_positions(ids: np.ndarray, image_token_id: int, grids: list, merge: int) -> np.ndarray:
-    """Qwen2.5-VL get_rope_index for one unpadded sequence: (3, L) positions; text runs count up by one,
-    each image run is (t, h, w) offset by the position where it starts, the next text starts after its max."""
-    is_img = ids == image_token_id
-    out = np.zeros((3, len(ids)), dtype=np.int64)
-    grids = iter(grids)
-    pos, i = 0, 0
-    while i < len(ids):
-        j = i
-        while j < len(ids) and is_img[j] == is_img[i]:
-            j += 1
-        if not is_img[i]:
-            out[:, i:j] = np.arange(j - i) + pos
-            pos += j - i
-        else:
-            t, h, w = next(grids)
-            tt, hh, ww = np.meshgrid(np.arange(t), np.arange(h // merge), np.arange(w // merge), indexing="ij")
-            block = np.stack([tt.reshape(-1), hh.reshape(-1), ww.reshape(-1)]) + pos
-            out[:, i:j] = block
-            pos = int(block.max()) + 1
-        i = j
-    return out

@@ -1,0 +1,99 @@
+"""The index math (edgevr/index.py, numpy) equals transformers' own: Qwen2.5-VL's get_rope_index for whole
+and left-padded batches, Gemma 3's bidirectional-image / sliding-window masks; the patch maps and the decode
+steps agree with what they stand for."""
+
+import numpy as np
+import pytest
+import torch
+from conftest import random_image, tiny_backbone
+
+from edgevr import index
+from edgevr.driver import layout, pad_left
+from edgevr.sequence import ORDERS, build_plan
+
+
+def _plans(bb, sizes, order="image_first"):
+    imgs = [bb.preprocess(random_image(i, s)) for i, s in enumerate(sizes)]
+    prompts = ["Is the path clear?", "Who waves?", "Anyone near the door on the left?"]
+    return imgs, [build_plan(bb, prompts[i % 3], im, order=order) for i, im in enumerate(imgs)]
+
+
+@pytest.mark.parametrize("order", ORDERS)
+def test_mrope_positions_equal_get_rope_index_with_padding(order):
+    bb = tiny_backbone("tiny-qwen2.5-vl")
+    imgs, plans = _plans(bb, [(120, 90), (200, 60), (60, 140)], order)
+    ids, mask = pad_left([p.pass2_ids for p in plans], bb.pad_id)
+    grids = [im.grid for im in imgs for _ in range(2)]
+    ref, _ = bb.model.model.get_rope_index(torch.from_numpy(ids), mm_token_type_ids=torch.from_numpy(
+        (ids == bb.image_token_id).astype(np.int64)), image_grid_thw=torch.tensor(grids),
+        attention_mask=torch.from_numpy(mask))
+    got = index.mrope_positions(ids, mask, bb.image_token_id, grids, 2)
+    assert np.array_equal(got, ref.numpy())
+
+
+def _hf_gemma_full_mask(bb, ids):
+    from transformers import Gemma3ForConditionalGeneration
+
+    t = torch.from_numpy(ids)
+    embeds = bb.model.get_input_embeddings()(t)
+    masks = Gemma3ForConditionalGeneration.create_masks_for_generate(
+        bb.config, embeds, torch.ones_like(t), None, torch.arange(t.shape[1])[None],
+        token_type_ids=(t == bb.image_token_id).long())
+    return {k: v.numpy() for k, v in masks.items()}
+
+
+def test_gemma_masks_equal_transformers_for_every_chunk():
+    bb = tiny_backbone("tiny-gemma3")
+    bb.model.config.get_text_config().sliding_window = 24  # shorter than the sequence: the window matters
+    _, plans = _plans(bb, [(120, 90)])
+    ids = np.array([plans[0].pass2_ids])
+    ref = _hf_gemma_full_mask(bb, ids)
+    L, L1 = ids.shape[1], len(plans[0].pass1_ids)
+    for q_len in (L, L - L1, 1):
+        full, sliding = index.gemma_masks(ids, None, q_len, bb.image_token_id, 24)
+        assert np.array_equal(full, ref["full_attention"][..., L - q_len:, :])
+        assert np.array_equal(sliding, ref["sliding_attention"][..., L - q_len:, :])
+    # a bidirectional image block really is in there, and the window really cuts
+    assert full.sum() > np.tril(np.ones((L, L))).sum() or q_len == 1
+    assert (ref["sliding_attention"] != ref["full_attention"]).any()
+
+
+def test_decode_masks_equal_a_full_rebuild_for_a_text_query():
+    bb = tiny_backbone("tiny-gemma3")
+    _, plans = _plans(bb, [(120, 90), (80, 80)])
+    ids, mask = pad_left([p.pass2_ids + [5, 6] for p in plans], bb.pad_id)
+    for window in (7, 1000):
+        full, sliding = index.gemma_masks(ids, mask, 1, bb.image_token_id, window)
+        f2, s2 = index.decode_masks(mask, window)
+        assert np.array_equal(full, f2) and np.array_equal(sliding, s2)
+
+
+def test_patch_maps_cover_every_token_with_all_its_slots():
+    tok, slot = index.merge_patch_map(48, 4)
+    assert np.array_equal(np.bincount(tok), np.full(12, 4)) and set(slot) == {0, 1, 2, 3}
+    tok, slot = index.pool_patch_map(8, 2)  # 4x4 patches per token, row-major
+    assert tok[0] == tok[3] == tok[8 * 3] == 0 and tok[4] == 1 and tok[8 * 4] == 2 and not slot.any()
+
+
+def test_span_rows_and_end():
+    ids = np.array([1, 9, 9, 2, 9, 9, 9, 3])
+    assert np.array_equal(index.span_rows(ids, 9, 0), [1, 2]) and np.array_equal(index.span_rows(ids, 9, 1), [4, 5, 6])
+    assert index.span_end(ids, 9, 0) == 3 and index.span_end(ids, 9, 1) == 7
+
+
+@pytest.mark.parametrize("name", ["tiny-qwen2.5-vl", "tiny-gemma3", "tiny-llava-ov-1.5"])
+@pytest.mark.parametrize("order", ORDERS)
+def test_pass2_positions_start_with_pass1s(name, order):
+    from edgevr.runtime import TorchBackend
+
+    bb = tiny_backbone(name)
+    be = TorchBackend(bb)
+    imgs, plans = _plans(bb, [(120, 90), (90, 60)], order)
+    one, two = layout(be, imgs, plans, pass2=False), layout(be, imgs, plans, pass2=True)
+    assert np.array_equal(two.ids[:, :two.L1], one.ids) and np.array_equal(two.positions[..., :two.L1], one.positions)
+
+
+def test_next_position_is_one_past_the_largest_on_every_axis():
+    pos = np.array([[[0, 1, 2, 2, 5]], [[0, 1, 3, 4, 5]], [[0, 1, 7, 2, 5]]])  # (3, 1, 5)
+    assert np.array_equal(index.next_positions(pos, 0), np.full((3, 1, 1), 6))
+    assert np.array_equal(index.next_positions(np.array([[0, 1, 2]]), 2), [[5]])
