@@ -1,0 +1,119 @@
+"""The one loop driver: reentrant across threads, the frame cache is exact, tokens stream as they are decoded
+and generation stops when asked — on the torch backend and (one backbone) the onnx backend."""
+
+import threading
+
+import pytest
+import torch
+from conftest import TINY, random_image, tiny_backbone
+
+from edgevr.framecache import FrameCache, image_digest
+from edgevr.reasoner import resolve_reasoner
+from edgevr.runtime import Engine
+from edgevr.sequence import ORDERS
+
+QUESTIONS = ["Who wants help?", "Is the path clear?", "What is the person on the left doing?"]
+
+
+def _engine(name, order="image_first", cache_mb=0, **kw):
+    bb = tiny_backbone(name)
+    return Engine(bb, resolve_reasoner("random:1", bb), order=order, keep_logits=True,
+                  frame_cache=FrameCache.from_mb(cache_mb), **kw)
+
+
+def test_threads_on_one_engine_each_get_their_single_thread_tokens():
+    eng = _engine("tiny-qwen2.5-vl")
+    imgs = [random_image(s, size=(80 + 20 * s, 60 + 10 * s)) for s in range(4)]
+    alone = [eng.answer(im, QUESTIONS[i % 3], max_new_tokens=6).tokens for i, im in enumerate(imgs)]
+    got = [None] * len(imgs)
+
+    def work(i):
+        for _ in range(3):
+            got[i] = eng.answer(imgs[i], QUESTIONS[i % 3], max_new_tokens=6).tokens
+            assert got[i] == alone[i]
+
+    threads = [threading.Thread(target=work, args=(i,)) for i in range(len(imgs))]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    assert got == alone
+
+
+@pytest.mark.parametrize("name", TINY)
+@pytest.mark.parametrize("order", ORDERS)
+def test_frame_cache_gives_the_tokens_of_no_cache(name, order):
+    plain, cached = _engine(name, order), _engine(name, order, cache_mb=64)
+    img = random_image(3)
+    for i, q in enumerate(QUESTIONS):
+        a, b = plain.answer(img, q, max_new_tokens=6), cached.answer(img, q, max_new_tokens=6)
+        assert a.tokens == b.tokens
+        assert all((x - y).abs().max() <= 1e-4 for x, y in zip(a.logits, b.logits))
+        assert b.cache_hit == (i > 0) and not a.cache_hit
+    st = cached.frame_cache.stats()
+    assert st["hits"] > 0 and 0 < st["bytes"] <= st["max_bytes"]
+    if order == "image_first":  # pass 1's prefix (KV, z, the re-encoded image) is reused as well
+        assert any(k[0] == "prefix" for k in cached.frame_cache._items)
+    else:  # the states at the image tokens depend on the question: only the encoding is reused
+        assert not any(k[0] == "prefix" for k in cached.frame_cache._items)
+
+
+def test_frame_cache_is_bounded_and_evicts_least_recently_used():
+    eng = _engine("tiny-qwen2.5-vl", cache_mb=64)
+    eng.answer(random_image(0), QUESTIONS[0], max_new_tokens=2)
+    one_frame = eng.frame_cache.bytes
+    small = _engine("tiny-qwen2.5-vl", cache_mb=1.5 * one_frame / 2 ** 20)
+    for s in range(3):
+        small.answer(random_image(s), QUESTIONS[0], max_new_tokens=2)
+    st = small.frame_cache.stats()
+    assert st["bytes"] <= st["max_bytes"] and st["evictions"] > 0
+    assert small.answer(random_image(2), QUESTIONS[1], max_new_tokens=2).cache_hit  # the newest frame stayed
+
+
+def test_image_digest_is_content_not_identity():
+    a, b = random_image(0), random_image(0)
+    assert image_digest(a) == image_digest(b) != image_digest(random_image(1))
+    assert image_digest(a) != image_digest(a.convert("L").convert("RGB"))
+
+
+def test_tokens_stream_in_order_and_generation_stops_when_asked():
+    eng = _engine("tiny-gemma3")
+    img = random_image(2)
+    full = eng.answer(img, QUESTIONS[0], max_new_tokens=8).tokens
+    seen = []
+    streamed = eng.answer(img, QUESTIONS[0], max_new_tokens=8, on_token=lambda b, t: seen.append((b, t)))
+    assert [t for _, t in seen] == streamed.tokens == full and {b for b, _ in seen} == {0}
+    short = eng.answer(img, QUESTIONS[0], max_new_tokens=8, should_stop=lambda: len(seen) >= 11,
+                       on_token=lambda b, t: seen.append((b, t)))
+    assert short.tokens == full[:3]
+
+
+def test_batch_streams_each_sample_under_its_index():
+    eng = _engine("tiny-llava-ov-1.5")
+    imgs = [random_image(s) for s in range(2)]
+    seen = {0: [], 1: []}
+    res = eng.answer_batch(imgs, QUESTIONS[:2], max_new_tokens=5, on_token=lambda b, t: seen[b].append(t))
+    assert [seen[0], seen[1]] == [r.tokens for r in res]
+
+
+def test_lora_engine_with_frame_cache_still_equals_naive():
+    bb = tiny_backbone("tiny-qwen2.5-vl")
+    bb.add_lora()
+    with torch.no_grad():
+        for n, p in bb.model.named_parameters():
+            if "lora_B" in n:
+                p.normal_(0, 0.2)
+    eng = Engine(bb, resolve_reasoner("random:4", bb), keep_logits=True, frame_cache=FrameCache.from_mb(64))
+    img = random_image(8)
+    for q in QUESTIONS[:2]:
+        assert eng.answer(img, q, "loop", max_new_tokens=4).tokens == eng.answer(img, q, "naive", max_new_tokens=4).tokens
+
+
+def test_driver_records_one_decode_span_per_step():
+    eng = _engine("tiny-qwen2.5-vl")
+    res = eng.answer(random_image(0), QUESTIONS[0], max_new_tokens=5)
+    decode = [s for s in res.spans if s[0] == "decode"]
+    assert len(decode) == len(res.tokens) - 1
+    names = [s[0] for s in res.spans]
+    assert names.index("vision") < names.index("pass1") < names.index("reasoner+reencode") < names.index("pass2")
+    assert all(a[2] <= b[1] + 1e-6 for a, b in zip(res.spans, res.spans[1:]))  # in order, not overlapping
