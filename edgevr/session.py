@@ -1,0 +1,574 @@
+"""One in-process session: the model is loaded once and warmed up, then answers questions about frames for as
+long as the process lives. `edgevr serve` (HTTP) and the dora-rs node are thin shells over it.
+
+    s = Session.load("tiny-qwen2.5-vl")                    # or Session.load(backend="onnx", artifact="art/")
+    a = s.answer(image, "Who wants help?", mode="loop")    # -> Answer (text, tokens, timings_ms, ...)
+    for delta in (st := s.stream(image, "Who wants help?")):
+        print(delta, end="")                               # text as it is decoded; st.answer at the end
+    st.cancel()                                            # or from any thread: generation stops
+
+Thread-safe: every call may come from any thread. The engine itself is driven by one worker thread that owns
+it; calls are queued (at most `max_queue` waiting, beyond that QueueFull) and, on the torch backend, up to
+`max_batch` waiting requests of the same layout (mode, image size, max_new_tokens) that arrive within
+`batch_wait_ms` of each other run as one batch through the engine's batch path.
+
+This module imports neither torch nor transformers: the onnx backend runs without them."""
+
+from __future__ import annotations
+
+import inspect
+import io
+import itertools
+import math
+import threading
+import time
+import warnings
+from collections import deque
+from concurrent.futures import Future
+from concurrent.futures import TimeoutError as FutureTimeout
+from dataclasses import dataclass, field
+from pathlib import Path
+from types import SimpleNamespace
+from typing import Callable, Iterator
+
+from PIL import Image
+
+from edgevr.errors import EdgevrError
+
+TORCH_MODES = ("baseline", "naive", "loop", "adaptive")
+ONNX_MODES = ("baseline", "loop", "adaptive")
+BATCHABLE_MODES = ("baseline", "loop")  # adaptive and naive run sample by sample inside the engine anyway
+
+
+class QueueFull(EdgevrError):
+    """More requests are waiting than max_queue allows; retry after `retry_after` seconds."""
+
+    def __init__(self, message: str, retry_after: int = 1):
+        super().__init__(message)
+        self.retry_after = retry_after
+
+
+class Cancelled(EdgevrError):
+    """The caller cancelled the request (or disconnected) before it finished."""
+
+
+class RequestTimeout(EdgevrError):
+    """The request did not finish within its timeout; its generation was stopped."""
+
+
+class SessionClosed(EdgevrError):
+    """The session is closing or closed and takes no new requests."""
+
+
+# --- images ---------------------------------------------------------------------------------------------------
+def decode_image_bytes(data: bytes, what: str = "image") -> Image.Image:
+    """An encoded image (PNG, JPEG, ...) as RGB, exactly as `edgevr run` would load the same file (transparency
+    on white, downscaled past the maximum side). Undecodable bytes raise a one-line EdgevrError."""
+    from edgevr.datasets import MAX_SIDE, _to_rgb
+
+    if not data:
+        raise EdgevrError(f"{what}: the image is empty (0 bytes)")
+    try:
+        with Image.open(io.BytesIO(data)) as probe:
+            probe.verify()
+        with Image.open(io.BytesIO(data)) as im:
+            im.load()
+            img = _to_rgb(im)
+            if img is im:
+                img = im.copy()
+    except Image.DecompressionBombError as e:
+        raise EdgevrError(f"{what}: image too large to decode safely: {e}") from None
+    except (OSError, SyntaxError, ValueError, Image.UnidentifiedImageError) as e:
+        msg = " ".join(str(e).split()) or type(e).__name__
+        raise EdgevrError(f"{what}: cannot decode image: {msg}") from None
+    w, h = img.size
+    if max(w, h) > MAX_SIDE:
+        scale = MAX_SIDE / max(w, h)
+        new = (max(1, round(w * scale)), max(1, round(h * scale)))
+        warnings.warn(f"{what}: {w}x{h} image downscaled to {new[0]}x{new[1]} (max side {MAX_SIDE})", stacklevel=2)
+        img = img.resize(new, Image.LANCZOS)
+    return img
+
+
+def to_image(x) -> Image.Image:
+    """PIL image, encoded bytes, an (H, W, 3) uint8 array (RGB) or a file path -> an RGB PIL image."""
+    from edgevr.datasets import _to_rgb, load_image
+
+    if isinstance(x, Image.Image):
+        return _to_rgb(x)
+    if isinstance(x, (bytes, bytearray, memoryview)):
+        return decode_image_bytes(bytes(x))
+    if isinstance(x, (str, Path)):
+        return load_image(x)
+    if hasattr(x, "shape") and hasattr(x, "dtype"):
+        if len(x.shape) != 3 or x.shape[2] != 3 or str(x.dtype) != "uint8":
+            raise EdgevrError(f"an image array must be (H, W, 3) uint8 RGB, got {tuple(x.shape)} {x.dtype}")
+        return Image.fromarray(x, "RGB")
+    raise EdgevrError(f"cannot use a {type(x).__name__} as an image")
+
+
+# --- results --------------------------------------------------------------------------------------------------
+@dataclass
+class Answer:
+    """One answer. timings_ms has the engine's stages plus `queue` (waiting for the engine) and `total`
+    (submit to result, as the caller sees it)."""
+
+    answer: str
+    tokens: list[int]
+    mode: str
+    skipped_pass2: bool
+    first_token_prob: float | None
+    cache_hit: bool
+    timings_ms: dict
+    prompt_tokens: int
+    finish_reason: str  # "stop" (an end-of-sequence token), "length" (max_new_tokens) or "cancelled"
+    batch_size: int = 1
+    result: object = field(default=None, repr=False)  # the engine's edgevr.result.Result
+
+    @property
+    def completion_tokens(self) -> int:
+        return len(self.tokens)
+
+
+class Job:
+    """A queued request. `cancel()` from any thread: a waiting job is dropped, a running one stops at its
+    next decode step (when the engine supports should_stop)."""
+
+    _ids = itertools.count(1)
+
+    def __init__(self, image, prompt, mode, tau, max_new_tokens, on_text=None, timeout=None):
+        self.id = next(self._ids)
+        self.image, self.prompt, self.mode, self.tau, self.max_new_tokens = image, prompt, mode, tau, max_new_tokens
+        self.on_text = on_text  # called (from the worker thread) with each new piece of answer text
+        self.future: Future = Future()
+        self.cancelled = threading.Event()
+        self.t_submit = time.perf_counter()
+        self.t_start: float | None = None
+        self.deadline = None if timeout is None else self.t_submit + timeout
+        self.tokens: list[int] = []
+        self.emitted = ""
+        self.prompt_tokens = 0
+
+    @property
+    def key(self):
+        return (self.mode, self.max_new_tokens, self.image.size)
+
+    def cancel(self) -> None:
+        self.cancelled.set()
+
+    def expired(self) -> bool:
+        return self.deadline is not None and time.perf_counter() > self.deadline
+
+    def stopped(self) -> bool:
+        return self.cancelled.is_set() or self.expired()
+
+    def _emit(self, text: str, final: bool = False) -> None:
+        if self.on_text is None:
+            return
+        if not final:  # hold back an incomplete UTF-8 sequence (decoded as U+FFFD) until its bytes arrive
+            text = text.rstrip("\ufffd")
+        if len(text) > len(self.emitted) and text.startswith(self.emitted):
+            delta, self.emitted = text[len(self.emitted):], text
+            try:
+                self.on_text(delta)
+            except Exception:  # a consumer that went away must not break the batch it shares
+                self.cancel()
+
+
+class Stream:
+    """Iterator over answer text deltas; `answer` holds the Answer once iteration ends. Their concatenation is
+    the answer's text. Leaving the loop early (or `cancel()`) cancels the generation."""
+
+    _END = object()
+
+    def __init__(self, session: "Session", image, prompt, mode, tau, max_new_tokens, timeout=None):
+        self._q: deque = deque()
+        self._cv = threading.Condition()
+        self.answer: Answer | None = None
+        self.job = session.submit(image, prompt, mode, tau, max_new_tokens, on_text=self._push, timeout=timeout)
+        self.job.future.add_done_callback(lambda f: self._push(self._END))
+
+    def _push(self, x) -> None:
+        with self._cv:
+            self._q.append(x)
+            self._cv.notify()
+
+    def cancel(self) -> None:
+        self.job.cancel()
+
+    def __iter__(self) -> Iterator[str]:
+        try:
+            while True:
+                with self._cv:
+                    while not self._q:
+                        self._cv.wait()
+                    x = self._q.popleft()
+                if x is self._END:
+                    self.answer = self.job.future.result()  # raises the job's error, if any
+                    return
+                yield x
+        finally:
+            if not self.job.future.done():
+                self.job.cancel()
+
+
+def _accepts(fn, name: str) -> bool:
+    try:
+        params = inspect.signature(fn).parameters
+    except (TypeError, ValueError):
+        return False
+    return name in params or any(p.kind == p.VAR_KEYWORD for p in params.values())
+
+
+# --- the session ----------------------------------------------------------------------------------------------
+class Session:
+    def __init__(self, engine, backend: str = "torch", model_id: str = "edgevr", max_batch: int = 1,
+                 batch_wait_ms: float = 5.0, max_queue: int = 64, frame_cache=None, warmup: bool = True):
+        if max_batch < 1 or max_queue < 0 or batch_wait_ms < 0:
+            raise EdgevrError("max_batch must be >= 1, max_queue and batch_wait_ms >= 0")
+        self.engine, self.backend, self.model_id = engine, backend, model_id
+        self.max_batch = max_batch if backend == "torch" and hasattr(engine, "answer_batch") else 1
+        self.batch_wait_ms, self.max_queue, self.frame_cache = batch_wait_ms, max_queue, frame_cache
+        self.modes = TORCH_MODES if backend == "torch" else ONNX_MODES
+        self.order = getattr(engine, "order", "image_first")
+        ablation = getattr(engine, "ablation", None)
+        self._abl = None if ablation == "no_mlp" else ablation
+        if backend == "torch":
+            from edgevr.loop import decode
+
+            self._decode = lambda toks: decode(engine.bb, toks)
+            self.eos = set(engine.bb.eos_ids)
+        else:
+            self._decode = engine.text.decode
+            self.eos = set(engine.eos)
+        # the loop driver's hooks, passed only where the engine takes them
+        one, batch = engine.answer, getattr(engine, "answer_batch", engine.answer)
+        self.streams_tokens = _accepts(one, "on_token") and _accepts(batch, "on_token")
+        self.can_stop = _accepts(one, "should_stop") and _accepts(batch, "should_stop")
+        self._n_tokens: dict = {}  # image size -> image tokens (every supported processor: a function of size)
+        self._pending: deque[Job] = deque()
+        self._cv = threading.Condition()
+        self._running: list[Job] = []
+        self._closing = False
+        self._lock = threading.Lock()
+        self.stats = dict(requests=0, errors=0, cancelled=0, rejected=0, batches=0, batched_requests=0,
+                          cache_hits=0, tokens=0)
+        self._latency_ewma: float | None = None
+        self.ready = False
+        self._worker = threading.Thread(target=self._work, name="edgevr-session", daemon=True)
+        self._worker.start()
+        if warmup:
+            self.warmup()
+        self.ready = True
+
+    @classmethod
+    def load(cls, model: str = "tiny-qwen2.5-vl", reasoner: str | None = "random:0", backend: str = "torch",
+             artifact: str | None = None, dtype: str = "fp32", order: str = "image_first", ablation: str | None = None,
+             quant: str = "none", seed: int = 0, device: str = "cpu", cache_mb: float = 0, max_batch: int = 1,
+             batch_wait_ms: float = 5.0, max_queue: int = 64, warmup: bool = True) -> "Session":
+        """Load a preset / checkpoint (torch) or an export artifact (onnx) once, and warm it up."""
+        fc = _frame_cache(cache_mb)
+        if backend == "onnx":
+            if artifact is None:
+                raise EdgevrError("--backend onnx needs --artifact DIR (make one with `edgevr export`)")
+            from edgevr.deploy import DeployEngine
+
+            kw = {"frame_cache": fc} if fc is not None and _accepts(DeployEngine.__init__, "frame_cache") else {}
+            if fc is not None and not kw:
+                fc = _no_cache_warning()
+            engine = DeployEngine(artifact, device=device, **kw)
+            model_id = Path(artifact).name or str(artifact)
+        elif backend == "torch":
+            from edgevr.runtime import Engine
+
+            kw = {"frame_cache": fc} if fc is not None and _accepts(Engine.load, "frame_cache") else {}
+            if fc is not None and not kw:
+                fc = _no_cache_warning()
+            engine = Engine.load(model, reasoner=reasoner, dtype=dtype, order=order, ablation=ablation, quant=quant,
+                                 seed=seed, device=device, **kw)
+            model_id = Path(model).name if Path(model).is_dir() else model
+        else:
+            raise EdgevrError(f"unknown backend {backend!r}; use torch or onnx")
+        return cls(engine, backend=backend, model_id=model_id, max_batch=max_batch, batch_wait_ms=batch_wait_ms,
+                   max_queue=max_queue, frame_cache=fc, warmup=warmup)
+
+    # --- public ---------------------------------------------------------------------------------------------
+    def warmup(self) -> None:
+        """One short answer on a synthetic frame (first-call allocations, thread pools, lazy imports)."""
+        import numpy as np
+
+        img = Image.fromarray(np.random.RandomState(0).randint(0, 255, (224, 224, 3), dtype=np.uint8))
+        mode = "loop" if getattr(self.engine, "reasoner", None) is not None else "baseline"
+        self.answer(img, "Describe the scene.", mode=mode, max_new_tokens=2)
+
+    def submit(self, image, prompt: str, mode: str = "loop", tau: float = 0.9, max_new_tokens: int = 32,
+               on_text: Callable[[str], None] | None = None, timeout: float | None = None) -> Job:
+        """Queue one request and return at once; `job.future.result()` is its Answer. Raises QueueFull when
+        max_queue requests are already waiting, EdgevrError on bad arguments."""
+        if mode not in self.modes:
+            raise EdgevrError(f"unknown mode {mode!r}; use one of {', '.join(self.modes)}")
+        if not isinstance(prompt, str) or not prompt.strip():
+            raise EdgevrError("the prompt is empty")
+        if not isinstance(tau, (int, float)) or isinstance(tau, bool) or not 0.0 <= float(tau) <= 1.0:
+            raise EdgevrError(f"tau must be a number in [0, 1], got {tau!r}")
+        if not isinstance(max_new_tokens, int) or isinstance(max_new_tokens, bool) or max_new_tokens < 1:
+            raise EdgevrError(f"max_new_tokens must be a positive integer, got {max_new_tokens!r}")
+        job = Job(to_image(image), prompt, mode, float(tau), max_new_tokens, on_text, timeout)
+        with self._cv:
+            if self._closing:
+                raise SessionClosed("the session is shutting down")
+            if len(self._pending) >= self.max_queue and (self._running or self._pending):
+                self.stats["rejected"] += 1
+                raise QueueFull(f"{len(self._pending)} requests are already waiting (max queue {self.max_queue})",
+                                retry_after=self.retry_after())
+            self._pending.append(job)
+            self._cv.notify_all()
+        return job
+
+    def answer(self, image, prompt: str, mode: str = "loop", tau: float = 0.9, max_new_tokens: int = 32,
+               timeout: float | None = None) -> Answer:
+        job = self.submit(image, prompt, mode, tau, max_new_tokens, timeout=timeout)
+        return self.wait(job, timeout)
+
+    def answer_batch(self, images, prompts, mode: str = "loop", tau: float = 0.9, max_new_tokens: int = 32,
+                     timeout: float | None = None) -> list[Answer]:
+        """Several requests at once (the worker batches those with the same layout, up to max_batch)."""
+        if isinstance(prompts, str):
+            prompts = [prompts] * len(images)
+        jobs = [self.submit(im, p, mode, tau, max_new_tokens, timeout=timeout) for im, p in zip(images, prompts)]
+        return [self.wait(j, timeout) for j in jobs]
+
+    def stream(self, image, prompt: str, mode: str = "loop", tau: float = 0.9, max_new_tokens: int = 32,
+               timeout: float | None = None) -> Stream:
+        return Stream(self, image, prompt, mode, tau, max_new_tokens, timeout)
+
+    def wait(self, job: Job, timeout: float | None = None) -> Answer:
+        try:
+            return job.future.result(None if timeout is None else timeout + 1.0)
+        except FutureTimeout:
+            job.cancel()
+            raise RequestTimeout(f"no answer within {timeout:g} s") from None
+
+    def queue_depth(self) -> int:
+        with self._cv:
+            return len(self._pending)
+
+    def in_flight(self) -> int:
+        with self._cv:
+            return len(self._pending) + len(self._running)
+
+    def retry_after(self) -> int:
+        """Seconds until a queue slot is likely free: the recent latency times the batches ahead."""
+        per = self._latency_ewma or 1.0
+        return max(1, math.ceil(per * (len(self._pending) + 1) / self.max_batch))
+
+    def cache_bytes(self) -> int | None:
+        fc = self.frame_cache
+        if fc is None:
+            return None
+        for name in ("nbytes", "bytes", "size_bytes", "used_bytes", "current_bytes"):
+            v = getattr(fc, name, None)
+            if callable(v):
+                v = v()
+            if isinstance(v, (int, float)):
+                return int(v)
+        return None
+
+    def close(self, drain: bool = True, timeout: float | None = None) -> None:
+        """Stop taking requests; with drain, the ones already queued are answered first, else cancelled."""
+        with self._cv:
+            self._closing = True
+            if not drain:
+                for j in list(self._pending) + self._running:
+                    j.cancel()
+            self._cv.notify_all()
+        self._worker.join(timeout)
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.close()
+
+    # --- the worker -----------------------------------------------------------------------------------------
+    def _work(self) -> None:
+        while True:
+            batch = self._next_batch()
+            if batch is None:
+                return
+            try:
+                self._execute(batch)
+            finally:
+                with self._cv:
+                    self._running = []
+
+    def _take_live(self) -> Job | None:
+        """The first waiting job that is still wanted (cancelled/expired ones are finished here). Holds _cv."""
+        while self._pending:
+            j = self._pending.popleft()
+            if self._finish_dropped(j):
+                continue
+            return j
+        return None
+
+    def _finish_dropped(self, j: Job) -> bool:
+        if j.cancelled.is_set():
+            self.stats["cancelled"] += 1
+            j.future.set_exception(Cancelled("the request was cancelled"))
+            return True
+        if j.expired():
+            self.stats["errors"] += 1
+            j.future.set_exception(RequestTimeout("the request timed out while waiting in the queue"))
+            return True
+        return False
+
+    def _next_batch(self) -> list[Job] | None:
+        with self._cv:
+            while True:
+                job = self._take_live()
+                if job is not None:
+                    break
+                if self._closing:
+                    return None
+                self._cv.wait()
+            batch = [job]
+            if self.max_batch > 1 and job.mode in BATCHABLE_MODES:
+                deadline = time.perf_counter() + self.batch_wait_ms / 1e3
+                while len(batch) < self.max_batch:
+                    for j in [j for j in self._pending if j.key == job.key]:
+                        if len(batch) >= self.max_batch:
+                            break
+                        self._pending.remove(j)
+                        if not self._finish_dropped(j):
+                            batch.append(j)
+                    left = deadline - time.perf_counter()
+                    if len(batch) >= self.max_batch or left <= 0 or self._closing:
+                        break
+                    self._cv.wait(left)
+            self._running = batch
+            return batch
+
+    def _count_prompt(self, job: Job) -> int:
+        """Tokens of pass 1 (the plain prompt with its image span); also validates the prompt's length."""
+        eng, size = self.engine, job.image.size
+        if size not in self._n_tokens:
+            px = eng.bb.preprocess(job.image) if self.backend == "torch" else eng.proc(job.image)
+            self._n_tokens[size] = px.n_tokens
+        n = self._n_tokens[size]
+        if self.backend == "torch":
+            from edgevr.sequence import build_plan
+
+            plan = build_plan(eng.bb, job.prompt, SimpleNamespace(n_tokens=n), order=self.order, ablation=self._abl,
+                              baseline=job.mode == "baseline")
+        else:
+            plan = eng.text.plan(job.prompt, n, self.order, self._abl, baseline=job.mode == "baseline")
+        return len(plan.pass1_ids)
+
+    def _execute(self, batch: list[Job]) -> None:
+        t0 = time.perf_counter()
+        live = []
+        for j in batch:
+            j.t_start = t0
+            try:
+                j.prompt_tokens = self._count_prompt(j)
+                live.append(j)
+            except EdgevrError as e:
+                self.stats["errors"] += 1
+                j.future.set_exception(e)
+            except Exception as e:  # noqa: BLE001 - reported to the caller, never raised in the worker
+                self.stats["errors"] += 1
+                j.future.set_exception(e)
+        if not live:
+            return
+        try:
+            results = self._call_engine(live)
+        except Exception as e:  # noqa: BLE001
+            if len(live) > 1 and isinstance(e, EdgevrError):  # find which request was bad: one by one
+                for j in live:
+                    self._execute_one(j)
+                return
+            for j in live:
+                self.stats["errors"] += 1
+                j.future.set_exception(e)
+            return
+        self._finish(live, results, time.perf_counter() - t0)
+
+    def _execute_one(self, j: Job) -> None:
+        t0 = time.perf_counter()
+        try:
+            results = self._call_engine([j])
+        except Exception as e:  # noqa: BLE001
+            self.stats["errors"] += 1
+            j.future.set_exception(e)
+            return
+        self._finish([j], results, time.perf_counter() - t0)
+
+    def _call_engine(self, jobs: list[Job]):
+        kw = {}
+        for j in jobs:
+            j.tokens = []
+        if self.streams_tokens and any(j.on_text is not None for j in jobs):
+            def on_token(i: int, tok: int, jobs=jobs) -> None:
+                j = jobs[i]
+                j.tokens.append(int(tok))
+                if j.on_text is not None:
+                    j._emit(self._decode(j.tokens))
+
+            kw["on_token"] = on_token
+        if self.can_stop:
+            kw["should_stop"] = lambda jobs=jobs: all(j.stopped() for j in jobs)
+        j0 = jobs[0]
+        if len(jobs) == 1:
+            return [self.engine.answer(j0.image, j0.prompt, mode=j0.mode, tau=j0.tau,
+                                       max_new_tokens=j0.max_new_tokens, **kw)]
+        self.stats["batches"] += 1
+        self.stats["batched_requests"] += len(jobs)
+        return self.engine.answer_batch([j.image for j in jobs], [j.prompt for j in jobs], mode=j0.mode, tau=j0.tau,
+                                        max_new_tokens=j0.max_new_tokens, **kw)
+
+    def _finish(self, jobs: list[Job], results, engine_s: float) -> None:
+        now = time.perf_counter()
+        self._latency_ewma = engine_s if self._latency_ewma is None else 0.8 * self._latency_ewma + 0.2 * engine_s
+        for j, r in zip(jobs, results):
+            if j.cancelled.is_set():
+                self.stats["cancelled"] += 1
+                j.future.set_exception(Cancelled("the request was cancelled"))
+                continue
+            if j.expired() and (not r.tokens or (r.tokens[-1] not in self.eos
+                                                 and len(r.tokens) < j.max_new_tokens)):
+                self.stats["errors"] += 1
+                j.future.set_exception(RequestTimeout("the request timed out; its generation was stopped"))
+                continue
+            j._emit(r.answer, final=True)
+            if r.tokens and r.tokens[-1] in self.eos:
+                reason = "stop"
+            elif len(r.tokens) >= j.max_new_tokens:
+                reason = "length"
+            else:
+                reason = "cancelled"
+            timings = {k: round(v, 3) for k, v in r.timings_ms.items()}
+            timings["queue"] = round((j.t_start - j.t_submit) * 1e3, 3)
+            timings["total"] = round((now - j.t_submit) * 1e3, 3)
+            self.stats["requests"] += 1
+            self.stats["tokens"] += len(r.tokens)
+            self.stats["cache_hits"] += int(bool(getattr(r, "cache_hit", False)))
+            j.future.set_result(Answer(r.answer, list(r.tokens), r.mode, bool(r.skipped_pass2), r.first_token_prob,
+                                       bool(getattr(r, "cache_hit", False)), timings, j.prompt_tokens, reason,
+                                       batch_size=len(jobs), result=r))
+
+
+def _frame_cache(cache_mb: float):
+    if not cache_mb:
+        return None
+    if cache_mb < 0:
+        raise EdgevrError(f"--cache-mb must be >= 0, got {cache_mb:g}")
+    try:
+        from edgevr.framecache import FrameCache
+    except ImportError:
+        return _no_cache_warning()
+    return FrameCache(int(cache_mb * 2**20))
+
+
+def _no_cache_warning():
+    warnings.warn("this build has no frame cache yet: --cache-mb is ignored", stacklevel=3)
+    return None
