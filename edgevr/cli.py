@@ -15,7 +15,8 @@ from edgevr.errors import EdgevrError
 # imported (train/export pull in torch; `edgevr run --backend onnx` and `--help` should not wait for it).
 COMMANDS = {"bench": "edgevr.bench", "train": "edgevr.train", "sweep": "edgevr.train", "merge": "edgevr.train",
             "eval": "edgevr.evaluate", "ablate": "edgevr.evaluate", "report": "edgevr.evaluate",
-            "export": "edgevr.export", "data": "edgevr.synth"}
+            "export": "edgevr.export", "data": "edgevr.synth", "serve": "edgevr.serve",
+            "dora-node": "edgevr.dora_node"}
 
 
 def add_model_args(p: argparse.ArgumentParser) -> None:

@@ -265,8 +265,9 @@ class Session:
     def load(cls, model: str = "tiny-qwen2.5-vl", reasoner: str | None = "random:0", backend: str = "torch",
              artifact: str | None = None, dtype: str = "fp32", order: str = "image_first", ablation: str | None = None,
              quant: str = "none", seed: int = 0, device: str = "cpu", cache_mb: float = 0, max_batch: int = 1,
-             batch_wait_ms: float = 5.0, max_queue: int = 64, warmup: bool = True) -> "Session":
-        """Load a preset / checkpoint (torch) or an export artifact (onnx) once, and warm it up."""
+             batch_wait_ms: float = 5.0, max_queue: int = 64, warmup: bool = True, threads: int = 0) -> "Session":
+        """Load a preset / checkpoint (torch) or an export artifact (onnx) once, and warm it up.
+        threads > 0: the engine's intra-op threads (torch: process-wide torch.set_num_threads)."""
         fc = _frame_cache(cache_mb)
         if backend == "onnx":
             if artifact is None:
@@ -276,11 +277,15 @@ class Session:
             kw = {"frame_cache": fc} if fc is not None and _accepts(DeployEngine.__init__, "frame_cache") else {}
             if fc is not None and not kw:
                 fc = _no_cache_warning()
-            engine = DeployEngine(artifact, device=device, **kw)
+            engine = DeployEngine(artifact, device=device, threads=threads, **kw)
             model_id = Path(artifact).name or str(artifact)
         elif backend == "torch":
+            import torch
+
             from edgevr.runtime import Engine
 
+            if threads:
+                torch.set_num_threads(threads)
             kw = {"frame_cache": fc} if fc is not None and _accepts(Engine.load, "frame_cache") else {}
             if fc is not None and not kw:
                 fc = _no_cache_warning()

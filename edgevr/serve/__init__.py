@@ -1,0 +1,108 @@
+"""`edgevr serve`: an OpenAI-compatible HTTP endpoint over one in-process Session (FastAPI + uvicorn).
+
+    edgevr serve --model small-qwen2.5-vl --port 8000
+    edgevr serve --backend onnx --artifact art/ --max-batch 1 --api-key "$KEY" --cache-mb 256
+
+Binds 127.0.0.1 unless --host says otherwise. The port is open while the model loads (GET /health is 503
+until it is loaded and warm). SIGTERM (or Ctrl-C) stops taking connections, answers the requests already in
+flight, then exits 0. Needs the `serve` extra: pip install -e ".[serve]"."""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import os
+import sys
+
+
+def add_parser(sub) -> None:
+    from edgevr.cli import add_model_args
+
+    p = sub.add_parser("serve", help="an OpenAI-compatible HTTP server (POST /v1/chat/completions)",
+                       description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    add_model_args(p)
+    p.add_argument("--backend", default="torch", choices=["torch", "onnx"])
+    p.add_argument("--artifact", default=None, help="artifact directory for --backend onnx")
+    p.add_argument("--device", default="cpu", help="cpu or cuda (onnx: auto, cpu or cuda)")
+    p.add_argument("--host", default="127.0.0.1", help="interface to bind (default 127.0.0.1: this machine only)")
+    p.add_argument("--port", type=int, default=8000, help="port (0: any free port, printed at start)")
+    p.add_argument("--max-queue", type=int, default=16,
+                   help="requests that may wait for the engine; beyond it 429 with Retry-After")
+    p.add_argument("--max-batch", type=int, default=1,
+                   help="torch: up to this many waiting requests with the same layout run as one batch")
+    p.add_argument("--batch-wait-ms", type=float, default=5.0,
+                   help="how long the first request of a batch waits for others (with --max-batch > 1)")
+    p.add_argument("--request-timeout", type=float, default=120.0,
+                   help="seconds; a request past it is stopped and answered 504 (0: no limit)")
+    p.add_argument("--max-image-bytes", type=int, default=10 * 2**20, help="larger images are answered 413")
+    p.add_argument("--max-tokens", type=int, default=1024, help="the largest max_tokens a request may ask for")
+    p.add_argument("--default-max-tokens", type=int, default=32, help="max_tokens when a request gives none")
+    p.add_argument("--default-mode", default="loop", choices=["baseline", "naive", "loop", "adaptive"])
+    p.add_argument("--tau", type=float, default=0.9, help="default tau for mode adaptive")
+    p.add_argument("--api-key", default=os.environ.get("EDGEVR_API_KEY"),
+                   help="require 'Authorization: Bearer KEY' on /v1/* (default: $EDGEVR_API_KEY, else none)")
+    p.add_argument("--image-dir", action="append", default=[],
+                   help="allow local image paths under this folder (repeatable); remote URLs are never fetched")
+    p.add_argument("--cache-mb", type=float, default=0, help="frame cache size in MiB (0 disables)")
+    p.add_argument("--threads", type=int, default=0, help="engine intra-op threads (0: the library default)")
+    p.add_argument("--no-warmup", action="store_true", help="skip the warm-up answer at start")
+    p.add_argument("--log-level", default="info", choices=["debug", "info", "warning", "error"])
+    p.set_defaults(func=cmd_serve)
+
+
+def cmd_serve(args) -> int:
+    from edgevr.errors import EdgevrError
+
+    try:
+        import fastapi  # noqa: F401
+        import prometheus_client  # noqa: F401
+        import uvicorn
+    except ImportError as e:
+        raise EdgevrError(f"edgevr serve needs the serve extra ({e.name} is missing): "
+                          "pip install -e \".[serve]\"") from None
+    from edgevr.serve.app import ServeConfig, build_app
+    from edgevr.serve.protocol import Limits
+    from edgevr.session import Session
+
+    if args.backend == "onnx" and not args.artifact:
+        raise EdgevrError("--backend onnx needs --artifact DIR (make one with `edgevr export`)")
+    for d in args.image_dir:
+        if not os.path.isdir(d):
+            raise EdgevrError(f"--image-dir {d}: not a directory")
+    if args.max_queue < 0 or args.max_batch < 1 or args.batch_wait_ms < 0 or args.max_image_bytes < 1:
+        raise EdgevrError("--max-queue must be >= 0, --max-batch >= 1, --batch-wait-ms >= 0, --max-image-bytes >= 1")
+    if not 0 <= args.tau <= 1:
+        raise EdgevrError(f"--tau must be in [0, 1], got {args.tau:g}")
+    logging.basicConfig(level=getattr(logging, args.log_level.upper()), format="%(message)s", stream=sys.stderr)
+    limits = Limits(max_image_bytes=args.max_image_bytes, max_tokens=args.max_tokens,
+                    default_max_tokens=min(args.default_max_tokens, args.max_tokens), image_dirs=args.image_dir,
+                    default_mode=args.default_mode, default_tau=args.tau)
+    cfg = ServeConfig(limits=limits, api_key=args.api_key or None, request_timeout=args.request_timeout or None)
+
+    def load() -> Session:
+        return Session.load(args.model, reasoner=args.reasoner, backend=args.backend, artifact=args.artifact,
+                            dtype=args.dtype, order=args.order, ablation=args.ablation, quant=args.quant,
+                            seed=args.seed, device=args.device, cache_mb=args.cache_mb, max_batch=args.max_batch,
+                            batch_wait_ms=args.batch_wait_ms, max_queue=args.max_queue, warmup=not args.no_warmup,
+                            threads=args.threads)
+
+    failed: list[str] = []
+    server_box: list = []
+
+    def on_load_error(msg: str) -> None:
+        failed.append(msg)
+        if server_box:
+            server_box[0].should_exit = True
+
+    app = build_app(cfg, loader=load, on_load_error=on_load_error)
+    config = uvicorn.Config(app, host=args.host, port=args.port, log_config=None, access_log=False, lifespan="on",
+                            log_level=args.log_level, timeout_graceful_shutdown=max(30.0, args.request_timeout or 0))
+    server = uvicorn.Server(config)
+    server_box.append(server)
+    server.run()  # SIGTERM/SIGINT: stop accepting, finish in-flight requests, drain the session, return
+    if failed:
+        print(f"edgevr: error: {failed[0]}", file=sys.stderr)
+        return 2
+    if not server.started:
+        raise EdgevrError(f"could not serve on {args.host}:{args.port} (is the port in use?)")
+    return 0

@@ -1,0 +1,207 @@
+"""The OpenAI chat-completions request as edgevr reads it, and the error objects it answers with.
+
+One request is one user turn with exactly one image: `messages` is a single user message whose content parts
+are `text` (joined with newlines into the question) and one `image_url`: a `data:image/png|jpeg;base64,...`
+URL, or a local path / file:// URL under an allow-listed --image-dir. Remote URLs are never fetched. The
+`edgevr` object (mode, tau) picks the loop. Decoding is greedy: temperature/top_p are accepted and ignored."""
+
+from __future__ import annotations
+
+import base64
+import binascii
+import json
+import re
+from dataclasses import dataclass, field
+from pathlib import Path
+from urllib.parse import unquote, urlparse
+
+from edgevr.errors import EdgevrError
+
+DATA_URL = re.compile(r"^data:(?P<mime>[\w.+-]+/[\w.+-]+)?(?P<params>(;[^;,]*)*?);base64,(?P<data>.*)$", re.S)
+IMAGE_MIMES = ("image/png", "image/jpeg", "image/jpg")
+
+
+class ApiError(Exception):
+    """An OpenAI-style error: HTTP status, message, type, param, code."""
+
+    def __init__(self, status: int, message: str, type: str = "invalid_request_error", param: str | None = None,
+                 code: str | None = None, headers: dict | None = None):
+        super().__init__(message)
+        self.status, self.message, self.type, self.param, self.code = status, message, type, param, code
+        self.headers = headers or {}
+
+    def body(self) -> dict:
+        return {"error": {"message": self.message, "type": self.type, "param": self.param, "code": self.code}}
+
+
+def bad(message: str, param: str | None = None, code: str | None = None) -> ApiError:
+    return ApiError(400, message, "invalid_request_error", param, code)
+
+
+@dataclass
+class Limits:
+    max_image_bytes: int = 10 * 2**20
+    max_tokens: int = 1024  # the largest max_tokens a request may ask for
+    default_max_tokens: int = 32
+    image_dirs: list = field(default_factory=list)  # allow-listed folders for local image paths
+    modes: tuple = ("baseline", "naive", "loop", "adaptive")
+    default_mode: str = "loop"
+    default_tau: float = 0.9
+
+
+@dataclass
+class ChatRequest:
+    model: str | None
+    image_bytes: bytes
+    image_source: str  # "data" or the local path
+    prompt: str
+    mode: str
+    tau: float
+    max_new_tokens: int
+    stream: bool
+    include_usage: bool
+
+
+def _int(body: dict, name: str, lo: int, hi: int) -> int | None:
+    v = body.get(name)
+    if v is None:
+        return None
+    if not isinstance(v, int) or isinstance(v, bool):
+        raise bad(f"'{name}' must be an integer", name)
+    if not lo <= v <= hi:
+        raise bad(f"'{name}' must be between {lo} and {hi}, got {v}", name)
+    return v
+
+
+def _image_bytes(url: str, limits: Limits) -> tuple[bytes, str]:
+    url = url.strip()
+    m = DATA_URL.match(url)
+    if url.startswith("data:"):
+        if m is None:
+            raise bad("an image data URL must be data:image/png;base64,... or data:image/jpeg;base64,...",
+                      "messages", "invalid_image_url")
+        mime = (m.group("mime") or "").lower()
+        if mime not in IMAGE_MIMES:
+            raise bad(f"unsupported image type {mime or '(none)'!r}: send image/png or image/jpeg", "messages",
+                      "invalid_image_format")
+        data = re.sub(r"\s+", "", m.group("data"))
+        if len(data) * 3 // 4 > limits.max_image_bytes + 3:
+            raise ApiError(413, f"the image is larger than --max-image-bytes ({limits.max_image_bytes} bytes)",
+                           "invalid_request_error", "messages", "image_too_large")
+        try:
+            raw = base64.b64decode(data, validate=True)
+        except (binascii.Error, ValueError):
+            raise bad("the image data URL is not valid base64", "messages", "invalid_image_url") from None
+        if len(raw) > limits.max_image_bytes:
+            raise ApiError(413, f"the image is larger than --max-image-bytes ({limits.max_image_bytes} bytes)",
+                           "invalid_request_error", "messages", "image_too_large")
+        return raw, "data"
+    scheme = urlparse(url).scheme.lower()
+    if scheme in ("http", "https", "ftp", "s3", "gs"):
+        raise bad("remote image URLs are never fetched: send the image as a data:image/png;base64 URL (or a "
+                  "local path under the server's --image-dir)", "messages", "remote_image_url")
+    if scheme not in ("", "file") and not re.match(r"^[A-Za-z]:[\\/]", url):
+        raise bad(f"unsupported image URL scheme {scheme!r}", "messages", "invalid_image_url")
+    return _local_image(unquote(urlparse(url).path) if scheme == "file" else url, limits), "path"
+
+
+def _local_image(path: str, limits: Limits) -> bytes:
+    if not limits.image_dirs:
+        raise ApiError(403, "local image paths are disabled: start the server with --image-dir DIR to allow a folder",
+                       "permission_error", "messages", "image_path_not_allowed")
+    roots = [Path(d).resolve() for d in limits.image_dirs]
+    p = Path(path)
+    p = (p if p.is_absolute() else roots[0] / p).resolve()
+    if not any(p == r or r in p.parents for r in roots):
+        raise ApiError(403, "the image path is outside the allowed --image-dir folders", "permission_error",
+                       "messages", "image_path_not_allowed")
+    if not p.is_file():
+        raise bad("the image file does not exist under --image-dir", "messages", "image_not_found")
+    if p.stat().st_size > limits.max_image_bytes:
+        raise ApiError(413, f"the image is larger than --max-image-bytes ({limits.max_image_bytes} bytes)",
+                       "invalid_request_error", "messages", "image_too_large")
+    return p.read_bytes()
+
+
+def parse_chat(raw: bytes, limits: Limits) -> ChatRequest:
+    try:
+        body = json.loads(raw)
+    except (UnicodeDecodeError, json.JSONDecodeError, RecursionError) as e:
+        raise bad(f"the request body is not valid JSON: {' '.join(str(e).split())[:200]}") from None
+    if not isinstance(body, dict):
+        raise bad("the request body must be a JSON object")
+    model = body.get("model")
+    if model is not None and not isinstance(model, str):
+        raise bad("'model' must be a string", "model")
+    msgs = body.get("messages")
+    if not isinstance(msgs, list) or not msgs:
+        raise bad("'messages' must be a non-empty list", "messages")
+    if len(msgs) != 1 or not isinstance(msgs[0], dict) or msgs[0].get("role") != "user":
+        raise bad("edgevr answers one user turn: 'messages' must be exactly one message with role 'user' "
+                  "(one image and a question)", "messages")
+    content = msgs[0].get("content")
+    if isinstance(content, str):
+        content = [{"type": "text", "text": content}]
+    if not isinstance(content, list):
+        raise bad("the message content must be a string or a list of content parts", "messages")
+    texts, images = [], []
+    for part in content:
+        if not isinstance(part, dict):
+            raise bad("every content part must be an object", "messages")
+        kind = part.get("type")
+        if kind == "text":
+            if not isinstance(part.get("text"), str):
+                raise bad("a text part needs a string 'text'", "messages")
+            texts.append(part["text"])
+        elif kind == "image_url":
+            iu = part.get("image_url")
+            url = iu.get("url") if isinstance(iu, dict) else iu
+            if not isinstance(url, str) or not url.strip():
+                raise bad("an image_url part needs 'image_url': {'url': ...}", "messages", "invalid_image_url")
+            images.append(url)
+        else:
+            raise bad(f"unsupported content part type {kind!r}: use 'text' and 'image_url'", "messages")
+    if not images:
+        raise bad("the message has no image: add an image_url part (data:image/png;base64,...)", "messages",
+                  "missing_image")
+    if len(images) > 1:
+        raise bad(f"one image per request, got {len(images)}", "messages", "too_many_images")
+    prompt = "\n".join(t for t in texts if t.strip())
+    if not prompt.strip():
+        raise bad("the prompt is empty: add a text part with the question", "messages", "empty_prompt")
+    n = _int(body, "n", 1, 1)
+    del n
+    max_tokens = _int(body, "max_completion_tokens", 1, limits.max_tokens)
+    if max_tokens is None:
+        max_tokens = _int(body, "max_tokens", 1, limits.max_tokens)
+    stream = body.get("stream", False)
+    if not isinstance(stream, bool) and stream is not None:
+        raise bad("'stream' must be a boolean", "stream")
+    opts = body.get("stream_options") or {}
+    if not isinstance(opts, dict):
+        raise bad("'stream_options' must be an object", "stream_options")
+    ext = body.get("edgevr") or {}
+    if not isinstance(ext, dict):
+        raise bad("'edgevr' must be an object with optional 'mode' and 'tau'", "edgevr")
+    unknown = set(ext) - {"mode", "tau"}
+    if unknown:
+        raise bad(f"unknown edgevr option(s): {', '.join(sorted(unknown))}; use mode and tau", "edgevr")
+    mode = ext.get("mode", limits.default_mode)
+    if mode not in limits.modes:
+        raise bad(f"unknown mode {mode!r}; use one of {', '.join(limits.modes)}", "edgevr.mode", "invalid_mode")
+    tau = ext.get("tau", limits.default_tau)
+    if not isinstance(tau, (int, float)) or isinstance(tau, bool) or not 0.0 <= tau <= 1.0:
+        raise bad(f"edgevr.tau must be a number in [0, 1], got {tau!r}", "edgevr.tau")
+    data, source = _image_bytes(images[0], limits)
+    return ChatRequest(model, data, source, prompt, mode, float(tau), max_tokens or limits.default_max_tokens,
+                       bool(stream), bool(opts.get("include_usage", False)))
+
+
+def check_image(data: bytes):
+    """Decoded RGB image, or a 400 for bytes that are not an image."""
+    from edgevr.session import decode_image_bytes
+
+    try:
+        return decode_image_bytes(data, "image_url")
+    except EdgevrError as e:
+        raise bad(str(e), "messages", "invalid_image") from None
