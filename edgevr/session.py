@@ -233,14 +233,8 @@ class Session:
         self.order = getattr(engine, "order", "image_first")
         ablation = getattr(engine, "ablation", None)
         self._abl = None if ablation == "no_mlp" else ablation
-        if backend == "torch":
-            from edgevr.loop import decode
-
-            self._decode = lambda toks: decode(engine.bb, toks)
-            self.eos = set(engine.bb.eos_ids)
-        else:
-            self._decode = engine.text.decode
-            self.eos = set(engine.eos)
+        self._decode = _decoder(engine)
+        self.eos = set(engine.bb.eos_ids) if backend == "torch" else set(engine.eos)
         # the loop driver's hooks, passed only where the engine takes them
         one, batch = engine.answer, getattr(engine, "answer_batch", engine.answer)
         self.streams_tokens = _accepts(one, "on_token") and _accepts(batch, "on_token")
@@ -560,6 +554,16 @@ class Session:
             j.future.set_result(Answer(r.answer, list(r.tokens), r.mode, bool(r.skipped_pass2), r.first_token_prob,
                                        bool(getattr(r, "cache_hit", False)), timings, j.prompt_tokens, reason,
                                        batch_size=len(jobs), result=r))
+
+
+def _decoder(engine) -> Callable[[list[int]], str]:
+    """The engine's own token -> text function (the streamed text must match the answer's)."""
+    for obj in (getattr(getattr(engine, "backend", None), "text", None), getattr(engine, "text", None)):
+        if obj is not None and callable(getattr(obj, "decode", None)):
+            return obj.decode
+    from edgevr.loop import decode
+
+    return lambda toks: decode(engine.bb, toks)
 
 
 def _frame_cache(cache_mb: float):

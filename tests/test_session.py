@@ -161,3 +161,42 @@ def test_onnx_session_runs_without_torch():
     _, _, eng = models("tiny-qwen2.5-vl")
     assert got["tokens"] == eng.answer(random_image(0, (120, 90)), "Where should the robot go?", mode="loop",
                                        max_new_tokens=5).tokens
+
+
+def test_streamed_tokens_arrive_as_they_are_decoded(session):
+    assert session.streams_tokens and session.can_stop  # the loop driver's on_token/should_stop hooks
+    img = random_image(5, (96, 64))
+    st = session.stream(img, PROMPT, max_new_tokens=12)
+    deltas = list(st)
+    assert len(deltas) > 1 and "".join(deltas) == st.answer.answer
+
+
+def test_cancel_mid_stream_stops_the_generation(session):
+    img = random_image(6, (96, 64))
+    st = session.stream(img, PROMPT, max_new_tokens=400)
+    it = iter(st)
+    next(it)
+    st.cancel()
+    with pytest.raises(Cancelled):
+        list(it)
+    assert session.in_flight() == 0
+    assert session.answer(img, PROMPT, max_new_tokens=3).tokens
+
+
+@pytest.mark.parametrize("name", ["tiny-qwen2.5-vl", "tiny-gemma3"])
+def test_cache_on_equals_cache_off(name):
+    from edgevr.runtime import Engine
+
+    on = Session.load(name, cache_mb=64, warmup=False)
+    off = Session(Engine.load(name), warmup=False)
+    try:
+        img = random_image(7, (96, 64))
+        for i, (q, mode) in enumerate([(PROMPT, "loop"), ("Where is the door?", "loop"), ("Who is sad?", "baseline"),
+                                       (PROMPT, "adaptive")]):
+            a, b = on.answer(img, q, mode=mode, max_new_tokens=5), off.answer(img, q, mode=mode, max_new_tokens=5)
+            assert a.tokens == b.tokens and not b.cache_hit
+            assert a.cache_hit == (i > 0)
+        assert on.cache_bytes() > 0 and off.cache_bytes() is None
+    finally:
+        on.close()
+        off.close()
