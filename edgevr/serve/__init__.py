@@ -50,6 +50,29 @@ def add_parser(sub) -> None:
     p.set_defaults(func=cmd_serve)
 
 
+def _draining_server_class():
+    import contextlib
+    import signal
+
+    import uvicorn
+
+    class DrainingServer(uvicorn.Server):
+        """uvicorn, except that after a SIGTERM/SIGINT drain the process exits normally (status 0) instead of
+        re-raising the signal."""
+
+        @contextlib.contextmanager
+        def capture_signals(self):
+            sigs = (signal.SIGINT, signal.SIGTERM)
+            prev = {s: signal.signal(s, self.handle_exit) for s in sigs}
+            try:
+                yield
+            finally:
+                for s, h in prev.items():
+                    signal.signal(s, h)
+
+    return DrainingServer
+
+
 def cmd_serve(args) -> int:
     from edgevr.errors import EdgevrError
 
@@ -61,6 +84,8 @@ def cmd_serve(args) -> int:
         raise EdgevrError(f"edgevr serve needs the serve extra ({e.name} is missing): "
                           "pip install -e \".[serve]\"") from None
     from edgevr.serve.app import ServeConfig, build_app
+
+    _DrainingServer = _draining_server_class()
     from edgevr.serve.protocol import Limits
     from edgevr.session import Session
 
@@ -97,7 +122,7 @@ def cmd_serve(args) -> int:
     app = build_app(cfg, loader=load, on_load_error=on_load_error)
     config = uvicorn.Config(app, host=args.host, port=args.port, log_config=None, access_log=False, lifespan="on",
                             log_level=args.log_level, timeout_graceful_shutdown=max(30.0, args.request_timeout or 0))
-    server = uvicorn.Server(config)
+    server = _DrainingServer(config)
     server_box.append(server)
     server.run()  # SIGTERM/SIGINT: stop accepting, finish in-flight requests, drain the session, return
     if failed:
