@@ -13,15 +13,22 @@ import threading
 import time
 from pathlib import Path
 
-import httpx2 as httpx  # the HTTP client the openai package ships with
-import openai
 import pytest
 from conftest import random_image
 
-from edgevr.cli import main
-from edgevr.serve.app import ServeConfig, ServerThread, build_app
-from edgevr.serve.protocol import Limits
-from edgevr.session import Session
+pytest.importorskip("fastapi")
+pytest.importorskip("uvicorn")
+pytest.importorskip("prometheus_client")
+openai = pytest.importorskip("openai")  # the serve extra: pip install -e ".[serve]"
+try:  # the HTTP client the openai package ships with: httpx2 (openai 3) or httpx (older)
+    import httpx2 as httpx
+except ImportError:
+    httpx = pytest.importorskip("httpx")
+
+from edgevr.cli import main  # noqa: E402
+from edgevr.serve.app import ServeConfig, ServerThread, build_app  # noqa: E402
+from edgevr.serve.protocol import Limits  # noqa: E402
+from edgevr.session import Session  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
 MODEL = "tiny-qwen2.5-vl"

@@ -1,7 +1,7 @@
 # frames from a folder -> edgevr -> answers as JSONL.
 #   python examples/dora/make_frames.py            # a few synthetic frames in examples/dora/frames/
 #   dora run examples/dora/dataflow.yml --stop-after 120
-# Transport pinned to this machine (no multicast discovery): see the env block of the README section.
+# Pin the transport to loopback (no multicast): DORA_ZENOH_CONFIG_OVERLAY=examples/dora/zenoh-loopback.json5
 nodes:
   - id: frames
     path: frames_from_folder.py

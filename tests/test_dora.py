@@ -1,0 +1,94 @@
+"""The dora-rs node: frame decoding, the newest-frame policy, and a real `dora run` of the example dataflow."""
+
+import io
+import json
+import os
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+from conftest import random_image
+
+pa = pytest.importorskip("pyarrow")  # the dora extra: pip install -e ".[dora]"
+
+from edgevr.dora_node import FrameNode, decode_frame  # noqa: E402
+from edgevr.errors import EdgevrError  # noqa: E402
+
+ROOT = Path(__file__).resolve().parents[1]
+EXAMPLE = ROOT / "examples" / "dora"
+QUESTION = "Who wants help?"
+
+
+def test_decode_frame_every_encoding():
+    img = random_image(0, (32, 24))
+    px = np.asarray(img)
+    raw = {"width": 32, "height": 24}
+    assert decode_frame(pa.array(px.ravel()), {**raw, "encoding": "rgb8"}).tobytes() == img.tobytes()
+    assert decode_frame(pa.array(px[..., ::-1].ravel()), {**raw, "encoding": "bgr8"}).tobytes() == img.tobytes()
+    buf = io.BytesIO()
+    img.save(buf, "PNG")
+    got = decode_frame(pa.array(np.frombuffer(buf.getvalue(), np.uint8)), {"encoding": "png"})
+    assert got.tobytes() == img.tobytes()
+    buf = io.BytesIO()
+    img.save(buf, "JPEG")
+    assert decode_frame(pa.array(np.frombuffer(buf.getvalue(), np.uint8)), {"encoding": "jpeg"}).size == (32, 24)
+    with pytest.raises(EdgevrError, match="needs 2304 bytes"):
+        decode_frame(pa.array(px.ravel()[:-1]), {**raw, "encoding": "rgb8"})
+    with pytest.raises(EdgevrError, match="unknown frame encoding"):
+        decode_frame(pa.array(px.ravel()), {**raw, "encoding": "yuv420"})
+
+
+def test_only_the_newest_frame_is_answered():
+    from edgevr.session import Session
+
+    sent = []
+    with Session.load("tiny-qwen2.5-vl", warmup=False) as s:
+        node = FrameNode(s, lambda o, v, m: sent.append((o, v.to_pylist()[0], m)), max_new_tokens=3)
+        frames = [random_image(i, (48, 32)) for i in range(3)]
+        for i, f in enumerate(frames):  # three frames arrive while nothing was asked
+            node.on_input("image", pa.array(np.asarray(f).ravel()),
+                          {"width": 48, "height": 32, "encoding": "rgb8", "image_id": f"f{i}"})
+        node.step()
+        assert sent == []  # no default question: frames wait for one
+        node.on_input("text", pa.array([QUESTION]), {})
+        node.step()
+        assert [m["image_id"] for _, _, m in sent] == ["f2"] and node.stats["dropped"] == 2
+        assert sent[0][1] == s.answer(frames[2], QUESTION, max_new_tokens=3).answer
+        assert {"mode", "skipped_pass2", "latency_ms", "question", "dropped_frames"} <= set(sent[0][2])
+
+
+def test_dora_run_the_example_dataflow(tmp_path):
+    from edgevr.runtime import Engine
+
+    if shutil.which("dora") is None:
+        pytest.skip("dora-rs-cli is not installed (pip install -e '.[dora]')")
+    frames = tmp_path / "frames"
+    frames.mkdir()
+    imgs = [random_image(i, (96, 64)) for i in range(5)]
+    for i, im in enumerate(imgs):
+        im.save(frames / f"frame_{i:03d}.png")
+    for f in ("frames_from_folder.py", "jsonl_sink.py"):
+        shutil.copy(EXAMPLE / f, tmp_path / f)
+    flow = (EXAMPLE / "dataflow.yml").read_text()
+    flow = flow.replace("dora/timer/millis/500", "dora/timer/millis/20")  # frames faster than answers
+    flow = flow.replace("        queue_size: 1\n", "")  # let them queue in dora: the node itself drops stale ones
+    flow = flow.replace("--max-new-tokens 16", "--max-new-tokens 4 --threads 1")
+    assert "--max-new-tokens 4" in flow and "queue_size" not in flow
+    (tmp_path / "dataflow.yml").write_text(flow)
+    env = {**os.environ, "FRAMES_DIR": str(frames), "HF_HUB_OFFLINE": "1", "PYTHONPATH": str(ROOT),
+           "DORA_ZENOH_CONFIG_OVERLAY": str(EXAMPLE / "zenoh-loopback.json5"),
+           "PATH": os.path.dirname(sys.executable) + os.pathsep + os.environ.get("PATH", "")}
+    r = subprocess.run(["dora", "run", "dataflow.yml", "--stop-after", "100"], cwd=tmp_path, env=env,
+                       capture_output=True, text=True, timeout=150)
+    assert r.returncode == 0, (r.stdout + r.stderr)[-4000:]
+    rows = [json.loads(x) for x in (tmp_path / "answers.jsonl").read_text().splitlines()]
+    assert rows and rows[-1]["image_id"] == "frame_004.png"  # the newest frame is always answered
+    assert len(rows) + rows[-1]["dropped_frames"] == len(imgs)  # every other frame was answered or dropped
+    eng = Engine.load("tiny-qwen2.5-vl")
+    for row in rows:
+        i = int(row["image_id"][6:9])
+        assert row["answer"] == eng.answer(imgs[i], QUESTION, "loop", max_new_tokens=4).answer
+        assert row["mode"] == "loop" and row["question"] == QUESTION and row["latency_ms"] > 0
