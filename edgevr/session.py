@@ -431,6 +431,7 @@ class Session:
                     return None
                 self._cv.wait()
             batch = [job]
+            self._running = batch  # counted in flight while it waits for company
             if self.max_batch > 1 and job.mode in BATCHABLE_MODES:
                 deadline = time.perf_counter() + self.batch_wait_ms / 1e3
                 while len(batch) < self.max_batch:
@@ -444,7 +445,6 @@ class Session:
                     if len(batch) >= self.max_batch or left <= 0 or self._closing:
                         break
                     self._cv.wait(left)
-            self._running = batch
             return batch
 
     def _count_prompt(self, job: Job) -> int:
