@@ -16,7 +16,6 @@ This module imports neither torch nor transformers: the onnx backend runs withou
 
 from __future__ import annotations
 
-import inspect
 import io
 import itertools
 import math
@@ -212,14 +211,6 @@ class Stream:
                 self.job.cancel()
 
 
-def _accepts(fn, name: str) -> bool:
-    try:
-        params = inspect.signature(fn).parameters
-    except (TypeError, ValueError):
-        return False
-    return name in params or any(p.kind == p.VAR_KEYWORD for p in params.values())
-
-
 # --- the session ----------------------------------------------------------------------------------------------
 class Session:
     def __init__(self, engine, backend: str = "torch", model_id: str = "edgevr", max_batch: int = 1,
@@ -233,12 +224,9 @@ class Session:
         self.order = getattr(engine, "order", "image_first")
         ablation = getattr(engine, "ablation", None)
         self._abl = None if ablation == "no_mlp" else ablation
-        self._decode = _decoder(engine)
-        self.eos = set(engine.bb.eos_ids) if backend == "torch" else set(engine.eos)
-        # the loop driver's hooks, passed only where the engine takes them
-        one, batch = engine.answer, getattr(engine, "answer_batch", engine.answer)
-        self.streams_tokens = _accepts(one, "on_token") and _accepts(batch, "on_token")
-        self.can_stop = _accepts(one, "should_stop") and _accepts(batch, "should_stop")
+        self.driver = engine.driver  # both engines answer through the one loop driver
+        self._decode = self.driver.be.text.decode
+        self.eos = set(self.driver.be.eos_ids)
         self._n_tokens: dict = {}  # image size -> image tokens (every supported processor: a function of size)
         self._pending: deque[Job] = deque()
         self._cv = threading.Condition()
@@ -268,10 +256,7 @@ class Session:
                 raise EdgevrError("--backend onnx needs --artifact DIR (make one with `edgevr export`)")
             from edgevr.deploy import DeployEngine
 
-            kw = {"frame_cache": fc} if fc is not None and _accepts(DeployEngine.__init__, "frame_cache") else {}
-            if fc is not None and not kw:
-                fc = _no_cache_warning()
-            engine = DeployEngine(artifact, device=device, threads=threads, **kw)
+            engine = DeployEngine(artifact, device=device, threads=threads, frame_cache=fc)
             model_id = Path(artifact).name or str(artifact)
         elif backend == "torch":
             import torch
@@ -280,11 +265,8 @@ class Session:
 
             if threads:
                 torch.set_num_threads(threads)
-            kw = {"frame_cache": fc} if fc is not None and _accepts(Engine.load, "frame_cache") else {}
-            if fc is not None and not kw:
-                fc = _no_cache_warning()
             engine = Engine.load(model, reasoner=reasoner, dtype=dtype, order=order, ablation=ablation, quant=quant,
-                                 seed=seed, device=device, **kw)
+                                 seed=seed, device=device, frame_cache=fc)
             model_id = Path(model).name if Path(model).is_dir() else model
         else:
             raise EdgevrError(f"unknown backend {backend!r}; use torch or onnx")
@@ -449,18 +431,11 @@ class Session:
 
     def _count_prompt(self, job: Job) -> int:
         """Tokens of pass 1 (the plain prompt with its image span); also validates the prompt's length."""
-        eng, size = self.engine, job.image.size
+        size = job.image.size
         if size not in self._n_tokens:
-            px = eng.bb.preprocess(job.image) if self.backend == "torch" else eng.proc(job.image)
-            self._n_tokens[size] = px.n_tokens
-        n = self._n_tokens[size]
-        if self.backend == "torch":
-            from edgevr.sequence import build_plan
-
-            plan = build_plan(eng.bb, job.prompt, SimpleNamespace(n_tokens=n), order=self.order, ablation=self._abl,
-                              baseline=job.mode == "baseline")
-        else:
-            plan = eng.text.plan(job.prompt, n, self.order, self._abl, baseline=job.mode == "baseline")
+            self._n_tokens[size] = self.driver.be.preprocess(job.image).n_tokens
+        plan = self.driver.plan(SimpleNamespace(n_tokens=self._n_tokens[size]), job.prompt,
+                                baseline=job.mode == "baseline")
         return len(plan.pass1_ids)
 
     def _execute(self, batch: list[Job]) -> None:
@@ -506,7 +481,7 @@ class Session:
         kw = {}
         for j in jobs:
             j.tokens = []
-        if self.streams_tokens and any(j.on_text is not None for j in jobs):
+        if any(j.on_text is not None for j in jobs):
             def on_token(i: int, tok: int, jobs=jobs) -> None:
                 j = jobs[i]
                 j.tokens.append(int(tok))
@@ -514,8 +489,7 @@ class Session:
                     j._emit(self._decode(j.tokens))
 
             kw["on_token"] = on_token
-        if self.can_stop:
-            kw["should_stop"] = lambda jobs=jobs: all(j.stopped() for j in jobs)
+        kw["should_stop"] = lambda jobs=jobs: all(j.stopped() for j in jobs)
         j0 = jobs[0]
         if len(jobs) == 1:
             return [self.engine.answer(j0.image, j0.prompt, mode=j0.mode, tau=j0.tau,
@@ -556,28 +530,9 @@ class Session:
                                        batch_size=len(jobs), result=r))
 
 
-def _decoder(engine) -> Callable[[list[int]], str]:
-    """The engine's own token -> text function (the streamed text must match the answer's)."""
-    for obj in (getattr(getattr(engine, "backend", None), "text", None), getattr(engine, "text", None)):
-        if obj is not None and callable(getattr(obj, "decode", None)):
-            return obj.decode
-    from edgevr.loop import decode
-
-    return lambda toks: decode(engine.bb, toks)
-
-
 def _frame_cache(cache_mb: float):
-    if not cache_mb:
-        return None
     if cache_mb < 0:
         raise EdgevrError(f"--cache-mb must be >= 0, got {cache_mb:g}")
-    try:
-        from edgevr.framecache import FrameCache
-    except ImportError:
-        return _no_cache_warning()
-    return FrameCache(int(cache_mb * 2**20))
+    from edgevr.framecache import FrameCache
 
-
-def _no_cache_warning():
-    warnings.warn("this build has no frame cache yet: --cache-mb is ignored", stacklevel=3)
-    return None
+    return FrameCache.from_mb(cache_mb)

@@ -164,7 +164,6 @@ def test_onnx_session_runs_without_torch():
 
 
 def test_streamed_tokens_arrive_as_they_are_decoded(session):
-    assert session.streams_tokens and session.can_stop  # the loop driver's on_token/should_stop hooks
     img = random_image(5, (96, 64))
     st = session.stream(img, PROMPT, max_new_tokens=12)
     deltas = list(st)
