@@ -142,8 +142,9 @@ def test_export_all_int4_recipe_on_a_tiny_preset(tmp_path):
 def test_large_graphs_use_one_external_data_file(tmp_path, monkeypatch):
     """Real checkpoints exceed protobuf's 2 GiB: their graphs keep the weights in PATH.data, hashed like the rest."""
     from edgevr import export
+    from edgevr.export import graphs
 
-    monkeypatch.setattr(export, "_is_large", lambda module: True)
+    monkeypatch.setattr(graphs, "_is_large", lambda module: True)
     bb, reasoner, _ = models("tiny-gemma3")
     m = export.export_artifact(export.ExportConfig(model="tiny-gemma3", out=str(tmp_path / "a"), quant="int4",
                                                    fixture_tokens=3), bb=bb, reasoner=reasoner, progress=False)

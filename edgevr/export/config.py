@@ -1,0 +1,58 @@
+"""What `edgevr export` is asked for, and the validation gate's thresholds per quantisation."""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+from edgevr.errors import EdgevrError
+
+QUANTS = ("none", "int8", "int4")
+EXPORTERS = ("torchscript", "dynamo")
+# Defaults of the validation gate per quantisation: max |dlogits|, max relative L2 of the logits, min greedy-token
+# agreement, max relative error of the image embeddings. fp32 is exact up to float reordering.
+GATES = {
+    "none": dict(max_dlogits=1e-3, max_rel_dlogits=1e-4, min_agreement=1.0, max_image_rel=1e-4),
+    "int8": dict(max_dlogits=math.inf, max_rel_dlogits=0.05, min_agreement=0.5, max_image_rel=1e-4),
+    "int4": dict(max_dlogits=math.inf, max_rel_dlogits=0.4, min_agreement=0.0, max_image_rel=1e-4),
+}
+VISION_INT8_IMAGE_REL = 0.05
+FIXTURES = [((120, 90), "What is in front of the robot?"), ((90, 140), "Is it safe to walk to the left?")]
+
+
+class GateFailed(EdgevrError):
+    """The artifact does not reproduce the torch loop within the thresholds."""
+
+
+@dataclass
+class ExportConfig:
+    model: str = "tiny-qwen2.5-vl"
+    reasoner: str | None = "random:0"
+    out: str = "artifact"
+    quant: str = "none"  # none | int8 | int4 (LLM weights)
+    int4_block: int = 32
+    int4_sym: bool = True
+    hqq: bool = False
+    int8_method: str = "nbits"  # nbits (8-bit MatMulNBits, weight-only) | dynamic (quantize_dynamic QInt8)
+    vision_quant: str = "none"  # none | int8
+    accuracy_level: int | None = None  # MatMulNBits compute precision (None: ORT default, fp32 on CPU)
+    opset: int = 17
+    exporter: str = "torchscript"
+    order: str = "image_first"
+    ablation: str | None = None
+    seed: int = 0
+    max_dlogits: float | None = None  # None: the GATES default for the quantisation
+    max_rel_dlogits: float | None = None
+    min_agreement: float | None = None
+    max_image_rel: float | None = None
+    fixture_tokens: int = 8
+    force: bool = False
+
+    def gate(self) -> dict:
+        g = dict(GATES[self.quant])
+        if self.vision_quant == "int8":
+            g["max_image_rel"] = VISION_INT8_IMAGE_REL
+        for k in g:
+            if getattr(self, k) is not None:
+                g[k] = getattr(self, k)
+        return g

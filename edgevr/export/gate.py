@@ -1,0 +1,95 @@
+"""The validation gate: the artifact (the onnx backend) against the torch backend, through the same driver."""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from edgevr.export.config import FIXTURES, ExportConfig
+
+
+def fixture_image(size, seed: int):
+    from PIL import Image
+
+    rng = np.random.RandomState(seed)
+    return Image.fromarray(rng.randint(0, 255, (size[1], size[0], 3), dtype=np.uint8))
+
+
+def _rel(a, b) -> float:
+    a, b = np.asarray(a, dtype=np.float64), np.asarray(b, dtype=np.float64)
+    return float(np.linalg.norm(a - b) / max(np.linalg.norm(b), 1e-30))
+
+
+def _worst(*xs: float) -> float:
+    """max that keeps NaN (Python's max drops it depending on argument order)."""
+    return float(np.max(np.asarray(xs, dtype=np.float64)))
+
+
+def validate(bb, reasoner, root: Path, cfg: ExportConfig, fixtures=FIXTURES) -> dict:
+    """The artifact vs the torch loop (Engine, mode loop, keep_logits) on fixture images: the artifact decodes
+    teacher-forced on torch's greedy tokens, so every step compares logits after the same prefix: max |dlogits|,
+    max relative L2, top-1 agreement per step; exact_tokens compares the free-running greedy tokens; image
+    embeddings (original, and re-encoded with torch's own z) by relative L2."""
+    from edgevr.deploy import DeployEngine
+    from edgevr.driver import layout
+    from edgevr.runtime import Engine
+
+    eng = Engine(bb, reasoner, order=cfg.order, ablation=cfg.ablation, keep_logits=True)
+    dep = DeployEngine(root, device="cpu", keep_logits=True, check_hashes=False)
+    rep = dict(fixtures=len(fixtures), tokens=cfg.fixture_tokens, max_dlogits=0.0, max_rel_dlogits=0.0,
+               token_agreement=0.0, exact_tokens=True, image_embeds_rel=0.0, reencoded_rel=0.0, cases=[])
+    for i, (size, prompt) in enumerate(fixtures):
+        img = fixture_image(size, seed=i)
+        ref = eng.answer(img, prompt, mode="loop", max_new_tokens=cfg.fixture_tokens)
+        free = dep.answer(img, prompt, mode="loop", max_new_tokens=cfg.fixture_tokens)
+        got = dep.answer(img, prompt, mode="loop", force_tokens=ref.tokens)  # teacher-forced on torch's tokens
+        dl = [float(np.abs(g - r.numpy()).max()) for g, r in zip(got.logits, ref.logits)]
+        rl = [_rel(g, r.numpy()) for g, r in zip(got.logits, ref.logits)]
+        agree = float(np.mean([a == b for a, b in zip(got.tokens, ref.tokens)]))
+        # image embeddings: the original, and re-encoded with the torch loop's own z (the same steps the driver runs)
+        tb, ob = eng.backend, dep.backend
+        im, px = tb.preprocess(img), ob.preprocess(img)
+        with torch.no_grad():
+            h_ref = tb.encode([im])
+            e_rel = _rel(ob.encode([px])[0], h_ref[0].numpy())
+            r_rel = 0.0
+            if reasoner is not None:
+                seq = layout(tb, [im], [eng.driver.plan(im, prompt, baseline=True)], pass2=False)
+                hidden, _, _ = tb.prefill(seq, 0, seq.L1, tb.cat(h_ref), None)
+                z = eng.driver._z(hidden, seq, 0, 0)
+                r_rel = _rel(ob.reencode(px, z.numpy()), tb.reencode(im, z).numpy())
+        rep["cases"].append(dict(size=list(size), torch_tokens=ref.tokens, onnx_tokens=free.tokens,
+                                 max_dlogits=_worst(*dl), max_rel_dlogits=_worst(*rl), agreement=agree,
+                                 image_embeds_rel=e_rel, reencoded_rel=r_rel))
+        rep["max_dlogits"] = _worst(rep["max_dlogits"], *dl)
+        rep["max_rel_dlogits"] = _worst(rep["max_rel_dlogits"], *rl)
+        rep["token_agreement"] += agree / len(fixtures)
+        rep["exact_tokens"] &= ref.tokens == free.tokens
+        rep["image_embeds_rel"] = _worst(rep["image_embeds_rel"], e_rel)
+        rep["reencoded_rel"] = _worst(rep["reencoded_rel"], r_rel)
+    return rep
+
+
+def check_gate(rep: dict, gate: dict, quant: str) -> list[str]:
+    bad = []
+    measured = ("max_dlogits", "max_rel_dlogits", "token_agreement", "image_embeds_rel", "reencoded_rel")
+    nonfinite = [k for k in measured if not math.isfinite(rep[k])]
+    nonfinite += [f"case {i} {k}" for i, c in enumerate(rep["cases"]) for k in c
+                  if isinstance(c[k], float) and not math.isfinite(c[k])]
+    if nonfinite:
+        bad.append(f"non-finite {', '.join(nonfinite)} (NaN/inf weights or activations)")
+    if quant == "none" and not rep["exact_tokens"]:
+        bad.append("greedy tokens differ from the torch loop")
+    if rep["max_dlogits"] > gate["max_dlogits"]:
+        bad.append(f"max |dlogits| {rep['max_dlogits']:.3g} > {gate['max_dlogits']:.3g}")
+    if rep["max_rel_dlogits"] > gate["max_rel_dlogits"]:
+        bad.append(f"relative dlogits {rep['max_rel_dlogits']:.3g} > {gate['max_rel_dlogits']:.3g}")
+    if rep["token_agreement"] < gate["min_agreement"]:
+        bad.append(f"token agreement {rep['token_agreement']:.3f} < {gate['min_agreement']:.3f}")
+    worst = max(rep["image_embeds_rel"], rep["reencoded_rel"])
+    if worst > gate["max_image_rel"]:
+        bad.append(f"image-embedding relative error {worst:.3g} > {gate['max_image_rel']:.3g}")
+    return bad
