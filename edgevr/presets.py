@@ -10,33 +10,10 @@ from pathlib import Path
 
 from edgevr.errors import EdgevrError
 
-QWEN_TEMPLATE = (
-    "{% for message in messages %}{% if loop.first and message['role'] != 'system' %}"
-    "<|im_start|>system\nYou are a helpful assistant.<|im_end|>\n{% endif %}"
-    "<|im_start|>{{ message['role'] }}\n{% if message['content'] is string %}{{ message['content'] }}"
-    "{% else %}{% for content in message['content'] %}{% if content['type'] == 'image' %}"
-    "<|vision_start|><|image_pad|><|vision_end|>{% elif content['type'] == 'text' %}{{ content['text'] }}"
-    "{% endif %}{% endfor %}{% endif %}<|im_end|>\n{% endfor %}"
-    "{% if add_generation_prompt %}<|im_start|>assistant\n{% endif %}"
-)
-GEMMA_TEMPLATE = (
-    "{{ bos_token }}{% for message in messages %}{% set role = 'model' if message['role'] == 'assistant' "
-    "else message['role'] %}<start_of_turn>{{ role }}\n{% if message['content'] is string %}"
-    "{{ message['content'] | trim }}{% else %}{% for item in message['content'] %}"
-    "{% if item['type'] == 'image' %}<start_of_image>{% elif item['type'] == 'text' %}{{ item['text'] | trim }}"
-    "{% endif %}{% endfor %}{% endif %}<end_of_turn>\n{% endfor %}"
-    "{% if add_generation_prompt %}<start_of_turn>model\n{% endif %}"
-)
-QWEN_SPECIALS = ["<|endoftext|>", "<|im_start|>", "<|im_end|>", "<|vision_start|>", "<|vision_end|>",
-                 "<|image_pad|>", "<|video_pad|>"]
-GEMMA_SPECIALS = ["<pad>", "<eos>", "<bos>", "<start_of_turn>", "<end_of_turn>", "<start_of_image>",
-                  "<end_of_image>", "<image_soft_token>"]
-
-
 @dataclass
 class Preset:
     name: str
-    kind: str  # "qwen2_5_vl" | "gemma3" | "llava_ov_1_5"
+    kind: str  # an adapter in edgevr.backbones.ADAPTERS
     text: dict
     vision: dict
     image: dict = field(default_factory=dict)  # image-processor settings
@@ -103,40 +80,21 @@ PRESETS = {
 }
 
 
+def _adapter(kind: str):
+    from edgevr.backbones import ADAPTERS
+
+    if kind not in ADAPTERS:
+        raise EdgevrError(f"unknown backbone kind {kind!r}")
+    return ADAPTERS[kind]
+
+
 def build_tokenizer(kind: str):
     """A byte-level tokenizer (256 byte tokens + the backbone's special tokens), built locally."""
-    from tokenizers import Tokenizer, decoders, models, pre_tokenizers
-    from transformers import PreTrainedTokenizerFast
-
-    byte_chars = pre_tokenizers.ByteLevel.alphabet()
-    vocab = {c: i for i, c in enumerate(sorted(byte_chars))}
-    tok = Tokenizer(models.BPE(vocab=vocab, merges=[]))
-    tok.pre_tokenizer = pre_tokenizers.ByteLevel(add_prefix_space=False)
-    tok.decoder = decoders.ByteLevel()
-    specials = QWEN_SPECIALS if kind in ("qwen2_5_vl", "llava_ov_1_5") else GEMMA_SPECIALS
-    tok.add_special_tokens(specials)
-    if kind == "gemma3":
-        return PreTrainedTokenizerFast(
-            tokenizer_object=tok, bos_token="<bos>", eos_token="<eos>", pad_token="<pad>",
-            chat_template=GEMMA_TEMPLATE,
-            extra_special_tokens=dict(boi_token="<start_of_image>", eoi_token="<end_of_image>",
-                                      image_token="<image_soft_token>"))
-    return PreTrainedTokenizerFast(tokenizer_object=tok, eos_token="<|im_end|>", pad_token="<|endoftext|>",
-                                   chat_template=QWEN_TEMPLATE)
+    return _adapter(kind).build_tokenizer()
 
 
 def build_image_processor(kind: str, settings: dict):
-    if kind == "gemma3":
-        from transformers.models.gemma3.image_processing_pil_gemma3 import Gemma3ImageProcessorPil
-
-        size = settings.get("size", 896)
-        return Gemma3ImageProcessorPil(size={"height": size, "width": size}, do_pan_and_scan=False)
-    from transformers.models.qwen2_vl.image_processing_pil_qwen2_vl import Qwen2VLImageProcessorPil
-
-    return Qwen2VLImageProcessorPil(min_pixels=settings.get("min_pixels", 56 * 56),
-                                    max_pixels=settings.get("max_pixels", 28 * 28 * 1280),
-                                    patch_size=14, temporal_patch_size=settings.get("temporal_patch_size", 2),
-                                    merge_size=2)
+    return _adapter(kind).build_image_processor(settings)
 
 
 def build_config(p: Preset, tokenizer=None):
@@ -145,51 +103,19 @@ def build_config(p: Preset, tokenizer=None):
     if tokenizer is not None:
         text["vocab_size"] = len(tokenizer)
     ids = (lambda t: tokenizer.convert_tokens_to_ids(t)) if tokenizer is not None else None
-    if p.kind == "qwen2_5_vl":
-        from transformers import Qwen2_5_VLConfig
-
-        extra = {}
-        if ids:
-            extra = dict(image_token_id=ids("<|image_pad|>"), video_token_id=ids("<|video_pad|>"),
-                         vision_start_token_id=ids("<|vision_start|>"), vision_end_token_id=ids("<|vision_end|>"))
-            text.update(bos_token_id=ids("<|endoftext|>"), eos_token_id=ids("<|im_end|>"),
-                        pad_token_id=ids("<|endoftext|>"))
-        return Qwen2_5_VLConfig(text_config=text, vision_config=dict(p.vision), **extra, **p.extra)
-    if p.kind == "gemma3":
-        from transformers import Gemma3Config
-
-        extra = {}
-        if ids:
-            extra = dict(image_token_id=ids("<image_soft_token>"), boi_token_id=ids("<start_of_image>"),
-                         eoi_token_id=ids("<end_of_image>"))
-            text.update(bos_token_id=ids("<bos>"), eos_token_id=ids("<eos>"), pad_token_id=ids("<pad>"))
-        vision = dict(p.vision, model_type="siglip_vision_model")
-        return Gemma3Config(text_config=text, vision_config=vision, **extra, **p.extra)
-    if p.kind == "llava_ov_1_5":
-        from transformers import LlavaOnevision15Config
-
-        extra = {}
-        if ids:
-            extra = dict(image_token_id=ids("<|image_pad|>"), video_token_id=ids("<|video_pad|>"),
-                         vision_start_token_id=ids("<|vision_start|>"), vision_end_token_id=ids("<|vision_end|>"))
-            text.update(bos_token_id=ids("<|endoftext|>"), eos_token_id=ids("<|im_end|>"),
-                        pad_token_id=ids("<|endoftext|>"))
-        return LlavaOnevision15Config(text_config=text, vision_config=dict(p.vision), **extra, **p.extra)
-    raise EdgevrError(f"unknown backbone kind {p.kind!r}")
-
-
-MODEL_CLASSES = {
-    "qwen2_5_vl": "Qwen2_5_VLForConditionalGeneration",
-    "gemma3": "Gemma3ForConditionalGeneration",
-    "llava_ov_1_5": "LlavaOnevision15ForConditionalGeneration",
-}
-MODEL_TYPES = {"qwen2_5_vl": "qwen2_5_vl", "gemma3": "gemma3", "llava_onevision1_5": "llava_ov_1_5"}
+    return _adapter(p.kind).build_config(text, dict(p.vision), dict(p.extra), ids)
 
 
 def _model_class(kind: str):
     import transformers
 
-    return getattr(transformers, MODEL_CLASSES[kind])
+    return getattr(transformers, _adapter(kind).model_class)
+
+
+def kind_of_model_type(model_type) -> str | None:
+    from edgevr.backbones import ADAPTERS
+
+    return next((k for k, a in ADAPTERS.items() if a.model_type == model_type), None)
 
 
 def _reinit_random(model, seed: int) -> None:
@@ -258,10 +184,12 @@ def load_checkpoint(path: str, dtype: str = "fp32"):
         model_type = json.loads(cfg_file.read_text()).get("model_type")
     except json.JSONDecodeError as e:
         raise EdgevrError(f"checkpoint {path}: config.json is not valid JSON ({e})") from None
-    if model_type not in MODEL_TYPES:
+    kind = kind_of_model_type(model_type)
+    if kind is None:
+        from edgevr.backbones import ADAPTERS
+
         raise EdgevrError(f"checkpoint {path}: model_type {model_type!r} is not supported "
-                          f"(supported: {', '.join(MODEL_TYPES)})")
-    kind = MODEL_TYPES[model_type]
+                          f"(supported: {', '.join(a.model_type for a in ADAPTERS.values())})")
     if not any(d.glob("*.safetensors")):
         raise EdgevrError(f"checkpoint {path} is incomplete: no *.safetensors weights")
     if not ((d / "tokenizer.json").is_file() or (d / "tokenizer_config.json").is_file()):
@@ -281,16 +209,7 @@ def load_checkpoint(path: str, dtype: str = "fp32"):
         elif tmpl_json.is_file():
             tok.chat_template = json.loads(tmpl_json.read_text())["chat_template"]
         else:
-            tok.chat_template = GEMMA_TEMPLATE if kind == "gemma3" else QWEN_TEMPLATE
-    settings = {}
+            tok.chat_template = _adapter(kind).chat_template
     pp = d / "preprocessor_config.json"
-    if pp.is_file():
-        pc = json.loads(pp.read_text())
-        if kind == "gemma3":
-            settings["size"] = pc.get("size", {}).get("height", 896)
-        else:
-            size = pc.get("size", {})
-            settings = dict(min_pixels=pc.get("min_pixels", size.get("shortest_edge", 56 * 56)),
-                            max_pixels=pc.get("max_pixels", size.get("longest_edge", 28 * 28 * 1280)),
-                            temporal_patch_size=pc.get("temporal_patch_size", 2 if kind == "qwen2_5_vl" else 1))
+    settings = _adapter(kind).image_settings(json.loads(pp.read_text()) if pp.is_file() else {})
     return model.eval(), tok, build_image_processor(kind, settings), kind

@@ -186,6 +186,42 @@ class Backbone:
         """Keyword arguments for the transformers model's own forward / generate (the reference path)."""
         raise NotImplementedError
 
+    # --- presets (edgevr.presets): how a tiny/small random model of this family is built ---------------------
+    model_class: str  # the transformers class name
+    model_type: str  # config.json's model_type
+    chat_template: str  # used when a checkpoint ships none
+    specials: list[str]
+
+    @classmethod
+    def byte_tokenizer(cls):
+        """A byte-level BPE tokenizer (256 byte tokens) with the family's special tokens."""
+        from tokenizers import Tokenizer, decoders, models, pre_tokenizers
+
+        vocab = {c: i for i, c in enumerate(sorted(pre_tokenizers.ByteLevel.alphabet()))}
+        tok = Tokenizer(models.BPE(vocab=vocab, merges=[]))
+        tok.pre_tokenizer = pre_tokenizers.ByteLevel(add_prefix_space=False)
+        tok.decoder = decoders.ByteLevel()
+        tok.add_special_tokens(cls.specials)
+        return tok
+
+    @classmethod
+    def build_tokenizer(cls):
+        raise NotImplementedError
+
+    @classmethod
+    def build_image_processor(cls, settings: dict):
+        raise NotImplementedError
+
+    @classmethod
+    def image_settings(cls, preprocessor_config: dict) -> dict:
+        """build_image_processor's settings from a checkpoint's preprocessor_config.json."""
+        raise NotImplementedError
+
+    @classmethod
+    def build_config(cls, text: dict, vision: dict, extra: dict, ids=None):
+        """The transformers config; ids(token) -> id when a tokenizer is known."""
+        raise NotImplementedError
+
     # --- export (edgevr.export) --------------------------------------------------------------------------------
     def vision_graph(self):
         """(module, input names, dynamic axes) of the vision graph: pixels + hint -> image embeddings."""

@@ -13,10 +13,57 @@ from edgevr import index
 from edgevr.backbones.base import Backbone, ImageInput
 
 
+GEMMA_TEMPLATE = (
+    "{{ bos_token }}{% for message in messages %}{% set role = 'model' if message['role'] == 'assistant' "
+    "else message['role'] %}<start_of_turn>{{ role }}\n{% if message['content'] is string %}"
+    "{{ message['content'] | trim }}{% else %}{% for item in message['content'] %}"
+    "{% if item['type'] == 'image' %}<start_of_image>{% elif item['type'] == 'text' %}{{ item['text'] | trim }}"
+    "{% endif %}{% endfor %}{% endif %}<end_of_turn>\n{% endfor %}"
+    "{% if add_generation_prompt %}<start_of_turn>model\n{% endif %}"
+)
+GEMMA_SPECIALS = ["<pad>", "<eos>", "<bos>", "<start_of_turn>", "<end_of_turn>", "<start_of_image>",
+                  "<end_of_image>", "<image_soft_token>"]
+
+
+
+
 class Gemma3Backbone(Backbone):
-    kind = "gemma3"
+    kind = model_type = "gemma3"
+    model_class = "Gemma3ForConditionalGeneration"
     slots = 1
     bidirectional_images = True
+    chat_template, specials = GEMMA_TEMPLATE, GEMMA_SPECIALS
+
+    @classmethod
+    def build_tokenizer(cls):
+        from transformers import PreTrainedTokenizerFast
+
+        return PreTrainedTokenizerFast(
+            tokenizer_object=cls.byte_tokenizer(), bos_token="<bos>", eos_token="<eos>", pad_token="<pad>",
+            chat_template=GEMMA_TEMPLATE,
+            extra_special_tokens=dict(boi_token="<start_of_image>", eoi_token="<end_of_image>",
+                                      image_token="<image_soft_token>"))
+
+    @classmethod
+    def build_image_processor(cls, settings):
+        from transformers.models.gemma3.image_processing_pil_gemma3 import Gemma3ImageProcessorPil
+
+        size = settings.get("size", 896)
+        return Gemma3ImageProcessorPil(size={"height": size, "width": size}, do_pan_and_scan=False)
+
+    @classmethod
+    def image_settings(cls, pc):
+        return {"size": pc["size"]["height"]} if "size" in pc else {}
+
+    @classmethod
+    def build_config(cls, text, vision, extra, ids=None):
+        from transformers import Gemma3Config
+
+        if ids:
+            extra = dict(extra, image_token_id=ids("<image_soft_token>"), boi_token_id=ids("<start_of_image>"),
+                         eoi_token_id=ids("<end_of_image>"))
+            text.update(bos_token_id=ids("<bos>"), eos_token_id=ids("<eos>"), pad_token_id=ids("<pad>"))
+        return Gemma3Config(text_config=text, vision_config=dict(vision, model_type="siglip_vision_model"), **extra)
 
     def __init__(self, *a, **kw):
         super().__init__(*a, **kw)

@@ -10,7 +10,9 @@ from edgevr.backbones.qwen_like import VISION_DYNAMIC, QwenLikeBackbone, vit_att
 
 
 class OneVision15Backbone(QwenLikeBackbone):
-    kind = "llava_ov_1_5"
+    kind, model_type = "llava_ov_1_5", "llava_onevision1_5"
+    model_class, config_class = "LlavaOnevision15ForConditionalGeneration", "LlavaOnevision15Config"
+    temporal_patch_size = 1
 
     def vision_graph(self):
         names = ["pixel_values", "hint", "vision_pos"]

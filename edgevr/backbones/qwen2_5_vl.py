@@ -9,7 +9,8 @@ from edgevr.backbones.qwen_like import VISION_DYNAMIC, QwenLikeBackbone, vit_att
 
 
 class QwenBackbone(QwenLikeBackbone):
-    kind = "qwen2_5_vl"
+    kind = model_type = "qwen2_5_vl"
+    model_class, config_class = "Qwen2_5_VLForConditionalGeneration", "Qwen2_5_VLConfig"
     mrope = True
 
     def positions(self, ids, mask, images):

@@ -10,6 +10,18 @@ from PIL import Image
 from edgevr import index
 from edgevr.backbones.base import Backbone, ImageInput
 
+QWEN_TEMPLATE = (
+    "{% for message in messages %}{% if loop.first and message['role'] != 'system' %}"
+    "<|im_start|>system\nYou are a helpful assistant.<|im_end|>\n{% endif %}"
+    "<|im_start|>{{ message['role'] }}\n{% if message['content'] is string %}{{ message['content'] }}"
+    "{% else %}{% for content in message['content'] %}{% if content['type'] == 'image' %}"
+    "<|vision_start|><|image_pad|><|vision_end|>{% elif content['type'] == 'text' %}{{ content['text'] }}"
+    "{% endif %}{% endfor %}{% endif %}<|im_end|>\n{% endfor %}"
+    "{% if add_generation_prompt %}<|im_start|>assistant\n{% endif %}"
+)
+QWEN_SPECIALS = ["<|endoftext|>", "<|im_start|>", "<|im_end|>", "<|vision_start|>", "<|vision_end|>",
+                 "<|image_pad|>", "<|video_pad|>"]
+
 VISION_DYNAMIC = {"pixel_values": {0: "patches"}, "hint": {0: "patches"}, "vision_pos": {0: "patches"},
                   "window_index": {0: "tokens"}, "reverse_index": {0: "tokens"},
                   "window_gather": {0: "windows", 1: "window_len"}, "window_valid": {0: "windows", 1: "window_len"},
@@ -19,6 +31,41 @@ VISION_DYNAMIC = {"pixel_values": {0: "patches"}, "hint": {0: "patches"}, "visio
 class QwenLikeBackbone(Backbone):
     placeholder = "<|vision_start|><|image_pad|><|vision_end|>"
     slots = 4
+    chat_template, specials = QWEN_TEMPLATE, QWEN_SPECIALS
+    temporal_patch_size = 2  # the image processor's default
+
+    @classmethod
+    def build_tokenizer(cls):
+        from transformers import PreTrainedTokenizerFast
+
+        return PreTrainedTokenizerFast(tokenizer_object=cls.byte_tokenizer(), eos_token="<|im_end|>",
+                                       pad_token="<|endoftext|>", chat_template=QWEN_TEMPLATE)
+
+    @classmethod
+    def build_image_processor(cls, settings):
+        from transformers.models.qwen2_vl.image_processing_pil_qwen2_vl import Qwen2VLImageProcessorPil
+
+        return Qwen2VLImageProcessorPil(min_pixels=settings.get("min_pixels", 56 * 56),
+                                        max_pixels=settings.get("max_pixels", 28 * 28 * 1280), patch_size=14,
+                                        temporal_patch_size=settings.get("temporal_patch_size", 2), merge_size=2)
+
+    @classmethod
+    def image_settings(cls, pc):
+        size = pc.get("size", {})
+        return dict(min_pixels=pc.get("min_pixels", size.get("shortest_edge", 56 * 56)),
+                    max_pixels=pc.get("max_pixels", size.get("longest_edge", 28 * 28 * 1280)),
+                    temporal_patch_size=pc.get("temporal_patch_size", cls.temporal_patch_size))
+
+    @classmethod
+    def build_config(cls, text, vision, extra, ids=None):
+        import transformers
+
+        if ids:
+            extra = dict(extra, image_token_id=ids("<|image_pad|>"), video_token_id=ids("<|video_pad|>"),
+                         vision_start_token_id=ids("<|vision_start|>"), vision_end_token_id=ids("<|vision_end|>"))
+            text.update(bos_token_id=ids("<|endoftext|>"), eos_token_id=ids("<|im_end|>"),
+                        pad_token_id=ids("<|endoftext|>"))
+        return getattr(transformers, cls.config_class)(text_config=text, vision_config=vision, **extra)
 
     def image_span(self, n_tokens: int) -> str:
         return "<|vision_start|>" + "<|image_pad|>" * n_tokens + "<|vision_end|>"
