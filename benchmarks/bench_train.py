@@ -28,11 +28,12 @@ os.environ.setdefault("TOKENIZERS_PARALLELISM", "false")
 import torch  # noqa: E402
 
 from edgevr.backbones import load_backbone  # noqa: E402
+from edgevr.cliargs import parse_size  # noqa: E402
 from edgevr.datasets import read_intentions, read_train  # noqa: E402
 from edgevr.loop import two_pass_loss  # noqa: E402
 from edgevr.reasoner import resolve_reasoner  # noqa: E402
 from edgevr.synth import write_dataset  # noqa: E402
-from edgevr.train import Examples, TrainConfig, eval_loss, mcq_accuracy, parse_size, train  # noqa: E402
+from edgevr.train import Examples, TrainConfig, eval_loss, mcq_accuracy, train  # noqa: E402
 
 
 @torch.no_grad()

@@ -9,26 +9,15 @@ import os
 import sys
 import warnings
 
+from edgevr.cliargs import add_model_args
 from edgevr.errors import EdgevrError
 
 # Sub-command -> the module that adds it with add_parser(subparsers). Only the chosen command's module is
 # imported (train/export pull in torch; `edgevr run --backend onnx` and `--help` should not wait for it).
-COMMANDS = {"bench": "edgevr.bench", "train": "edgevr.train", "sweep": "edgevr.train", "merge": "edgevr.train",
-            "eval": "edgevr.evaluate", "ablate": "edgevr.evaluate", "report": "edgevr.evaluate",
-            "export": "edgevr.export", "data": "edgevr.synth", "serve": "edgevr.serve",
+COMMANDS = {"bench": "edgevr.bench", "train": "edgevr.train.cli", "sweep": "edgevr.train.cli",
+            "merge": "edgevr.train.cli", "eval": "edgevr.evaluate", "ablate": "edgevr.evaluate",
+            "report": "edgevr.evaluate", "export": "edgevr.export", "data": "edgevr.synth", "serve": "edgevr.serve",
             "dora-node": "edgevr.dora_node"}
-
-
-def add_model_args(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--model", default="tiny-qwen2.5-vl", help="a preset name or a local checkpoint directory")
-    p.add_argument("--reasoner", default="random:0",
-                   help="a trained reasoner directory, random:SEED (seeded, non-zero hint), init, or none")
-    p.add_argument("--order", default="image_first", choices=["image_first", "prompt_first"])
-    p.add_argument("--ablation", default=None, choices=["duplicate_image", "no_original", "no_mlp"])
-    p.add_argument("--dtype", default="fp32", choices=["fp32", "bf16"])
-    p.add_argument("--quant", default="none", choices=["none", "bnb-int8", "bnb-nf4"],
-                   help="bitsandbytes weights for the torch backend")
-    p.add_argument("--seed", type=int, default=0, help="weight seed of a preset")
 
 
 def add_run_parser(sub) -> None:

@@ -20,8 +20,11 @@ from edgevr.cli import main as cli_main
 from edgevr.datasets import read_train
 from edgevr.errors import EdgevrError
 from edgevr.reasoner import resolve_reasoner
-from edgevr.train import (Dist, Examples, TrainConfig, accumulate, build_model, global_batch, shard, train,
-                          train_model)
+from edgevr.train import Examples, TrainConfig, train, train_model
+from edgevr.train.data import global_batch, shard
+from edgevr.train.distributed import Dist
+from edgevr.train.model import build_model
+from edgevr.train.trainer import accumulate
 
 ROOT = Path(__file__).resolve().parents[1]
 MODEL = "tiny-qwen2.5-vl"

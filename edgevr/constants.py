@@ -1,0 +1,20 @@
+"""Names shared by the CLI, the runtimes, the trainer and the evaluation, defined once.
+
+The loop's orders and ablations belong to the sequence contract (edgevr.sequence) and are re-exported here;
+the navigation step sizes belong to the simulator (edgevr.navsim.STEP_M, TURN_DEG). Torch-free.
+"""
+
+from edgevr.sequence import ABLATIONS, ORDERS
+
+MODES = ("baseline", "naive", "loop", "adaptive")
+DTYPES = ("fp32", "bf16")
+BACKENDS = ("torch", "onnx")
+TORCH_QUANTS = ("none", "bnb-int8", "bnb-nf4")  # bitsandbytes weights for the torch backend
+
+ACTIONS = ("stay", "forward", "left", "right")  # navigation: the simulator's steps and the replies we parse
+
+# The evaluation tasks and the summary key of each one's headline metric.
+TASK_METRICS = {"intentions": "accuracy", "mementos": "mean_judge_score", "navigation": "mean_final_distance"}
+TASKS = tuple(TASK_METRICS)
+
+__all__ = ["ABLATIONS", "ACTIONS", "BACKENDS", "DTYPES", "MODES", "ORDERS", "TASKS", "TASK_METRICS", "TORCH_QUANTS"]

@@ -1,0 +1,57 @@
+"""What is trained: the reasoner (stage 1) and the LLM's LoRA adapters (stage 2); the backbone stays frozen."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+
+from edgevr.errors import EdgevrError
+from edgevr.train.config import TrainConfig
+from edgevr.train.distributed import Dist, broadcast_params
+
+
+@dataclass
+class Trainable:
+    bb: object
+    reasoner: torch.nn.Module
+    lora: bool
+
+    def named(self) -> dict[str, torch.nn.Parameter]:
+        out = {f"reasoner.{k}": p for k, p in self.reasoner.named_parameters()}
+        if self.lora:
+            out.update({f"lora.{k}": p for k, p in self.bb.model.named_parameters() if "lora_" in k})
+        return out
+
+    def params(self) -> list[torch.nn.Parameter]:
+        return list(self.named().values())
+
+
+def build_model(cfg: TrainConfig, d: Dist) -> Trainable:
+    from edgevr.backbones import load_backbone
+    from edgevr.reasoner import VisualReasoner
+
+    bb = load_backbone(cfg.model, dtype=cfg.dtype, seed=cfg.model_seed)
+    torch.manual_seed(cfg.seed)
+    reasoner = VisualReasoner.for_backbone(bb, dropout=cfg.reasoner_dropout, order=cfg.order)
+    if cfg.stage == 2:
+        torch.manual_seed(cfg.seed + 1)
+        bb.add_lora(rank=cfg.lora_rank, alpha=cfg.lora_alpha, dropout=cfg.lora_dropout)
+        # peft re-derives its adapters' train/eval mode from the wrapped layer's whenever the adapter is
+        # re-enabled (after pass 2), so LoRA dropout only trains with the model in train mode (as in peft's
+        # own recipes; the backbones' attention dropout is 0)
+        bb.model.train()
+    elif cfg.stage != 1:
+        raise EdgevrError(f"--stage must be 1 or 2, got {cfg.stage}")
+    bb.model.to(d.device)
+    reasoner.to(d.device).train()
+    t = Trainable(bb, reasoner, cfg.stage == 2)
+    broadcast_params(t.params(), d)
+    return t
+
+
+def autocast(cfg: TrainConfig, device: torch.device):
+    if cfg.amp not in ("auto", "bf16", "off"):
+        raise EdgevrError(f"--amp must be auto, bf16 or off, got {cfg.amp!r}")
+    use = cfg.amp == "bf16" or (cfg.amp == "auto" and device.type == "cuda" and torch.cuda.is_bf16_supported())
+    return torch.autocast(device.type, dtype=torch.bfloat16, enabled=use)

@@ -1,0 +1,161 @@
+"""`edgevr train`: Algorithm 1 of the paper.
+
+Per optimizer step: a deterministic global batch of batch_size * grad_accum * world_size samples, sharded over
+ranks; each micro-batch goes through edgevr.loop.two_pass_loss (the one definition of the loop) with
+reduction="sum" and is divided by the answer-token count of the whole global batch, so any split of the same
+global batch (micro-batches, ranks) gives the same gradient. The run writes OUT/metrics.jsonl,
+OUT/checkpoints/ (edgevr.train.checkpoint), OUT/reasoner/ and OUT/summary.json; --resume continues from the
+newest checkpoint exactly.
+"""
+
+from __future__ import annotations
+
+import math
+import sys
+import time
+from dataclasses import asdict
+from pathlib import Path
+
+import torch
+
+from edgevr.errors import EdgevrError
+from edgevr.files import write_json
+from edgevr.train.checkpoint import checkpoints, load_checkpoint, save_checkpoint, save_reasoner_dir
+from edgevr.train.config import TrainConfig
+from edgevr.train.data import Examples, global_batch, resolve_data, shard
+from edgevr.train.distributed import Dist, all_reduce_grads, rank_divergence, setup_dist
+from edgevr.train.metrics import append_metrics, eval_loss, mcq_accuracy, truncate_metrics
+from edgevr.train.model import Trainable, autocast, build_model
+
+
+def train(cfg: TrainConfig) -> dict:
+    """Runs (or resumes) one training run; returns the summary also written to OUT/summary.json."""
+    return train_model(cfg)[0]
+
+
+def accumulate(t: Trainable, ex: Examples, micro_batches: list[list[int]], total_tokens: int, amp) -> tuple:
+    """Backward of every micro-batch's summed token loss / total_tokens (the whole global batch's answer
+    tokens), so the accumulated .grad is the gradient of the global batch's mean token loss, whatever the
+    split. Returns (summed loss, hint norms, patch norms)."""
+    from edgevr.loop import two_pass_loss
+
+    loss_sum, hint, patch = torch.zeros((), dtype=torch.float64, device="cpu"), [], []
+    for mb in micro_batches:
+        images, plans, answers = ex.batch(mb)
+        with amp:
+            loss, st = two_pass_loss(t.bb, t.reasoner, images, plans, answers, reduction="sum")
+        expected = sum(ex.n_tokens(i) for i in mb)
+        if st["n_tokens"] != expected:  # the normaliser must count exactly what the loss sums
+            raise EdgevrError(f"{st['n_tokens']} answer tokens in the loss, expected {expected}")
+        (loss / total_tokens).backward()
+        loss_sum += loss.detach().double().cpu()
+        if "hint_norm" in st:
+            hint.append(st["hint_norm"])
+            patch.append(st["patch_norm"])
+    return loss_sum, hint, patch
+
+
+def _mean(xs: list[float]) -> float:
+    return sum(xs) / len(xs) if xs else 0.0
+
+
+def train_model(cfg: TrainConfig) -> tuple[dict, Trainable]:
+    """train(), also returning the trained model (backbone, reasoner, LoRA) in memory."""
+    from tqdm import tqdm
+    from transformers import get_cosine_schedule_with_warmup
+
+    from edgevr.datasets import read_train_files
+
+    d = setup_dist()
+    if d.device.type == "cuda":
+        torch.set_default_device(d.device)
+    out = Path(cfg.out)
+    if d.main:
+        out.mkdir(parents=True, exist_ok=True)
+    d.barrier()
+    paths, val_path = resolve_data(cfg, d)
+    loaded = read_train_files(paths, image_root=cfg.image_root, skip_bad=cfg.skip_bad)
+    if loaded.skipped and d.main:
+        print(f"edgevr train: skipped {loaded.skipped} bad rows", file=sys.stderr)
+    t = build_model(cfg, d)
+    ex = Examples(t.bb, loaded.records, cfg, d.device)
+    gbs = cfg.batch_size * cfg.grad_accum * d.world
+    steps = cfg.steps or max(1, math.ceil(cfg.epochs * len(ex) / gbs))
+    warmup = int(cfg.warmup) if cfg.warmup >= 1 else int(cfg.warmup * steps)
+    params = t.params()
+    opt = torch.optim.AdamW(params, lr=cfg.lr, weight_decay=cfg.weight_decay)
+    sched = get_cosine_schedule_with_warmup(opt, warmup, steps)
+    start = 0
+    ckpts = checkpoints(cfg.out)
+    if cfg.resume and ckpts:
+        start = load_checkpoint(ckpts[-1], cfg, d, t, opt, sched)
+    else:
+        if cfg.resume and d.main:
+            print(f"edgevr train: --resume: no checkpoint in {out / 'checkpoints'}, starting fresh", file=sys.stderr)
+        torch.manual_seed(cfg.seed + 1000 * (d.rank + 1))  # dropout streams: per rank, fixed by the seed
+    metrics = out / "metrics.jsonl"
+    if d.main:
+        if start:
+            truncate_metrics(metrics, start)
+        elif metrics.exists():
+            metrics.unlink()
+    amp = autocast(cfg, d.device)
+
+    bar = tqdm(total=steps, initial=start, desc=f"train stage {cfg.stage}", disable=not (d.main and cfg.progress),
+               dynamic_ncols=True)
+    warned, last, t0 = False, {}, time.time()
+    for step in range(start, steps):
+        batch = global_batch(step, len(ex), gbs, cfg.seed)
+        total_tokens = sum(ex.n_tokens(i) for i in batch)
+        loss_sum, hint, patch = accumulate(t, ex, shard(batch, d, cfg.batch_size, cfg.grad_accum), total_tokens, amp)
+        loss_sum = all_reduce_grads(params, loss_sum, d)
+        grad_norm = float(torch.nn.utils.clip_grad_norm_(params, cfg.max_grad_norm))
+        lr = sched.get_last_lr()[0]
+        opt.step()
+        sched.step()
+        opt.zero_grad(set_to_none=True)
+        loss_val = float(loss_sum) / total_tokens
+        h, pn = _mean(hint), _mean(patch)
+        ratio = h / pn if pn else 0.0
+        last = dict(step=step + 1, loss=loss_val, lr=lr, hint_ratio=ratio, hint_norm=h, patch_norm=pn,
+                    grad_norm=grad_norm, tokens=total_tokens, samples=(step + 1) * gbs,
+                    epoch=(step + 1) * gbs / len(ex), time_s=round(time.time() - t0, 3))
+        if d.main and ((step + 1) % cfg.log_every == 0 or step + 1 == steps):
+            append_metrics(metrics, last)
+        if ratio > cfg.hint_warn and not warned and d.main:
+            tqdm.write(f"edgevr train: warning: step {step + 1}: hint/patch norm ratio {ratio:.2f} > "
+                       f"{cfg.hint_warn}: the hint dwarfs the patch embeddings and the model may learn a "
+                       f"shortcut (lower --lr or check the data)", file=sys.stderr)
+        warned = ratio > cfg.hint_warn
+        bar.set_postfix(loss=f"{loss_val:.4f}", lr=f"{lr:.2e}", ratio=f"{ratio:.3f}", refresh=False)
+        bar.update(1)
+        if cfg.save_every and (step + 1) % cfg.save_every == 0 and step + 1 < steps:
+            save_checkpoint(cfg, d, t, opt, sched, step + 1)
+    bar.close()
+    if steps > start:
+        save_checkpoint(cfg, d, t, opt, sched, steps)
+    summary = dict(out=str(out), steps=steps, final=last, skipped_rows=loaded.skipped, world_size=d.world,
+                   global_batch=gbs, rank_max_abs_diff=rank_divergence(t.params(), d))
+    if d.main:
+        summary.update(validate(cfg, t, val_path, d, amp))
+        info = dict(model=cfg.model, model_seed=cfg.model_seed, stage=cfg.stage, config=asdict(cfg),
+                    **{k: v for k, v in summary.items() if k != "final"})
+        save_reasoner_dir(t, out / "reasoner", info)
+        write_json(out / "summary.json", summary)
+    d.barrier()
+    return summary, t
+
+
+def validate(cfg: TrainConfig, t: Trainable, val_path: str | None, d: Dist, amp) -> dict:
+    """val_loss (and val_mcq_acc with --mcq-eval) on the validation file, when there is one."""
+    from edgevr.datasets import read_train_files
+
+    if not (val_path and Path(val_path).is_file()):
+        return {}
+    vex = Examples(t.bb, read_train_files([val_path], image_root=cfg.image_root, skip_bad=cfg.skip_bad).records,
+                   cfg, d.device)
+    res = {"val_loss": eval_loss(t.bb, t.reasoner, vex, cfg.batch_size, max_batches=cfg.val_batches, amp=amp)}
+    if cfg.mcq_eval:
+        res["val_mcq_acc"] = mcq_accuracy(t.bb, t.reasoner, val_path, cfg.mcq_eval, cfg.image_height,
+                                          order=cfg.order)
+    return res
