@@ -15,8 +15,8 @@ from edgevr.errors import EdgevrError
 # Sub-command -> the module that adds it with add_parser(subparsers). Only the chosen command's module is
 # imported (train/export pull in torch; `edgevr run --backend onnx` and `--help` should not wait for it).
 COMMANDS = {"bench": "edgevr.bench", "train": "edgevr.train.cli", "sweep": "edgevr.train.cli",
-            "merge": "edgevr.train.cli", "eval": "edgevr.evaluate", "ablate": "edgevr.evaluate",
-            "report": "edgevr.evaluate", "export": "edgevr.export", "data": "edgevr.synth", "serve": "edgevr.serve",
+            "merge": "edgevr.train.cli", "eval": "edgevr.eval.cli", "ablate": "edgevr.ablate",
+            "report": "edgevr.report", "export": "edgevr.export", "data": "edgevr.synth", "serve": "edgevr.serve",
             "dora-node": "edgevr.dora_node"}
 
 

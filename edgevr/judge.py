@@ -2,7 +2,8 @@
 
 Two scorers:
   - an LLM judge (the paper's LLM-as-judge protocol): the judge model reads both descriptions
-    and replies with a 1-5 score; HttpJudge talks to any OpenAI-compatible server.
+    and replies with a 1-5 score; HttpJudge talks to any OpenAI-compatible server, LocalJudge
+    runs any model edgevr can load. Both have complete(prompt) -> reply and score(prediction, reference).
   - overlap_score, a deterministic ROUGE-L F1 for offline runs. It is a text overlap
     (not the paper's metric) and must be reported as such.
 """
@@ -12,7 +13,6 @@ import re
 import urllib.error
 import urllib.request
 from dataclasses import dataclass
-from typing import Protocol
 
 from edgevr.answers import parse_judge_score
 from edgevr.errors import EdgevrError
@@ -40,10 +40,6 @@ Model description:
 {prediction}
 
 Reply with one line in the form "Score: N" where N is an integer from 1 to 5."""
-
-
-class Judge(Protocol):
-    def score(self, prediction: str, reference: str) -> int | None: ...
 
 
 def build_judge_prompt(prediction: str, reference: str) -> str:
@@ -121,6 +117,36 @@ class HttpJudge:
             return json.loads(raw)["choices"][0]["message"]["content"] or ""
         except (ValueError, KeyError, IndexError, TypeError):
             raise EdgevrError(f"judge {endpoint}: response is not a chat completion: {raw[:200]!r}") from None
+
+    def score(self, prediction: str, reference: str) -> int | None:
+        return parse_judge_score(self.complete(build_judge_prompt(prediction, reference)))
+
+
+BLANK_SIDE = 56  # the smallest image every preset's processor accepts without upscaling tricks
+
+
+@dataclass
+class LocalJudge:
+    """The judge prompt answered by any model edgevr can load, in baseline mode (one greedy pass, no reasoner).
+    The runtime's prompts always carry one image, so the judge gets a blank mid-grey square and is told to
+    ignore it; everything it needs is in the text. `engine` is anything with edgevr's answer()."""
+
+    engine: object
+    name: str = ""
+    max_new_tokens: int = 16
+
+    @classmethod
+    def load(cls, model: str, dtype: str = "fp32", seed: int = 0) -> "LocalJudge":
+        from edgevr.runtime import Engine
+
+        return cls(Engine.load(model, reasoner=None, dtype=dtype, seed=seed), name=model)
+
+    def complete(self, prompt: str) -> str:
+        from PIL import Image
+
+        blank = Image.new("RGB", (BLANK_SIDE, BLANK_SIDE), (128, 128, 128))
+        text = f"{JUDGE_SYSTEM} The image is blank: ignore it.\n\n{prompt}"
+        return self.engine.answer(blank, text, mode="baseline", max_new_tokens=self.max_new_tokens).answer
 
     def score(self, prediction: str, reference: str) -> int | None:
         return parse_judge_score(self.complete(build_judge_prompt(prediction, reference)))

@@ -8,8 +8,10 @@ import pytest
 from PIL import Image
 from test_judge import _Server
 
-from edgevr.evaluate import EvalConfig, LocalJudge, run_eval, synthetic_intentions
-from edgevr.judge import overlap_score
+from edgevr.constants import TASKS
+from edgevr.eval import EvalConfig, run_eval, synthetic_intentions
+from edgevr.eval.runner import REGISTRY
+from edgevr.judge import LocalJudge, overlap_score
 from edgevr.loop import Result
 from edgevr.navsim import NavSim, make_episodes
 from edgevr.synth import write_dataset
@@ -45,6 +47,15 @@ def records(run_dir):
 def write_jsonl(path, rows):
     path.write_text("".join((r if isinstance(r, str) else json.dumps(r)) + "\n" for r in rows))
     return path
+
+
+def test_every_task_is_registered_and_reports_its_headline_metric(tmp_path):
+    from edgevr.constants import TASK_METRICS
+
+    assert tuple(REGISTRY) == TASKS
+    cfg = EvalConfig("navigation", episodes=1, max_steps=1, size=(32, 24), out=str(tmp_path))
+    s = run_eval(cfg, engine=Scripted(lambda p, i: '{"action": "stay"}'), progress=False)
+    assert s[TASK_METRICS["navigation"]] == s["mean_final_distance"]
 
 
 # --- intentions --------------------------------------------------------------------------------------------
@@ -251,6 +262,13 @@ def test_navigation_end_to_end(cli, tmp_path):
     for r in recs:
         assert 1 <= r["steps_run"] <= 3 and '{"action": "forward"}' in r["prompt"]
         assert all({"raw", "action", "moved"} <= set(st) for st in r["steps"])
+
+
+def test_the_navigation_prompt_states_the_simulators_step_sizes():
+    from edgevr.eval.navigation import PROMPT
+    from edgevr.navsim import STEP_M, TURN_DEG
+
+    assert f"moves {STEP_M:g} m ahead" in PROMPT and f"turn {TURN_DEG:g} degrees" in PROMPT
 
 
 def _nav(tmp_path, reply, name, max_steps=4):

@@ -7,7 +7,7 @@ from dataclasses import replace
 import pytest
 from test_eval import INTENTIONS, SMALL, Scripted, cli, records  # noqa: F401  (cli is a fixture)
 
-from edgevr.evaluate import EvalConfig, run_eval
+from edgevr.eval import EvalConfig, run_eval
 from edgevr.report import ROWS
 
 BENCH = {

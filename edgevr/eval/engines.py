@@ -1,0 +1,43 @@
+"""The engine an evaluation answers with: anything with answer(pil, prompt, mode, tau, max_new_tokens) -> Result
+(the torch runtime's Engine, or the deploy runtime's DeployEngine for --backend onnx)."""
+
+from __future__ import annotations
+
+from edgevr.errors import EdgevrError
+from edgevr.eval.config import EvalConfig
+
+
+def torch_engine(cfg: EvalConfig, bb=None):
+    """An Engine for cfg; pass bb to share one loaded backbone between several configs (edgevr ablate)."""
+    from edgevr.backbones import load_backbone
+    from edgevr.reasoner import resolve_reasoner
+    from edgevr.runtime import Engine
+
+    if bb is None:
+        bb = load_backbone(cfg.model, dtype=cfg.dtype, seed=cfg.seed, quant=cfg.quant)
+    spec = cfg.reasoner if cfg.uses_reasoner else None
+    return Engine(bb, resolve_reasoner(spec, bb, no_mlp=cfg.ablation == "no_mlp"), cfg.order, cfg.ablation)
+
+
+def adopt_artifact_layout(cfg: EvalConfig) -> None:
+    """An artifact has its order and ablation built in: the run takes them (and refuses other explicit ones)."""
+    from edgevr.deploy import load_manifest
+
+    m = load_manifest(cfg.artifact, check_hashes=False)
+    order, ablation = m.get("order", "image_first"), m.get("ablation")
+    if (cfg.order != "image_first" and cfg.order != order) or (cfg.ablation and cfg.ablation != ablation):
+        raise EdgevrError(f"{cfg.artifact} was exported with order {order}, ablation {ablation}; re-export it for "
+                          f"order {cfg.order}, ablation {cfg.ablation}")
+    cfg.order, cfg.ablation = order, ablation
+
+
+def load_engine(cfg: EvalConfig):
+    if cfg.backend == "onnx":
+        try:
+            from edgevr.deploy import DeployEngine
+        except ModuleNotFoundError as e:
+            if e.name != "edgevr.deploy":
+                raise
+            raise EdgevrError("--backend onnx: edgevr.deploy is not part of this install") from None
+        return DeployEngine(cfg.artifact)
+    return torch_engine(cfg)

@@ -1,0 +1,65 @@
+"""intentions: 4-option multiple choice over a social scene. Accuracy; unparsed replies are counted apart;
+per-behaviour accuracy when rows carry a `label`."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+from edgevr.answers import parse_choice
+from edgevr.eval.config import EvalConfig
+from edgevr.eval.synthetic import synthetic_intentions
+from edgevr.eval.task import Context, Item, line_id, per_sample_latency, result_fields, sample_image, timed_answer
+
+
+class Intentions:
+    name = "intentions"
+    unit = "sample"
+    synthetic_n = 1000  # scenes generated; the test split (10%) is evaluated
+    size = (640, 360)
+
+    def check(self, cfg: EvalConfig) -> None:
+        pass
+
+    def items(self, cfg: EvalConfig, out: Path) -> tuple[list[Item], int]:
+        from edgevr.datasets import read_intentions
+
+        path = cfg.data
+        if cfg.data == "synthetic":
+            path = synthetic_intentions(out / "data", cfg.synthetic_n or self.synthetic_n, cfg.data_seed,
+                                        cfg.size or self.size, cfg.limit)
+        loaded = read_intentions(path, skip_bad=cfg.skip_bad)
+        return [Item(line_id(r.source_line), r) for r in loaded], loaded.skipped
+
+    def setup(self, ctx: Context, judge=None) -> None:
+        pass
+
+    def run(self, ctx: Context, item: Item) -> dict:
+        from edgevr.synth import format_mcq
+
+        r = item.data
+        image = sample_image(r.image_path, r.source_line)
+        prompt = format_mcq(r.question, r.options)
+        res, ms = timed_answer(ctx, image, prompt)
+        parsed = parse_choice(res.answer, r.options)
+        return {"id": item.id, "source": r.source_line, "image": str(r.image_path), "prompt": prompt,
+                "raw": res.answer, "parsed": parsed, "parsed_letter": None if parsed is None else chr(65 + parsed),
+                "answer": r.answer, "correct": parsed == r.answer, "label": r.label, **result_fields(res, ms)}
+
+    def summarize(self, cfg: EvalConfig, good: list[dict]) -> dict:
+        s = {"correct": sum(r["correct"] for r in good)}
+        s["accuracy"] = s["correct"] / len(good) if good else None
+        s["unparsed"] = sum(r["parsed"] is None for r in good)
+        labels = sorted({r["label"] for r in good if r.get("label")})
+        if labels:
+            s["per_label"] = {}
+            for lab in labels:
+                mine = [r for r in good if r.get("label") == lab]
+                s["per_label"][lab] = {"n": len(mine), "accuracy": sum(r["correct"] for r in mine) / len(mine),
+                                       "unparsed": sum(r["parsed"] is None for r in mine)}
+        return s | per_sample_latency(good)
+
+    def describe(self, s: dict) -> str:
+        return f"unparsed={s['unparsed']}"
+
+
+TASK = Intentions()

@@ -1,0 +1,102 @@
+"""mementos: a sequence of frames -> an open description, scored 1-5 by a judge (`--judge-model`: a local model
+run through edgevr; `--judge-url`: an OpenAI-compatible server) and always by a deterministic text overlap
+(ROUGE-L F1, labelled as not the paper's metric). The frames are composed into one grid image."""
+
+from __future__ import annotations
+
+import math
+import os
+from pathlib import Path
+
+from edgevr.answers import parse_judge_score
+from edgevr.errors import EdgevrError
+from edgevr.eval.config import EvalConfig
+from edgevr.eval.synthetic import synthetic_mementos
+from edgevr.eval.task import (Context, Item, line_id, mean, per_sample_latency, result_fields, sample_image,
+                              timed_answer)
+from edgevr.judge import OVERLAP_METRIC, HttpJudge, LocalJudge, build_judge_prompt, overlap_score
+
+PROMPT = ("These are {n} frames from a robot's camera, in order from left to right and top to bottom. "
+          "Describe what happens in the sequence.")
+
+
+def compose_grid(frames, gap: int = 4):
+    """Frames (resized to the first one's size) in a near-square grid, row-major, on white."""
+    from PIL import Image
+
+    w, h = frames[0].size
+    cols = math.ceil(math.sqrt(len(frames)))
+    rows = math.ceil(len(frames) / cols)
+    grid = Image.new("RGB", (cols * w + (cols - 1) * gap, rows * h + (rows - 1) * gap), (255, 255, 255))
+    for k, f in enumerate(frames):
+        f = f if f.size == (w, h) else f.resize((w, h))
+        grid.paste(f, ((k % cols) * (w + gap), (k // cols) * (h + gap)))
+    return grid
+
+
+def load_judge(cfg: EvalConfig):
+    if cfg.judge_model:
+        return LocalJudge.load(cfg.judge_model, dtype=cfg.dtype)
+    if cfg.judge_url:
+        return HttpJudge(cfg.judge_url, cfg.judge_name, api_key=os.environ.get("EDGEVR_JUDGE_API_KEY"))
+    return None
+
+
+def judge_label(cfg: EvalConfig) -> str | None:
+    if cfg.judge_model:
+        return f"local:{cfg.judge_model}"
+    if cfg.judge_url:
+        return f"http:{cfg.judge_url} ({cfg.judge_name})"
+    return None
+
+
+class Mementos:
+    name = "mementos"
+    unit = "sample"
+    synthetic_n = 100  # sequences
+    size = (320, 240)
+
+    def check(self, cfg: EvalConfig) -> None:
+        if cfg.frames == "multi":
+            raise EdgevrError("--frames multi: the runtime takes one image per prompt today; use --frames grid")
+        if cfg.judge_model and cfg.judge_url:
+            raise EdgevrError("pass one judge: --judge-model or --judge-url")
+
+    def items(self, cfg: EvalConfig, out: Path) -> tuple[list[Item], int]:
+        from edgevr.datasets import read_mementos
+
+        path = cfg.data
+        if cfg.data == "synthetic":
+            path = synthetic_mementos(out / "data", cfg.synthetic_n or self.synthetic_n, cfg.data_seed,
+                                      cfg.size or self.size, cfg.limit)
+        loaded = read_mementos(path, skip_bad=cfg.skip_bad)
+        return [Item(line_id(r.source_line), r) for r in loaded], loaded.skipped
+
+    def setup(self, ctx: Context, judge=None) -> None:
+        ctx.judge = judge if judge is not None else load_judge(ctx.cfg)
+
+    def run(self, ctx: Context, item: Item) -> dict:
+        r = item.data
+        grid = compose_grid([sample_image(p, r.source_line) for p in r.image_paths])
+        prompt = PROMPT.format(n=len(r.image_paths))
+        res, ms = timed_answer(ctx, grid, prompt)
+        rec = {"id": item.id, "source": r.source_line, "images": [str(p) for p in r.image_paths], "prompt": prompt,
+               "raw": res.answer, "label": r.description, "overlap": overlap_score(res.answer, r.description),
+               "judge_reply": None, "judge_score": None, **result_fields(res, ms)}
+        if ctx.judge is not None:
+            rec["judge_reply"] = ctx.judge.complete(build_judge_prompt(res.answer, r.description))
+            rec["judge_score"] = parse_judge_score(rec["judge_reply"])
+        return rec
+
+    def summarize(self, cfg: EvalConfig, good: list[dict]) -> dict:
+        scores = [r["judge_score"] for r in good if r["judge_score"] is not None]
+        return {"judge": judge_label(cfg), "mean_judge_score": mean(scores), "judge_scored": len(scores),
+                "judge_unparsed": len(good) - len(scores) if cfg.judge_model or cfg.judge_url else 0,
+                "mean_overlap": mean(r["overlap"] for r in good), "overlap_metric": OVERLAP_METRIC,
+                **per_sample_latency(good)}
+
+    def describe(self, s: dict) -> str:
+        return f"mean_overlap={s['mean_overlap']:.4f} (text overlap, not the paper's metric)"
+
+
+TASK = Mementos()

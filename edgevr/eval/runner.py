@@ -1,0 +1,108 @@
+"""Runs (or continues) one evaluation: items from the task, one record per item into records.jsonl, the
+summary over this run's records into summary.json."""
+
+from __future__ import annotations
+
+import json
+import sys
+from pathlib import Path
+
+from edgevr.constants import TASK_METRICS, TASKS
+from edgevr.errors import EdgevrError
+from edgevr.eval import intentions, mementos, navigation
+from edgevr.eval.config import EvalConfig, default_out
+from edgevr.eval.engines import adopt_artifact_layout, load_engine
+from edgevr.eval.records import append_record, check_resume, read_records, write_config
+from edgevr.eval.task import BadSample, Context, Task
+
+REGISTRY: dict[str, Task] = {t.name: t for t in (intentions.TASK, mementos.TASK, navigation.TASK)}  # = TASKS
+
+
+def check_config(cfg: EvalConfig) -> None:
+    if cfg.task not in REGISTRY:
+        raise EdgevrError(f"unknown task {cfg.task!r}; use one of {', '.join(TASKS)}")
+    if cfg.limit is not None and cfg.limit < 1:
+        raise EdgevrError(f"--limit must be >= 1, got {cfg.limit}")
+    if cfg.max_new_tokens < 1:
+        raise EdgevrError(f"--max-new-tokens must be >= 1, got {cfg.max_new_tokens}")
+    if cfg.backend == "onnx" and not cfg.artifact:
+        raise EdgevrError("--backend onnx needs --artifact DIR (an `edgevr export` artifact)")
+    REGISTRY[cfg.task].check(cfg)
+
+
+def summarize(cfg: EvalConfig, records: list[dict]) -> dict:
+    good = [r for r in records if not r.get("bad")]
+    return {"task": cfg.task, "n": len(good), "bad": len(records) - len(good)} | \
+        REGISTRY[cfg.task].summarize(cfg, good)
+
+
+def _make_out(cfg: EvalConfig) -> Path:
+    out = Path(cfg.out or default_out(cfg))
+    cfg.out = str(out)
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+    except OSError as e:
+        raise EdgevrError(f"cannot create {out}: {e.strerror}") from None
+    return out
+
+
+def run_eval(cfg: EvalConfig, resume: bool = False, engine=None, judge=None, json_path=None,
+             progress: bool = True) -> dict:
+    """Runs (or continues) one evaluation and returns its summary. engine/judge replace the loaded ones."""
+    from tqdm import tqdm
+
+    check_config(cfg)
+    task = REGISTRY[cfg.task]
+    if cfg.backend == "onnx":
+        adopt_artifact_layout(cfg)
+    out = _make_out(cfg)
+    if resume:
+        check_resume(out, cfg)
+    items, skipped = task.items(cfg, out)
+    if cfg.limit is not None:
+        items = items[:cfg.limit]
+    rec_path = out / "records.jsonl"
+    done = read_records(rec_path) if resume else {}
+    if not resume:
+        rec_path.write_text("")
+    write_config(out, cfg)
+    todo = [it for it in items if it.id not in done]
+    if todo:
+        ctx = Context(cfg, engine if engine is not None else load_engine(cfg))
+        task.setup(ctx, judge)
+        bar = tqdm(todo, desc=f"{cfg.task} {cfg.mode}", unit=task.unit, disable=not progress or None,
+                   file=sys.stderr)
+        try:
+            with open(rec_path, "a", encoding="utf-8") as fh:
+                for it in bar:
+                    try:
+                        rec = task.run(ctx, it)
+                    except BadSample as e:
+                        if not cfg.skip_bad:
+                            raise EdgevrError(str(e)) from None
+                        rec = {"id": it.id, "bad": str(e)}
+                    append_record(fh, rec)
+                    done[it.id] = rec
+        except KeyboardInterrupt:
+            print(f"edgevr: {len(done)} records kept in {rec_path}; --resume continues", file=sys.stderr)
+            raise
+    summary = summarize(cfg, [done[it.id] for it in items if it.id in done])
+    summary["skipped"] = skipped + summary.pop("bad")
+    summary.update(model=cfg.model if cfg.backend == "torch" else cfg.artifact, backend=cfg.backend,
+                   reasoner=(cfg.reasoner if cfg.backend == "torch" else "artifact") if cfg.uses_reasoner else None,
+                   mode=cfg.mode, tau=cfg.tau if cfg.mode == "adaptive" else None, order=cfg.order,
+                   ablation=cfg.ablation, data=cfg.data, limit=cfg.limit, records=str(rec_path))
+    text = json.dumps(summary, indent=2) + "\n"
+    (out / "summary.json").write_text(text)
+    if json_path:
+        Path(json_path).parent.mkdir(parents=True, exist_ok=True)
+        Path(json_path).write_text(text)
+    return summary
+
+
+def format_summary(s: dict) -> str:
+    metric = TASK_METRICS[s["task"]]
+    value = s.get(metric)
+    text = f"{s['task']} {s['mode']}: n={s['n']} {metric}={'n/a' if value is None else f'{value:.4f}'}"
+    text += " " + REGISTRY[s["task"]].describe(s)
+    return text + (f" skipped={s['skipped']}" if s["skipped"] else "")

@@ -1,0 +1,86 @@
+"""What every evaluation task provides (the Task protocol) and the per-sample helpers they share."""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Protocol
+
+from edgevr.errors import EdgevrError
+from edgevr.eval.config import EvalConfig
+
+
+@dataclass
+class Item:
+    id: str  # the record id: "line N" of the data file, or the episode id
+    data: object  # the task's record: IntentionRecord, MementosRecord or navsim Episode
+
+
+class BadSample(Exception):
+    """A sample that cannot be run (e.g. an image that does not decode): an error, or a counted skip."""
+
+
+@dataclass
+class Context:
+    cfg: EvalConfig
+    engine: object
+    judge: object = None  # mementos
+    sim: object = None  # navigation
+
+
+class Task(Protocol):
+    name: str
+    unit: str  # what one record is, for the progress bar: "sample" or "episode"
+
+    def check(self, cfg: EvalConfig) -> None:
+        """Raise EdgevrError for settings this task cannot run."""
+
+    def items(self, cfg: EvalConfig, out: Path) -> tuple[list[Item], int]:
+        """(the items to run, rows skipped by the reader); synthetic data is written under out/data."""
+
+    def setup(self, ctx: Context, judge=None) -> None:
+        """Fill ctx with what run needs besides the engine (judge: a judge that replaces the configured one)."""
+
+    def run(self, ctx: Context, item: Item) -> dict:
+        """One record (JSON-safe, with "id"); raise BadSample for a sample that cannot be run."""
+
+    def summarize(self, cfg: EvalConfig, good: list[dict]) -> dict:
+        """The task's metrics over its good records (the headline one under constants.TASK_METRICS[name])."""
+
+    def describe(self, s: dict) -> str:
+        """What the one-line summary shows besides n and the headline metric."""
+
+
+def line_id(source_line: str) -> str:
+    return "line " + source_line.rsplit(":", 1)[1]
+
+
+def mean(xs):
+    xs = list(xs)
+    return sum(xs) / len(xs) if xs else None
+
+
+def timed_answer(ctx: Context, image, prompt: str) -> tuple[object, float]:
+    t = time.perf_counter()
+    res = ctx.engine.answer(image, prompt, mode=ctx.cfg.mode, tau=ctx.cfg.tau, max_new_tokens=ctx.cfg.max_new_tokens)
+    return res, (time.perf_counter() - t) * 1e3
+
+
+def result_fields(res, ms: float) -> dict:
+    return {"skipped_pass2": res.skipped_pass2, "first_token_prob": res.first_token_prob,
+            "latency_ms": round(ms, 3)}
+
+
+def per_sample_latency(good: list[dict]) -> dict:
+    return {"mean_latency_ms": mean(r["latency_ms"] for r in good),
+            "pass2_skipped": sum(bool(r.get("skipped_pass2")) for r in good)}
+
+
+def sample_image(path, where: str):
+    from edgevr.datasets import load_image
+
+    try:
+        return load_image(path)
+    except EdgevrError as e:
+        raise BadSample(f"{where}: {e}") from None
