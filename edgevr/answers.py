@@ -19,6 +19,8 @@ one rule means ambiguous -> None; a letter past the last option -> None):
 import json
 import re
 
+from edgevr.constants import ACTIONS
+
 LETTERS = "ABCDEFGHIJKLMNOPQRSTUVWXYZ"
 
 # Words that may follow a capital "A" used as a letter ("A or B", "A because ...").
@@ -125,8 +127,6 @@ def _match_text(text: str, options: list[str]) -> int | None:
     inside = [i for i, o in enumerate(options) if f" {said} " in f" {_norm(o)} "]
     return inside[0] if len(inside) == 1 else None
 
-
-ACTIONS = ("stay", "forward", "left", "right")
 
 _FENCE = re.compile(r"```[a-zA-Z]*")
 _OBJECT = re.compile(r"\{[^{}]*\}")

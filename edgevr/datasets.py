@@ -6,7 +6,8 @@ file, or a file where no row survives.
 
 Training formats, detected per file from its first JSON row:
   visual_cot  {"question", "answer", "full_answer", "thought", "bboxs", "image"}; the target is
-              full_answer (falling back to answer); image is relative to image_root
+              full_answer (falling back to answer); image is relative to image_root; the
+              chain-of-thought and boxes are not used (the loop is trained on the answer)
   intentions  our synthetic rows {"image", "question", "options", "answer": int, ...}; the prompt
               is format_mcq(question, options) and the target is the letter and the caption,
               e.g. "B) The person on the left is waiting patiently for their turn."
@@ -21,7 +22,7 @@ Evaluation formats:
 import json
 import os
 import warnings
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 
 from PIL import Image
@@ -36,8 +37,6 @@ class TrainRecord:
     prompt: str
     answer: str
     source_line: str  # "path:line"
-    thought: str = ""
-    bboxes: list = field(default_factory=list)  # Visual-CoT boxes [x1, y1, x2, y2]
 
 
 @dataclass
@@ -162,14 +161,6 @@ def detect_train_format(row: dict) -> str:
     return "generic"
 
 
-def _bboxes(row: dict) -> list:
-    boxes = row.get("bboxs") or []
-    if not isinstance(boxes, list) or not all(
-            isinstance(b, list) and len(b) == 4 and all(isinstance(v, (int, float)) for v in b) for b in boxes):
-        raise BadRow("'bboxs' must be a list of [x1, y1, x2, y2] boxes")
-    return boxes
-
-
 def read_train(path, image_root=None, skip_bad: bool = False) -> Loaded:
     """TrainRecords from one JSONL file in any training format (see module docstring)."""
     path = Path(path)
@@ -185,8 +176,7 @@ def read_train(path, image_root=None, skip_bad: bool = False) -> Loaded:
         question = _text(row, "question")
         if fmt == "visual_cot":
             target = _text(row, "full_answer", required=False) or _text(row, "answer")
-            return TrainRecord(_image(root, row.get("image")), question, target, where,
-                               thought=_text(row, "thought", required=False), bboxes=_bboxes(row))
+            return TrainRecord(_image(root, row.get("image")), question, target, where)
         return TrainRecord(_image(root, row.get("image")), question, _text(row, "answer"), where)
 
     return _read(path, parse, skip_bad, fmt)

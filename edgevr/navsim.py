@@ -18,9 +18,9 @@ from dataclasses import dataclass, field
 import numpy as np
 from PIL import Image
 
+from edgevr.constants import ACTIONS
 from edgevr.errors import EdgevrError
 
-ACTIONS = ("stay", "forward", "left", "right")
 STEP_M = 0.25
 TURN_DEG = 15.0
 AGENT_RADIUS = 0.2
@@ -298,7 +298,7 @@ class HabitatSim:
     habitat-sim is imported lazily; without it the constructor raises EdgevrError. Habitat is
     y-up with the agent looking along -z; our floor point (x, y) maps to habitat (x, h, -y) and
     our yaw to a rotation of (yaw - 90) degrees about +y. goals maps goal names to (x, y) in our
-    floor frame. Forward/turn amounts are the same 0.25 m / 15 degrees. Untested here: it needs
+    floor frame. Forward/turn amounts are the same STEP_M / TURN_DEG. Untested here: it needs
     habitat-sim and a scene file.
     """
 

@@ -1,15 +1,16 @@
 """bitsandbytes weights for the torch path (`--quant bnb-int8 | bnb-nf4`), on CPU or GPU: the language model's
-linear layers become Linear8bitLt / Linear4bit (nf4); embeddings, lm_head and (by default) the vision encoder
-stay as they are."""
+linear layers become Linear8bitLt / Linear4bit (nf4); embeddings, lm_head and the vision encoder stay as they
+are."""
 
 from __future__ import annotations
 
 import torch
 from torch import nn
 
+from edgevr.constants import TORCH_QUANTS
 from edgevr.errors import EdgevrError
 
-BNB_QUANTS = ("bnb-int8", "bnb-nf4")
+BNB_QUANTS = tuple(q for q in TORCH_QUANTS if q != "none")
 
 
 def _bnb():
@@ -37,31 +38,19 @@ def quantized_linear(lin: nn.Linear, quant: str) -> nn.Module:
     return new.to(lin.weight.device)  # moving the params to a device is what quantises them
 
 
-def quantize_bnb(model: nn.Module, quant: str, include_vision: bool = False) -> nn.Module:
-    """Replace the language model's (and optionally the vision encoder's) nn.Linear layers, in place."""
+def quantize_bnb(model: nn.Module, quant: str) -> nn.Module:
+    """Replace the language model's nn.Linear layers, in place."""
     if quant not in BNB_QUANTS:
         raise EdgevrError(f"unknown --quant {quant!r} for the torch backend; use none, {', '.join(BNB_QUANTS)}")
-    roots = [model.model.language_model]
-    if include_vision:
-        roots.append(getattr(model.model, "visual", None) or model.model.vision_tower)
     n = 0
     with torch.no_grad():
-        for root in roots:
-            for name, mod in list(root.named_modules()):
-                for child_name, child in list(mod.named_children()):
-                    if type(child) is nn.Linear:
-                        setattr(mod, child_name, quantized_linear(child, quant))
-                        n += 1
+        for mod in list(model.model.language_model.modules()):
+            for child_name, child in list(mod.named_children()):
+                if type(child) is nn.Linear:
+                    setattr(mod, child_name, quantized_linear(child, quant))
+                    n += 1
     if n == 0:
         raise EdgevrError("no linear layers to quantise in the language model")
     model.edgevr_quant = dict(method=quant, layers=n)
     return model
 
-
-def quantized_bytes(model: nn.Module) -> dict:
-    """Bytes held by bitsandbytes weights and by everything else."""
-    bnb = _bnb()
-    q = sum(m.weight.numel() * m.weight.element_size() for m in model.modules()
-            if isinstance(m, (bnb.nn.Linear8bitLt, bnb.nn.Linear4bit)))
-    total = sum(p.numel() * p.element_size() for p in model.parameters())
-    return dict(quantized=q, total=total)

@@ -24,6 +24,7 @@ from pathlib import Path
 
 from PIL import Image, ImageDraw
 
+from edgevr.cliargs import size_type
 from edgevr.errors import EdgevrError
 
 BEHAVIOURS = ("wait", "interrupt", "calm_signal", "urgent_signal", "interact_while_waiting")
@@ -374,14 +375,6 @@ def write_dataset(out_dir, n: int, seed: int, splits=(0.8, 0.1, 0.1), size: tupl
     return {name: len(r) for name, r in rows.items()}
 
 
-def _parse_size(text: str) -> tuple[int, int]:
-    try:
-        w, h = text.lower().split("x")
-        return int(w), int(h)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected WIDTHxHEIGHT, got {text!r}") from None
-
-
 def add_parser(subparsers) -> argparse.ArgumentParser:
     data = subparsers.add_parser("data", help="dataset tools")
     sub = data.add_subparsers(dest="data_command", required=True)
@@ -389,7 +382,7 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
     synth.add_argument("--out", required=True, help="output directory")
     synth.add_argument("--n", type=int, default=1000, help="number of images (default 1000)")
     synth.add_argument("--seed", type=int, default=0)
-    synth.add_argument("--size", type=_parse_size, default=(640, 360), help="WIDTHxHEIGHT (default 640x360)")
+    synth.add_argument("--size", type=size_type, default=(640, 360), help="WIDTHxHEIGHT (default 640x360)")
     synth.set_defaults(func=main_data)
     data.set_defaults(func=main_data)
     return data

@@ -5,8 +5,8 @@ import numpy as np
 import pytest
 from PIL import Image
 
-from edgevr.datasets import (load_image, read_intentions, read_mementos, read_train, read_train_files,
-                             resize_to_height)
+from edgevr.datasets import (TrainRecord, load_image, read_intentions, read_mementos, read_train,
+                             read_train_files, resize_to_height)
 from edgevr.errors import EdgevrError
 from edgevr.synth import format_mcq, write_dataset
 
@@ -51,9 +51,7 @@ def test_visual_cot_rows_use_image_root_and_full_answer(tmp_path, img_dir):
     loaded = read_train(f, image_root=img_dir)
     assert loaded.format == "visual_cot"
     first, second = loaded
-    assert first.image_path == img_dir / "b.png"
-    assert first.answer == "The sign says stop." and first.thought == "Look at the sign."
-    assert first.bboxes == [[1, 2, 5, 6]]
+    assert first == TrainRecord(img_dir / "b.png", "What is on the sign?", "The sign says stop.", f"{f}:1")
     assert second.answer == "red"  # falls back to the short answer
 
 
