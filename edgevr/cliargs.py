@@ -142,8 +142,8 @@ class ModelArgs:
     order: str = field(default="image_first", metadata=arg(choices=ORDERS))
     ablation: str | None = field(default=None, metadata=arg(choices=ABLATIONS))
     dtype: str = field(default="fp32", metadata=arg(choices=DTYPES))
-    quant: str = field(default="none", metadata=arg("bitsandbytes weights for the torch backend",
-                                                     choices=TORCH_QUANTS))
+    quant: str = field(default="none", metadata=arg(
+        "bitsandbytes weights for the torch backend", choices=TORCH_QUANTS))
     seed: int = field(default=0, metadata=arg("weight seed of a preset"))
 
 

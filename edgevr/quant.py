@@ -53,4 +53,3 @@ def quantize_bnb(model: nn.Module, quant: str) -> nn.Module:
         raise EdgevrError("no linear layers to quantise in the language model")
     model.edgevr_quant = dict(method=quant, layers=n)
     return model
-
