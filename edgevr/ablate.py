@@ -7,9 +7,10 @@ import json
 from dataclasses import replace
 from pathlib import Path
 
+from edgevr.cliargs import from_args
 from edgevr.errors import EdgevrError
 from edgevr.eval import EvalConfig, check_config, run_eval, torch_engine
-from edgevr.eval.cli import add_data_args, config_from_args
+from edgevr.eval.cli import add_data_args
 from edgevr.report import COLUMNS, ROWS, Row, fmt, markdown_table
 
 
@@ -57,8 +58,8 @@ def pick_rows(spec: str | None) -> list[Row]:
 
 def cmd_ablate(args) -> int:
     rows = pick_rows(args.rows)
-    out, _ = run_ablation(config_from_args(args, out=args.out or ""), rows, no_mlp_reasoner=args.no_mlp_reasoner,
-                          resume=args.resume)
+    cfg = from_args(EvalConfig, args, out=args.out or "")
+    out, _ = run_ablation(cfg, rows, no_mlp_reasoner=args.no_mlp_reasoner, resume=args.resume)
     print((out / "ablation.md").read_text())
     return 0
 

@@ -15,12 +15,8 @@ def add_data_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--resume", action="store_true", help="continue the records in --out")
 
 
-def config_from_args(args, **override) -> EvalConfig:
-    return from_args(EvalConfig, args, **override)
-
-
 def cmd_eval(args) -> int:
-    s = run_eval(config_from_args(args, out=args.out or ""), resume=args.resume, json_path=args.json)
+    s = run_eval(from_args(EvalConfig, args, out=args.out or ""), resume=args.resume, json_path=args.json)
     print(format_summary(s))
     print(f"records: {s['records']}")
     return 0
