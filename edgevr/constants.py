@@ -1,12 +1,11 @@
 """Names shared by the CLI, the runtimes, the trainer and the evaluation, defined once.
 
-The loop's orders and ablations belong to the sequence contract (edgevr.sequence) and are re-exported here;
+The modes, orders and ablations belong to the sequence contract (edgevr.sequence) and are re-exported here;
 the navigation step sizes belong to the simulator (edgevr.navsim.STEP_M, TURN_DEG). Torch-free.
 """
 
-from edgevr.sequence import ABLATIONS, ORDERS
+from edgevr.sequence import ABLATIONS, MODES, ORDERS
 
-MODES = ("baseline", "naive", "loop", "adaptive")
 DTYPES = ("fp32", "bf16")
 BACKENDS = ("torch", "onnx")
 TORCH_QUANTS = ("none", "bnb-int8", "bnb-nf4")  # bitsandbytes weights for the torch backend
