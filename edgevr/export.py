@@ -26,7 +26,7 @@ import torch.nn.functional as F
 from torch import nn
 from transformers import AttentionInterface
 
-from edgevr.deploy.artifact import FORMAT, MANIFEST_VERSION, hash_files
+from edgevr.deploy.artifact import FORMAT, MANIFEST_VERSION, seal
 from edgevr.errors import EdgevrError
 
 QUANTS = ("none", "int8", "int4")
@@ -596,8 +596,7 @@ def export_artifact(cfg: ExportConfig, bb=None, reasoner=None, progress: bool = 
         if bad and cfg.quant == "none":
             raise GateFailed(f"export of {cfg.model} failed validation against the torch loop: {'; '.join(bad)}")
         m["validation"] = rep
-        m["sha256"] = hash_files(tmp)
-        (tmp / "manifest.json").write_text(json.dumps(m, indent=2) + "\n")
+        m = seal(tmp, m)  # sha256 of every file, manifest.json + manifest.sha256 (the manifest's own digest)
         if out.exists():
             shutil.rmtree(out)
         tmp.rename(out)
