@@ -3,7 +3,9 @@ and local checkpoint directories. Nothing here ever downloads."""
 
 from __future__ import annotations
 
+import contextlib
 import json
+import math
 import os
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -244,8 +246,137 @@ def torch_dtype(name: str):
     return table[name]
 
 
+PICKLE_SUFFIXES = (".bin", ".pt", ".pth", ".ckpt", ".pkl", ".pickle")
+
+
+def _read_json_object(f: Path, what: str) -> dict:
+    try:
+        value = json.loads(f.read_text(encoding="utf-8"), parse_constant=lambda c: _bad_constant(c))
+    except (json.JSONDecodeError, ValueError) as e:  # UnicodeDecodeError is a ValueError
+        raise EdgevrError(f"{what} is not valid JSON ({' '.join(str(e).split())})") from None
+    except OSError as e:
+        raise EdgevrError(f"{what} cannot be read ({e.strerror or e})") from None
+    if not isinstance(value, dict):
+        raise EdgevrError(f"{what} must be a JSON object, got {type(value).__name__}")
+    return value
+
+
+def _bad_constant(c):
+    raise ValueError(f"{c} is not allowed")
+
+
+def _first_line(e: BaseException) -> str:
+    if isinstance(e, KeyError):
+        return f"missing key {e}"
+    lines = [line.strip() for line in str(e).splitlines() if line.strip()]
+    if not lines:
+        return type(e).__name__
+    out = lines[0] + (" " + lines[1] if lines[0].endswith(":") and len(lines) > 1 else "")
+    return out[:300]
+
+
+def check_safetensors(f: Path, what: str) -> list[str]:
+    """The tensor names of a safetensors file, after checking its header covers the file (a truncated file, a
+    pickle renamed to .safetensors or random bytes are refused here; nothing is unpickled)."""
+    from safetensors import safe_open
+
+    if f.stat().st_size < 8:
+        raise EdgevrError(f"{what} is not a safetensors file ({f.stat().st_size} bytes)")
+    try:
+        with safe_open(str(f), framework="numpy") as st:
+            return list(st.keys())
+    except Exception as e:  # SafetensorError for bad headers, truncation
+        raise EdgevrError(f"{what} is not a valid safetensors file (truncated, or not safetensors: "
+                          f"{_first_line(e)})") from None
+
+
+def _pickles(d: Path) -> list[str]:
+    return sorted(p.name for p in d.iterdir() if p.is_file() and p.suffix.lower() in PICKLE_SUFFIXES)
+
+
+def nonfinite_tensor(named_tensors) -> str | None:
+    """The name of the first floating-point tensor with a NaN or an infinity (checked in chunks: no copy of a
+    large tensor is made), or None."""
+    import torch
+
+    for name, t in named_tensors:
+        if not t.is_floating_point() or t.device.type == "meta":
+            continue
+        flat = t.detach().reshape(-1)
+        for chunk in flat.split(1 << 24):
+            if not bool(torch.isfinite(chunk).all()):
+                return name
+    return None
+
+
+def check_adapter_dir(path: str | Path) -> Path:
+    """A LoRA adapter directory that is safe to hand to peft: adapter_config.json a valid LORA config and
+    adapter_model.safetensors present, valid and finite. Refuses pickled adapters (adapter_model.bin) and
+    configs without weights (peft would try the hub). Returns the directory; raises a one-line EdgevrError."""
+    d = Path(path)
+    if not d.is_dir():
+        raise EdgevrError(f"LoRA adapter {path}: not a directory")
+    cfg_file, weights = d / "adapter_config.json", d / "adapter_model.safetensors"
+    if not cfg_file.is_file():
+        raise EdgevrError(f"LoRA adapter {path}: no adapter_config.json")
+    if not weights.is_file():
+        pick = _pickles(d)
+        if pick:
+            raise EdgevrError(f"LoRA adapter {path}: only pickled weights ({', '.join(pick)}); edgevr never "
+                              f"unpickles: save the adapter with safe_serialization (adapter_model.safetensors)")
+        raise EdgevrError(f"LoRA adapter {path}: no adapter_model.safetensors")
+    c = _read_json_object(cfg_file, f"LoRA adapter {path}: adapter_config.json")
+    if c.get("peft_type") != "LORA":
+        raise EdgevrError(f"LoRA adapter {path}: adapter_config.json peft_type must be 'LORA', "
+                          f"got {c.get('peft_type')!r}")
+    r, alpha, drop = c.get("r"), c.get("lora_alpha"), c.get("lora_dropout", 0.0)
+    if isinstance(r, bool) or not isinstance(r, int) or not 1 <= r <= 1 << 16:
+        raise EdgevrError(f"LoRA adapter {path}: adapter_config.json r must be a positive integer, got {r!r}")
+    if isinstance(alpha, bool) or not isinstance(alpha, (int, float)) or not 0 < alpha < 1e6:
+        raise EdgevrError(f"LoRA adapter {path}: adapter_config.json lora_alpha must be a positive number, "
+                          f"got {alpha!r}")
+    if isinstance(drop, bool) or not isinstance(drop, (int, float)) or not 0 <= drop < 1:
+        raise EdgevrError(f"LoRA adapter {path}: adapter_config.json lora_dropout must be in [0, 1), got {drop!r}")
+    tm = c.get("target_modules")
+    if not (isinstance(tm, str) or (isinstance(tm, list) and tm and all(isinstance(x, str) for x in tm))):
+        raise EdgevrError(f"LoRA adapter {path}: adapter_config.json target_modules must be a string or a list "
+                          f"of module names, got {tm!r}")
+    names = check_safetensors(weights, f"LoRA adapter {path}: adapter_model.safetensors")
+    if not names:
+        raise EdgevrError(f"LoRA adapter {path}: adapter_model.safetensors holds no tensors")
+    from safetensors.torch import load_file
+
+    bad = nonfinite_tensor(load_file(str(weights)).items())
+    if bad:
+        raise EdgevrError(f"LoRA adapter {path}: tensor {bad} has NaN or infinite values")
+    return d
+
+
+@contextlib.contextmanager
+def _quiet_transformers():
+    """No load reports or progress bars from transformers: a refused checkpoint is one line on stderr."""
+    from transformers.utils import logging as hf_logging
+
+    verbosity, bars = hf_logging.get_verbosity(), hf_logging.is_progress_bar_enabled()
+    hf_logging.set_verbosity_error()
+    hf_logging.disable_progress_bar()
+    try:
+        yield
+    finally:
+        hf_logging.set_verbosity(verbosity)
+        if bars:
+            hf_logging.enable_progress_bar()
+
+
+def _shape(s) -> str:
+    return "x".join(str(int(x)) for x in s)
+
+
 def load_checkpoint(path: str, dtype: str = "fp32"):
-    """A local checkpoint directory (config.json, safetensors weights, tokenizer, preprocessor config)."""
+    """A local checkpoint directory (config.json, safetensors weights, tokenizer, preprocessor config).
+    Every problem is a one-line EdgevrError: missing or unexpected tensors, shapes that do not match the config,
+    NaN/inf weights, truncated or pickled weight files (never unpickled), a wrong model_type, a broken tokenizer,
+    chat template or preprocessor config."""
     from transformers import AutoTokenizer
 
     d = Path(path)
@@ -254,43 +385,129 @@ def load_checkpoint(path: str, dtype: str = "fp32"):
     cfg_file = d / "config.json"
     if not cfg_file.is_file():
         raise EdgevrError(f"checkpoint {path} is incomplete: no config.json")
-    try:
-        model_type = json.loads(cfg_file.read_text()).get("model_type")
-    except json.JSONDecodeError as e:
-        raise EdgevrError(f"checkpoint {path}: config.json is not valid JSON ({e})") from None
-    if model_type not in MODEL_TYPES:
+    config = _read_json_object(cfg_file, f"checkpoint {path}: config.json")
+    model_type = config.get("model_type")
+    if not isinstance(model_type, str) or model_type not in MODEL_TYPES:
         raise EdgevrError(f"checkpoint {path}: model_type {model_type!r} is not supported "
                           f"(supported: {', '.join(MODEL_TYPES)})")
     kind = MODEL_TYPES[model_type]
-    if not any(d.glob("*.safetensors")):
+    arch = config.get("architectures")
+    others = {c for k, c in MODEL_CLASSES.items() if k != kind}
+    if isinstance(arch, list) and MODEL_CLASSES[kind] not in arch and others & set(map(str, arch)):
+        raise EdgevrError(f"checkpoint {path}: config.json says model_type {model_type!r} but architectures "
+                          f"{arch!r} (expected {MODEL_CLASSES[kind]})")
+    shards = sorted(d.glob("*.safetensors"))
+    if not shards:
+        pick = _pickles(d)
+        if pick:
+            raise EdgevrError(f"checkpoint {path}: only pickled weights ({', '.join(pick)}); edgevr never unpickles: "
+                              f"convert them to *.safetensors")
         raise EdgevrError(f"checkpoint {path} is incomplete: no *.safetensors weights")
+    index = d / "model.safetensors.index.json"
+    if index.is_file():
+        wm = _read_json_object(index, f"checkpoint {path}: model.safetensors.index.json").get("weight_map")
+        if not isinstance(wm, dict) or not all(isinstance(v, str) for v in wm.values()):
+            raise EdgevrError(f"checkpoint {path}: model.safetensors.index.json has no weight_map of file names")
+        absent = sorted({v for v in wm.values() if "/" in v or not (d / v).is_file()})
+        if absent:
+            raise EdgevrError(f"checkpoint {path} is incomplete: shard {absent[0]} listed in "
+                              f"model.safetensors.index.json is missing ({len(absent)} missing)")
+    for f in shards:
+        check_safetensors(f, f"checkpoint {path}: {f.name}")
     if not ((d / "tokenizer.json").is_file() or (d / "tokenizer_config.json").is_file()):
         raise EdgevrError(f"checkpoint {path} is incomplete: no tokenizer files")
     os.environ.setdefault("HF_HUB_OFFLINE", "1")
     try:
-        model = _model_class(kind).from_pretrained(str(d), dtype=torch_dtype(dtype), local_files_only=True,
-                                                   use_safetensors=True, attn_implementation="sdpa")
-        tok = AutoTokenizer.from_pretrained(str(d), local_files_only=True)
-    except (OSError, ValueError) as e:
-        raise EdgevrError(f"checkpoint {path} could not be loaded: {str(e).splitlines()[0]}") from None
+        with _quiet_transformers():
+            model, info = _model_class(kind).from_pretrained(
+                str(d), dtype=torch_dtype(dtype), local_files_only=True, use_safetensors=True,
+                attn_implementation="sdpa", output_loading_info=True, ignore_mismatched_sizes=True)
+    except EdgevrError:
+        raise
+    except Exception as e:  # config values of the wrong type, unreadable shards, ...: all the user's to fix
+        raise EdgevrError(f"checkpoint {path} could not be loaded: {_first_line(e)}") from None
+    mismatched = list(info.get("mismatched_keys") or [])
+    if mismatched:
+        key, ck, want = (list(mismatched[0]) + [None, None])[:3]
+        shapes = f" (checkpoint {_shape(ck)}, config {_shape(want)})" if ck is not None and want is not None else ""
+        raise EdgevrError(f"checkpoint {path}: weights do not match config.json: {key}{shapes}"
+                          f"{f' and {len(mismatched) - 1} more' if len(mismatched) > 1 else ''}")
+    missing, unexpected = sorted(info.get("missing_keys") or []), sorted(info.get("unexpected_keys") or [])
+    if missing or unexpected:
+        parts = ([f"{len(missing)} tensors missing (e.g. {missing[0]})"] if missing else []) + \
+            ([f"{len(unexpected)} unexpected (e.g. {unexpected[0]})"] if unexpected else [])
+        raise EdgevrError(f"checkpoint {path} does not match its {model_type} config: {', '.join(parts)}; "
+                          f"refusing to run with newly initialised weights")
+    bad = nonfinite_tensor(model.named_parameters())
+    if bad:
+        raise EdgevrError(f"checkpoint {path}: weight {bad} has NaN or infinite values")
+    try:
+        with _quiet_transformers():
+            tok = AutoTokenizer.from_pretrained(str(d), local_files_only=True)
+    except Exception as e:
+        raise EdgevrError(f"checkpoint {path}: the tokenizer could not be loaded: {_first_line(e)}") from None
+    if not getattr(tok, "is_fast", False):
+        raise EdgevrError(f"checkpoint {path}: the tokenizer is not a fast (tokenizer.json) tokenizer")
+    n_embed = model.get_input_embeddings().num_embeddings
+    image_token = getattr(model.config, "image_token_id", None)
+    if image_token is None:
+        image_token = getattr(model.config, "image_token_index", None)
+    if len(tok) > n_embed:
+        raise EdgevrError(f"checkpoint {path}: the tokenizer has {len(tok)} tokens but the model embeds only "
+                          f"{n_embed}")
+    if not isinstance(image_token, int) or not 0 <= image_token < len(tok) \
+            or tok.convert_ids_to_tokens(image_token) is None:
+        raise EdgevrError(f"checkpoint {path}: the tokenizer has no token for the config's image_token_id "
+                          f"{image_token!r}")
     if tok.chat_template is None:
         tmpl = d / "chat_template.jinja"
         tmpl_json = d / "chat_template.json"
         if tmpl.is_file():
             tok.chat_template = tmpl.read_text()
         elif tmpl_json.is_file():
-            tok.chat_template = json.loads(tmpl_json.read_text())["chat_template"]
+            ct = _read_json_object(tmpl_json, f"checkpoint {path}: chat_template.json").get("chat_template")
+            if not isinstance(ct, str) or not ct:
+                raise EdgevrError(f"checkpoint {path}: chat_template.json has no chat_template string")
+            tok.chat_template = ct
         else:
             tok.chat_template = GEMMA_TEMPLATE if kind == "gemma3" else QWEN_TEMPLATE
+    return model.eval(), tok, _checkpoint_image_processor(d, path, kind), kind
+
+
+def _checkpoint_image_processor(d: Path, path: str, kind: str):
     settings = {}
     pp = d / "preprocessor_config.json"
     if pp.is_file():
-        pc = json.loads(pp.read_text())
+        what = f"checkpoint {path}: preprocessor_config.json"
+        pc = _read_json_object(pp, what)
+        size = pc.get("size", {})
+        if size is None:
+            size = {}
+        if not isinstance(size, dict):
+            raise EdgevrError(f"{what}: size must be an object, got {size!r}")
+
+        def pos_int(key, value, hi=1 << 31):
+            if isinstance(value, bool) or not isinstance(value, int) or not 1 <= value <= hi:
+                raise EdgevrError(f"{what}: {key} must be a positive integer, got {value!r}")
+            return value
+
         if kind == "gemma3":
-            settings["size"] = pc.get("size", {}).get("height", 896)
+            settings["size"] = pos_int("size.height", size.get("height", 896), hi=1 << 15)
         else:
-            size = pc.get("size", {})
-            settings = dict(min_pixels=pc.get("min_pixels", size.get("shortest_edge", 56 * 56)),
-                            max_pixels=pc.get("max_pixels", size.get("longest_edge", 28 * 28 * 1280)),
-                            temporal_patch_size=pc.get("temporal_patch_size", 2 if kind == "qwen2_5_vl" else 1))
-    return model.eval(), tok, build_image_processor(kind, settings), kind
+            settings = dict(min_pixels=pos_int("min_pixels", pc.get("min_pixels", size.get("shortest_edge", 56 * 56))),
+                            max_pixels=pos_int("max_pixels", pc.get("max_pixels", size.get("longest_edge", 28 * 28 * 1280))),
+                            temporal_patch_size=pos_int("temporal_patch_size", pc.get(
+                                "temporal_patch_size", 2 if kind == "qwen2_5_vl" else 1), hi=64))
+            if settings["min_pixels"] > settings["max_pixels"]:
+                raise EdgevrError(f"{what}: min_pixels {settings['min_pixels']} > max_pixels {settings['max_pixels']}")
+        for key in ("image_mean", "image_std"):
+            v = pc.get(key)
+            if v is not None and (not isinstance(v, list) or len(v) != 3 or not all(
+                    isinstance(x, (int, float)) and not isinstance(x, bool) and math.isfinite(x) for x in v)
+                    or (key == "image_std" and not all(x > 0 for x in v))):
+                raise EdgevrError(f"{what}: {key} must be a list of 3 finite numbers{' > 0' if key == 'image_std' else ''}, "
+                                  f"got {v!r}")
+    try:
+        return build_image_processor(kind, settings)
+    except Exception as e:
+        raise EdgevrError(f"checkpoint {path}: bad preprocessor settings: {_first_line(e)}") from None
