@@ -4,7 +4,7 @@ encoder's patch embeddings. Kept in fp32 whatever the backbone's dtype."""
 from __future__ import annotations
 
 import json
-from dataclasses import asdict, dataclass, fields
+from dataclasses import asdict, dataclass
 from pathlib import Path
 
 import torch
@@ -102,28 +102,107 @@ class VisualReasoner(nn.Module):
         return d
 
 
+MAX_WIDTH = 1 << 16  # far above any real model's width; bounds what a reasoner.json can make us allocate
+_REQUIRED = ("backbone", "llm_width", "vision_width", "slots")
+
+
+def _config_from_json(raw, path) -> ReasonerConfig:
+    """ReasonerConfig from reasoner.json, every value type- and range-checked (one-line EdgevrError)."""
+    from edgevr.presets import MODEL_CLASSES
+    from edgevr.sequence import ORDERS
+
+    def bad(key, problem):
+        raise EdgevrError(f"reasoner {path}: reasoner.json {key} {problem}")
+
+    if not isinstance(raw, dict):
+        raise EdgevrError(f"reasoner {path}: reasoner.json must be a JSON object, got {type(raw).__name__}")
+    version = raw.get("version", FORMAT_VERSION)
+    if isinstance(version, bool) or not isinstance(version, int) or version < 1:
+        bad("version", f"must be a positive integer, got {version!r}")
+    if version > FORMAT_VERSION:
+        raise EdgevrError(f"reasoner {path}: format version {version} is newer than this edgevr "
+                          f"({FORMAT_VERSION})")
+    for key in _REQUIRED:
+        if key not in raw:
+            bad(key, "is missing")
+    if raw["backbone"] not in MODEL_CLASSES:
+        bad("backbone", f"{raw['backbone']!r} is not a known backbone ({', '.join(MODEL_CLASSES)})")
+
+    def integer(key, lo, hi):
+        v = raw.get(key)
+        if isinstance(v, bool) or not isinstance(v, int):
+            bad(key, f"must be an integer, got {v!r}")
+        if not lo <= v <= hi:
+            bad(key, f"must be in [{lo}, {hi}], got {v}")
+        return v
+
+    kw = dict(backbone=raw["backbone"], llm_width=integer("llm_width", 1, MAX_WIDTH),
+              vision_width=integer("vision_width", 1, MAX_WIDTH), slots=integer("slots", 1, 64), version=version)
+    if "hidden" in raw:
+        kw["hidden"] = integer("hidden", 0, 4 * MAX_WIDTH)  # 0: 2 * llm_width
+    if "dropout" in raw:
+        v = raw["dropout"]
+        if isinstance(v, bool) or not isinstance(v, (int, float)) or not 0 <= v < 1:
+            bad("dropout", f"must be a number in [0, 1), got {v!r}")
+        kw["dropout"] = float(v)
+    if "no_mlp" in raw:
+        if not isinstance(raw["no_mlp"], bool):
+            bad("no_mlp", f"must be true or false, got {raw['no_mlp']!r}")
+        kw["no_mlp"] = raw["no_mlp"]
+    if "order" in raw:
+        if raw["order"] not in ORDERS:
+            bad("order", f"must be one of {', '.join(ORDERS)}, got {raw['order']!r}")
+        kw["order"] = raw["order"]
+    return ReasonerConfig(**kw)
+
+
+def _expected_shapes(c: ReasonerConfig) -> dict[str, tuple[int, ...]]:
+    d, h, n = c.llm_width, c.hidden, c.slots * c.vision_width
+    out = {}
+    for name, (o, i) in dict(w1=(h, d), w2=(h, h), wp=(d, h), wg=(d, d), unmerge=(n, d)).items():
+        out[f"{name}.weight"], out[f"{name}.bias"] = (o, i), (o,)
+    return out
+
+
 def load_reasoner(path: str | Path) -> VisualReasoner:
-    from safetensors.torch import load_file
+    """A saved reasoner directory: reasoner.json checked value by value, reasoner.safetensors checked against it
+    (names, shapes, finiteness) before anything is allocated. Every problem is a one-line EdgevrError."""
+    from safetensors import safe_open
+
+    from edgevr.presets import nonfinite_tensor
 
     d = Path(path)
     meta, weights = d / "reasoner.json", d / "reasoner.safetensors"
     if not meta.is_file() or not weights.is_file():
         raise EdgevrError(f"reasoner {path}: expected reasoner.json and reasoner.safetensors in the directory")
     try:
-        raw = json.loads(meta.read_text())
-        known = {f.name for f in fields(ReasonerConfig)}
-        cfg = ReasonerConfig(**{k: v for k, v in raw.items() if k in known})
-    except (json.JSONDecodeError, TypeError) as e:
-        raise EdgevrError(f"reasoner {path}: reasoner.json is invalid ({e})") from None
-    if cfg.version > FORMAT_VERSION:
-        raise EdgevrError(f"reasoner {path}: format version {cfg.version} is newer than this edgevr "
-                          f"({FORMAT_VERSION})")
-    r = VisualReasoner(cfg)
+        raw = json.loads(meta.read_text(encoding="utf-8"))
+    except (json.JSONDecodeError, ValueError, OSError) as e:
+        raise EdgevrError(f"reasoner {path}: reasoner.json is invalid ({' '.join(str(e).split())})") from None
+    cfg = _config_from_json(raw, path)
+    want = _expected_shapes(cfg)
     try:
-        r.load_state_dict(load_file(str(weights)))
-    except Exception as e:  # safetensors raises several types for corrupt/mismatched files
-        raise EdgevrError(f"reasoner {path}: weights do not match reasoner.json ({str(e).splitlines()[0]})") \
-            from None
+        with safe_open(str(weights), framework="pt") as f:
+            shapes = {k: tuple(f.get_slice(k).get_shape()) for k in f.keys()}
+            if set(shapes) != set(want) or any(shapes[k] != want[k] for k in want):
+                diff = sorted(set(want) ^ set(shapes)) or [k for k in sorted(want) if shapes[k] != want[k]]
+                k = diff[0]
+                raise EdgevrError(f"reasoner {path}: weights do not match reasoner.json ({k}: file "
+                                  f"{shapes.get(k, 'absent')}, reasoner.json {want.get(k, 'absent')})")
+            state = {k: f.get_tensor(k) for k in want}
+    except EdgevrError:
+        raise
+    except Exception as e:  # SafetensorError for truncated/garbage files
+        raise EdgevrError(f"reasoner {path}: reasoner.safetensors is not a valid safetensors file "
+                          f"({str(e).splitlines()[0] if str(e) else type(e).__name__})") from None
+    bad = [k for k, t in state.items() if not t.is_floating_point()]
+    if bad:
+        raise EdgevrError(f"reasoner {path}: tensor {bad[0]} is {state[bad[0]].dtype}, not floating point")
+    bad = nonfinite_tensor(state.items())
+    if bad:
+        raise EdgevrError(f"reasoner {path}: tensor {bad} has NaN or infinite values")
+    r = VisualReasoner(cfg)
+    r.load_state_dict({k: v.float() for k, v in state.items()})
     return r
 
 
@@ -136,25 +215,51 @@ def check_compatible(r: VisualReasoner, bb) -> None:
                           f"match the model (llm {bb.llm_width}, vision {bb.vision_width}, slots {bb.slots})")
 
 
-def resolve_reasoner(spec: str | None, bb, no_mlp: bool = False) -> VisualReasoner | None:
-    """'random:SEED', 'init' (untrained), a directory, or None. A directory's lora/ adapter, if any, is loaded
-    into bb (bb.add_lora), so the engine runs pass 1 with it and pass 2 without."""
+MAX_SEED = (1 << 64) - 1  # torch.Generator.manual_seed's range
+
+
+def resolve_reasoner(spec: str | None, bb, no_mlp: bool | None = None,
+                     order: str | None = None) -> VisualReasoner | None:
+    """'random:SEED', 'init' (untrained), a directory, or None. A directory's lora/ adapter, if any, is checked
+    (presets.check_adapter_dir) and loaded into bb (bb.add_lora), so the engine runs pass 1 with it and pass 2
+    without.
+    no_mlp: whether the no_mlp ablation is on (None: don't check). A directory's reasoner must agree: one
+    trained without the MLP is refused without the ablation, and one with an MLP under it.
+    order: the engine's order (None: don't check); a directory's reasoner trained for another order is refused.
+    Everything is checked before bb is changed."""
+    from edgevr.sequence import ORDERS
+
+    if order is not None and order not in ORDERS:
+        raise EdgevrError(f"unknown order {order!r}; use one of {', '.join(ORDERS)}")
     if spec is None or spec == "none":
         return None
+    if not isinstance(spec, str) or not spec.strip():
+        raise EdgevrError(f"--reasoner {spec!r}: expected a reasoner directory, random:SEED, init or none")
+    kw = dict(no_mlp=bool(no_mlp), order=order or "image_first")
     if spec.startswith("random:"):
-        try:
-            seed = int(spec.split(":", 1)[1])
-        except ValueError:
-            raise EdgevrError(f"--reasoner {spec!r}: expected random:SEED with an integer seed") from None
-        r = VisualReasoner.for_backbone(bb, no_mlp=no_mlp).randomize(seed)
+        text = spec.split(":", 1)[1].strip()
+        if not text.isascii() or not text.isdigit() or len(text) > 20 or int(text) > MAX_SEED:
+            raise EdgevrError(f"--reasoner {spec!r}: expected random:SEED with an integer seed in [0, 2^64)")
+        r = VisualReasoner.for_backbone(bb, **kw).randomize(int(text))
     elif spec == "init":
-        r = VisualReasoner.for_backbone(bb, no_mlp=no_mlp)
+        r = VisualReasoner.for_backbone(bb, **kw)
     else:
+        if spec.startswith("random") and not Path(spec).exists():
+            raise EdgevrError(f"--reasoner {spec!r}: expected random:SEED with an integer seed in [0, 2^64)")
         r = load_reasoner(spec)
         check_compatible(r, bb)
-        lora = Path(spec) / "lora"  # a stage-2 run's LoRA adapter (pass 1 only) travels with its reasoner
-        if (lora / "adapter_config.json").is_file() and bb.peft_model is None:
-            bb.add_lora(path=str(lora))
-        if no_mlp and not r.cfg.no_mlp:
+        if no_mlp is True and not r.cfg.no_mlp:
             raise EdgevrError(f"reasoner {spec} has a gated MLP; the no_mlp ablation needs one trained without")
+        if no_mlp is False and r.cfg.no_mlp:
+            raise EdgevrError(f"reasoner {spec} was trained without the gated MLP (reasoner.json no_mlp: true); "
+                              f"use it with --ablation no_mlp")
+        if order is not None and r.cfg.order != order:
+            raise EdgevrError(f"reasoner {spec} was trained for order {r.cfg.order}, but the run uses {order}; "
+                              f"pass --order {r.cfg.order} or a reasoner trained for {order}")
+        lora = Path(spec) / "lora"  # a stage-2 run's LoRA adapter (pass 1 only) travels with its reasoner
+        if lora.exists() and bb.peft_model is None:
+            from edgevr.presets import check_adapter_dir
+
+            check_adapter_dir(lora)
+            bb.add_lora(path=str(lora))
     return r.eval()
