@@ -250,9 +250,25 @@ def _to_rgb(img: Image.Image) -> Image.Image:
     return img.convert("RGB")
 
 
+MAX_ASPECT = 200  # Qwen2-VL's smart_resize (and ours in edgevr.deploy) refuses longer/shorter side ratios above this
+
+
+def _exif_upright(im: Image.Image, path: Path) -> Image.Image:
+    """Apply the EXIF orientation tag, as transformers' load_image does (PIL.ImageOps.exif_transpose). A broken
+    EXIF block is not worth refusing a photo for: it is ignored with a warning."""
+    from PIL import ImageOps
+
+    try:
+        return ImageOps.exif_transpose(im)
+    except Exception as e:  # malformed EXIF: struct.error, SyntaxError, KeyError, ...
+        warnings.warn(f"{path}: ignoring unreadable EXIF orientation ({type(e).__name__})", stacklevel=3)
+        return im
+
+
 def load_image(path, max_side: int = MAX_SIDE) -> Image.Image:
-    """An RGB image; transparency is composited on white and images with a side longer than
-    max_side are downscaled (with a warning). Unreadable files raise a one-line EdgevrError."""
+    """An RGB image, upright (EXIF orientation applied); transparency is composited on white and images with a
+    side longer than max_side are downscaled (with a warning). Unreadable files and extreme aspect ratios
+    (above MAX_ASPECT:1) raise a one-line EdgevrError."""
     path = Path(path)
     if not path.is_file():
         raise EdgevrError(f"{path}: image not found")
@@ -263,7 +279,8 @@ def load_image(path, max_side: int = MAX_SIDE) -> Image.Image:
             probe.verify()
         with Image.open(path) as im:
             im.load()
-            img = _to_rgb(im)
+            up = _exif_upright(im, path)
+            img = _to_rgb(up)
             if img is im:
                 img = im.copy()
     except Image.DecompressionBombError as e:
@@ -272,6 +289,11 @@ def load_image(path, max_side: int = MAX_SIDE) -> Image.Image:
         msg = " ".join(str(e).split()) or type(e).__name__
         raise EdgevrError(f"{path}: cannot read image: {msg}") from None
     w, h = img.size
+    if min(w, h) < 1:
+        raise EdgevrError(f"{path}: image has no pixels ({w}x{h})")
+    if max(w, h) / min(w, h) > MAX_ASPECT:
+        raise EdgevrError(f"{path}: {w}x{h} image has an extreme aspect ratio ({max(w, h) / min(w, h):.0f}:1, "
+                          f"at most {MAX_ASPECT}:1); crop or pad it")
     if max(w, h) > max_side:
         scale = max_side / max(w, h)
         new = (max(1, round(w * scale)), max(1, round(h * scale)))
