@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import importlib
+import importlib.util
 import json
 import os
 import sys
@@ -71,7 +72,7 @@ def cmd_run(args) -> int:
                               first_token_prob=res.first_token_prob,
                               timings_ms={k: round(v, 3) for k, v in res.timings_ms.items()})))
     else:
-        print(res.answer)
+        print(printable(res.answer))
     return 0
 
 
@@ -82,12 +83,80 @@ def build_parser(argv: list[str] | None = None) -> argparse.ArgumentParser:
     chosen = next((a for a in (argv or []) if not a.startswith("-")), None)
     names = [COMMANDS[chosen]] if chosen in COMMANDS else ([] if chosen == "run" else list(COMMANDS.values()))
     for name in dict.fromkeys(names):
-        importlib.import_module(name).add_parser(sub)
+        _add_parsers(sub, name)
     return parser
 
 
 def _warn_one_line(message, category, filename, lineno, file=None, line=None):
     print(f"edgevr: warning: {message}", file=sys.stderr)
+
+
+# --- the base install (no torch, no matplotlib): one line naming the extra, never a traceback ------------------
+# Third-party modules that only the extras install -> the pip command that brings them.
+EXTRAS = {m: "pip install 'edgevr[torch]'" for m in (
+    "torch", "torchvision", "transformers", "peft", "accelerate", "safetensors", "onnx", "onnxscript", "matplotlib",
+    "huggingface_hub")}
+EXTRAS["bitsandbytes"] = "pip install 'edgevr[quant]'"
+# (command, flag or None) -> a module it needs that the base install lacks, checked before any work starts.
+NEEDS = {("bench", "--plot"): "matplotlib", ("report", None): "matplotlib", ("sweep", None): "matplotlib"}
+# Control characters (C0, DEL, C1) and bidirectional overrides, escaped in plain-text output; \n and \t stay.
+_CONTROL = {c for c in range(0x20) if c not in (0x09, 0x0A)} | set(range(0x7F, 0xA0)) | \
+    set(range(0x202A, 0x202F)) | set(range(0x2066, 0x206A))
+_ESCAPES = {c: (f"\\x{c:02x}" if c <= 0xFF else f"\\u{c:04x}") for c in _CONTROL}
+
+
+def printable(text: str) -> str:
+    """Text safe to print to a terminal: control bytes and bidi overrides as visible escapes (\\x1b, \\u202e)."""
+    return text.translate(_ESCAPES)
+
+
+def _missing_extra(e: ModuleNotFoundError) -> str | None:
+    """The pip command for an optional dependency, or None for anything else (a real bug: keep the traceback)."""
+    top = (e.name or "").split(".")[0]
+    return EXTRAS.get(top)
+
+
+def _command(argv: list[str]) -> str | None:
+    return next((a for a in argv if not a.startswith("-")), None)
+
+
+def _needs_extra_message(what: str, module: str, install: str, hint: str = "") -> str:
+    return f"edgevr: error: {what} needs {module}, which this install lacks: {install}{hint}"
+
+
+def _add_parsers(sub, module: str) -> None:
+    """Add module's sub-commands; one whose module needs a missing extra gets a placeholder (listed by --help
+    with the extra it needs; running it prints that line)."""
+    try:
+        importlib.import_module(module).add_parser(sub)
+    except ModuleNotFoundError as e:
+        install = _missing_extra(e)
+        if install is None:
+            raise
+        for cmd in (c for c, m in COMMANDS.items() if m == module):
+            sub.add_parser(cmd, help=f"(needs {install})", add_help=False)
+
+
+def _preflight(argv: list[str]) -> str | None:
+    """The one-line message for a command of the base install that needs an extra, before any work starts."""
+    cmd = _command(argv)
+    if cmd in COMMANDS:
+        try:
+            importlib.import_module(COMMANDS[cmd])
+        except ModuleNotFoundError as e:
+            install = _missing_extra(e)
+            if install is None:
+                raise
+            return _needs_extra_message(f"`edgevr {cmd}`", e.name.split(".")[0], install)
+    for (c, flag), module in NEEDS.items():
+        if c == cmd and (flag is None or any(a == flag or a.startswith(flag + "=") for a in argv)):
+            if importlib.util.find_spec(module) is None:
+                return _needs_extra_message(f"`edgevr {cmd}{' ' + flag if flag else ''}`", module, EXTRAS[module])
+    return None
+
+
+def _has_surrogates(s: str) -> bool:
+    return any(0xD800 <= ord(c) <= 0xDFFF for c in s)
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -96,14 +165,33 @@ def main(argv: list[str] | None = None) -> int:
     warnings.filterwarnings("ignore", category=FutureWarning)
     warnings.filterwarnings("ignore", category=DeprecationWarning)
     warnings.showwarning = _warn_one_line
-    argv = sys.argv[1:] if argv is None else argv
-    args = build_parser(argv).parse_args(argv)
-    args.command_line = "edgevr " + " ".join(argv)
+    argv = sys.argv[1:] if argv is None else list(argv)
     try:
+        message = _preflight(argv)
+        if message:
+            print(message, file=sys.stderr)
+            return 2
+        args = build_parser(argv).parse_args(argv)  # bare `edgevr`: usage and exit 2 (argparse)
+        args.command_line = "edgevr " + " ".join(argv)
+        for key in ("prompt", "question"):  # undecodable bytes on the command line arrive as lone surrogates
+            value = getattr(args, key, None)
+            if isinstance(value, str) and _has_surrogates(value):
+                raise EdgevrError(f"--{key} is not valid UTF-8 text")
         return int(args.func(args) or 0)
     except EdgevrError as e:
-        print(f"edgevr: error: {e}", file=sys.stderr)
+        print(f"edgevr: error: {printable(str(e))}", file=sys.stderr)
+        return 2
+    except ModuleNotFoundError as e:  # an optional dependency imported on the way (e.g. `run` on the torch backend)
+        install = _missing_extra(e)
+        if install is None:
+            raise
+        cmd = _command(argv) or "this command"
+        hint = " (or run it torch-free: --backend onnx --artifact DIR)" if cmd == "run" else ""
+        print(_needs_extra_message(f"`edgevr {cmd}`", e.name.split(".")[0], install, hint), file=sys.stderr)
         return 2
     except KeyboardInterrupt:
         print("edgevr: interrupted", file=sys.stderr)
         return 130
+    except BrokenPipeError:  # `edgevr ... | head`: the reader left; no traceback, and none at exit either
+        sys.stdout = open(os.devnull, "w")
+        return 141
