@@ -166,6 +166,10 @@ def main(argv: list[str] | None = None) -> int:
     warnings.filterwarnings("ignore", category=DeprecationWarning)
     warnings.showwarning = _warn_one_line
     argv = sys.argv[1:] if argv is None else list(argv)
+    if not argv:  # bare `edgevr`: usage, without importing every command's module
+        print(f"usage: edgevr [-h] {{{','.join(['run', *COMMANDS])}}} ...\n"
+              f"edgevr: error: choose a command (`edgevr --help` describes them)", file=sys.stderr)
+        return 2
     try:
         message = _preflight(argv)
         if message:

@@ -155,9 +155,13 @@ def copied(tmp_path):
 
 
 def _edit_manifest(art, fn):
+    """Edit the manifest and its digest (manifest.sha256), as a re-export would: the checks behind it run."""
+    from edgevr.deploy.artifact import manifest_digest
+
     m = json.loads((art / "manifest.json").read_text())
     fn(m)
     (art / "manifest.json").write_text(json.dumps(m))
+    (art / "manifest.sha256").write_text(manifest_digest(m) + "\n")
 
 
 def test_a_tampered_artifact_is_rejected(copied):
@@ -172,7 +176,8 @@ def test_a_tampered_artifact_is_rejected(copied):
 @pytest.mark.parametrize("breakage, message", [
     (lambda a: _edit_manifest(a, lambda m: m.update(version=99)), "manifest version 99 is not supported"),
     (lambda a: _edit_manifest(a, lambda m: m["backbone"].update(kind="llama")), "unknown backbone"),
-    (lambda a: _edit_manifest(a, lambda m: m["backbone"].update(llm_width=128)), "do not match the manifest"),
+    (lambda a: _edit_manifest(a, lambda m: (m["backbone"].update(llm_width=128), m["reasoner"].update(llm_width=128))),
+     "do not match the manifest"),
     (lambda a: (a / "tokenizer.json").unlink(), "tokenizer.json is missing"),
     (lambda a: (a / "extra.onnx").write_bytes(b"x"), "files not in the manifest: extra.onnx"),
     (lambda a: (a / "manifest.json").unlink(), "no manifest.json"),
