@@ -190,7 +190,8 @@ def main(argv: list[str] | None = None) -> int:
         if install is None:
             raise
         cmd = _command(argv) or "this command"
-        hint = " (or run it torch-free: --backend onnx --artifact DIR)" if cmd == "run" else ""
+        torch_side = e.name.split(".")[0] in ("torch", "transformers", "safetensors", "peft", "accelerate")
+        hint = " (or run it torch-free: --backend onnx --artifact DIR)" if cmd == "run" and torch_side else ""
         print(_needs_extra_message(f"`edgevr {cmd}`", e.name.split(".")[0], install, hint), file=sys.stderr)
         return 2
     except KeyboardInterrupt:

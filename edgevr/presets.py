@@ -494,10 +494,12 @@ def _checkpoint_image_processor(d: Path, path: str, kind: str):
         if kind == "gemma3":
             settings["size"] = pos_int("size.height", size.get("height", 896), hi=1 << 15)
         else:
-            settings = dict(min_pixels=pos_int("min_pixels", pc.get("min_pixels", size.get("shortest_edge", 56 * 56))),
-                            max_pixels=pos_int("max_pixels", pc.get("max_pixels", size.get("longest_edge", 28 * 28 * 1280))),
-                            temporal_patch_size=pos_int("temporal_patch_size", pc.get(
-                                "temporal_patch_size", 2 if kind == "qwen2_5_vl" else 1), hi=64))
+            lo, hi = size.get("shortest_edge", 56 * 56), size.get("longest_edge", 28 * 28 * 1280)
+            tp = 2 if kind == "qwen2_5_vl" else 1
+            settings = dict(min_pixels=pos_int("min_pixels", pc.get("min_pixels", lo)),
+                            max_pixels=pos_int("max_pixels", pc.get("max_pixels", hi)),
+                            temporal_patch_size=pos_int("temporal_patch_size", pc.get("temporal_patch_size", tp),
+                                                        hi=64))
             if settings["min_pixels"] > settings["max_pixels"]:
                 raise EdgevrError(f"{what}: min_pixels {settings['min_pixels']} > max_pixels {settings['max_pixels']}")
         for key in ("image_mean", "image_std"):
@@ -505,8 +507,8 @@ def _checkpoint_image_processor(d: Path, path: str, kind: str):
             if v is not None and (not isinstance(v, list) or len(v) != 3 or not all(
                     isinstance(x, (int, float)) and not isinstance(x, bool) and math.isfinite(x) for x in v)
                     or (key == "image_std" and not all(x > 0 for x in v))):
-                raise EdgevrError(f"{what}: {key} must be a list of 3 finite numbers{' > 0' if key == 'image_std' else ''}, "
-                                  f"got {v!r}")
+                positive = " > 0" if key == "image_std" else ""
+                raise EdgevrError(f"{what}: {key} must be a list of 3 finite numbers{positive}, got {v!r}")
     try:
         return build_image_processor(kind, settings)
     except Exception as e:

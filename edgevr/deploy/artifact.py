@@ -224,7 +224,8 @@ def validate_manifest(m, root: Path | None = None, require_passed: bool = True,
         raise EdgevrError(f"{where}: manifest lists no {', '.join(missing)} file")
     for key, name in files.items():
         if key not in REQUIRED_FILES + OPTIONAL_FILES:
-            s.fail(f"files.{key}", f"is not a file role this edgevr knows ({', '.join(REQUIRED_FILES + OPTIONAL_FILES)})")
+            roles = ", ".join(REQUIRED_FILES + OPTIONAL_FILES)
+            s.fail(f"files.{key}", f"is not a file role this edgevr knows ({roles})")
         _check_path(s, root, name, f"files.{key}")
 
     r = s.get(m, "reasoner", "", required=False)
@@ -257,7 +258,7 @@ def validate_manifest(m, root: Path | None = None, require_passed: bool = True,
     for key, value in tv.items():
         if not isinstance(key, str) or not key.isidentifier() or key in ("messages", "add_generation_prompt"):
             s.fail("sequence.template_vars", f"has a key that is not a name: {_show(key)}")
-        if not isinstance(value, (str, list)) or (isinstance(value, list) and not all(isinstance(v, str) for v in value)):
+        if not (isinstance(value, str) or (isinstance(value, list) and all(isinstance(v, str) for v in value))):
             s.fail(f"sequence.template_vars.{key}", f"must be a string or a list of strings, got {_show(value)}")
     mp = s.get(seq, "max_positions", "sequence.", required=False)
     s.int_(mp, "sequence.max_positions", lo=2, hi=None, null=True)
