@@ -357,10 +357,7 @@ def load_manifest(artifact: str | Path, backbone: str | None = None, check_hashe
     if not mf.is_file():
         raise EdgevrError(f"artifact {root}: no manifest.json (an incomplete or failed export?)")
     m = read_json(mf, f"artifact {root}: manifest.json")
-    if isinstance(m, dict) and m.get("format") == FORMAT and isinstance(m.get("version"), int):
-        validate_manifest(m, root, require_passed=False, require_hashes=check_hashes)
-    else:
-        validate_manifest(m, root)  # raises the format/version error
+    validate_manifest(m, root, require_passed=False, require_hashes=check_hashes)  # the gate is checked last
     kind = m["backbone"]["kind"]
     if backbone is not None and backbone not in (kind, m["backbone"].get("name")):
         raise EdgevrError(f"artifact {root} holds backbone {kind!r} ({m['backbone'].get('name')}), "
@@ -371,7 +368,8 @@ def load_manifest(artifact: str | Path, backbone: str | None = None, check_hashe
             raise EdgevrError(f"artifact {root}: no {DIGEST} (exported by an older edgevr, or incomplete); "
                               f"re-export the artifact")
         try:
-            recorded = dg.read_text(encoding="ascii").split()
+            with open(dg, "rb") as f:
+                recorded = f.read(256).decode("ascii").split()
         except (OSError, ValueError):
             recorded = []
         if not recorded or recorded[0] != manifest_digest(m):
