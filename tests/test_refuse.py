@@ -193,7 +193,8 @@ def test_seal_refuses_a_bad_manifest_and_writes_nothing(art):
     m = json.loads((art / "manifest.json").read_text())
     before = tree_state(art)
     for bad, message in [(dict(m, order="sideways"), "order must be one of"),
-                         (dict(m, validation=dict(m["validation"], max_dlogits=math.nan)), "cannot be written")]:
+                         (dict(m, validation=dict(m["validation"], max_dlogits=math.nan)),
+                          "validation.max_dlogits is not a finite number")]:
         with pytest.raises(EdgevrError, match=message):
             seal(art, bad)
         assert tree_state(art) == before

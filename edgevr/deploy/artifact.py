@@ -59,12 +59,24 @@ def list_files(root: Path) -> list[str]:
     return out
 
 
+def _nonfinite_path(value, path: str = "") -> str | None:
+    if isinstance(value, float) and not math.isfinite(value):
+        return path or "(root)"
+    items = value.items() if isinstance(value, dict) else enumerate(value) if isinstance(value, (list, tuple)) else ()
+    for k, v in items:
+        found = _nonfinite_path(v, f"{path}.{k}" if isinstance(k, str) else f"{path}[{k}]")
+        if found:
+            return found.lstrip(".")
+    return None
+
+
 def canonical(m: dict) -> bytes:
     """The bytes the manifest digest is taken over: sorted keys, no whitespace, ASCII, no NaN/Infinity."""
     try:
         return json.dumps(m, sort_keys=True, separators=(",", ":"), ensure_ascii=True, allow_nan=False).encode()
-    except ValueError as e:  # NaN/Infinity
-        raise EdgevrError(f"the manifest cannot be written: {e}") from None
+    except ValueError:  # NaN/Infinity
+        raise EdgevrError(f"the manifest cannot be written: {_nonfinite_path(m)} is not a finite number "
+                          f"(store non-finite measurements as null)") from None
 
 
 def manifest_digest(m: dict) -> str:
