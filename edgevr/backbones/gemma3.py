@@ -53,7 +53,8 @@ class Gemma3Backbone(Backbone):
 
     @classmethod
     def image_settings(cls, pc):
-        return {"size": pc["size"]["height"]} if "size" in pc else {}
+        height = (pc.get("size") or {}).get("height")
+        return {} if height is None else {"size": height}
 
     @classmethod
     def build_config(cls, text, vision, extra, ids=None):

@@ -16,7 +16,8 @@ def torch_engine(cfg: EvalConfig, bb=None):
     if bb is None:
         bb = load_backbone(cfg.model, dtype=cfg.dtype, seed=cfg.seed, quant=cfg.quant)
     spec = cfg.reasoner if cfg.uses_reasoner else None
-    return Engine(bb, resolve_reasoner(spec, bb, no_mlp=cfg.ablation == "no_mlp"), cfg.order, cfg.ablation)
+    return Engine(bb, resolve_reasoner(spec, bb, no_mlp=cfg.ablation == "no_mlp", order=cfg.order), cfg.order,
+                  cfg.ablation)
 
 
 def adopt_artifact_layout(cfg: EvalConfig) -> None:

@@ -19,7 +19,7 @@ import sys
 import tempfile
 from pathlib import Path
 
-from edgevr.deploy.artifact import hash_files
+from edgevr.deploy.artifact import seal
 from edgevr.errors import EdgevrError
 from edgevr.export.config import EXPORTERS, FIXTURES, GATES, QUANTS, ExportConfig, GateFailed  # noqa: F401
 from edgevr.export.gate import check_gate, fixture_image, validate  # noqa: F401
@@ -59,7 +59,7 @@ def export_artifact(cfg: ExportConfig, bb=None, reasoner=None, progress: bool = 
 
         bb = load_backbone(cfg.model, dtype="fp32", seed=cfg.seed)
         spec = None if cfg.ablation == "duplicate_image" else cfg.reasoner
-        reasoner = resolve_reasoner(spec, bb, no_mlp=cfg.ablation == "no_mlp")
+        reasoner = resolve_reasoner(spec, bb, no_mlp=cfg.ablation == "no_mlp", order=cfg.order)
     if reasoner is None and cfg.ablation != "duplicate_image":
         raise EdgevrError("export needs a reasoner: pass --reasoner DIR or random:SEED")
     out.parent.mkdir(parents=True, exist_ok=True)
@@ -98,8 +98,7 @@ def export_artifact(cfg: ExportConfig, bb=None, reasoner=None, progress: bool = 
         if bad and cfg.quant == "none":
             raise GateFailed(f"export of {cfg.model} failed validation against the torch loop: {'; '.join(bad)}")
         m["validation"] = rep
-        m["sha256"] = hash_files(tmp)
-        (tmp / "manifest.json").write_text(json.dumps(m, indent=2) + "\n")
+        m = seal(tmp, m)  # sha256 of every file, manifest.json + manifest.sha256 (the manifest's own digest)
         if out.exists():
             shutil.rmtree(out)
         tmp.rename(out)
