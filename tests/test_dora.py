@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 from conftest import random_image
 
-pa = pytest.importorskip("pyarrow")  # the dora extra: pip install -e ".[dora]"
+import pyarrow as pa  # noqa: E402  (the dora extra, part of dev)
 
 from edgevr.dora_node import FrameNode, decode_frame  # noqa: E402
 from edgevr.errors import EdgevrError  # noqa: E402
@@ -63,8 +63,8 @@ def test_only_the_newest_frame_is_answered():
 def test_dora_run_the_example_dataflow(tmp_path):
     from edgevr.runtime import Engine
 
-    if shutil.which("dora") is None:
-        pytest.skip("dora-rs-cli is not installed (pip install -e '.[dora]')")
+    dora = shutil.which("dora", path=str(Path(sys.executable).parent)) or shutil.which("dora")
+    assert dora, "the dora CLI (dora-rs-cli, part of the dev extra) is not installed"
     frames = tmp_path / "frames"
     frames.mkdir()
     imgs = [random_image(i, (96, 64)) for i in range(5)]
@@ -81,7 +81,7 @@ def test_dora_run_the_example_dataflow(tmp_path):
     env = {**os.environ, "FRAMES_DIR": str(frames), "HF_HUB_OFFLINE": "1", "PYTHONPATH": str(ROOT),
            "DORA_ZENOH_CONFIG_OVERLAY": str(EXAMPLE / "zenoh-loopback.json5"),
            "PATH": os.path.dirname(sys.executable) + os.pathsep + os.environ.get("PATH", "")}
-    r = subprocess.run(["dora", "run", "dataflow.yml", "--stop-after", "100"], cwd=tmp_path, env=env,
+    r = subprocess.run([dora, "run", "dataflow.yml", "--stop-after", "100"], cwd=tmp_path, env=env,
                        capture_output=True, text=True, timeout=150)
     assert r.returncode == 0, (r.stdout + r.stderr)[-4000:]
     rows = [json.loads(x) for x in (tmp_path / "answers.jsonl").read_text().splitlines()]

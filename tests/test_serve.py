@@ -16,14 +16,11 @@ from pathlib import Path
 import pytest
 from conftest import random_image
 
-pytest.importorskip("fastapi")
-pytest.importorskip("uvicorn")
-pytest.importorskip("prometheus_client")
-openai = pytest.importorskip("openai")  # the serve extra: pip install -e ".[serve]"
+import openai  # noqa: E402  (the serve extra, part of dev)
 try:  # the HTTP client the openai package ships with: httpx2 (openai 3) or httpx (older)
     import httpx2 as httpx
 except ImportError:
-    httpx = pytest.importorskip("httpx")
+    import httpx
 
 from edgevr.cli import main  # noqa: E402
 from edgevr.serve.app import ServeConfig, ServerThread, build_app  # noqa: E402
