@@ -108,7 +108,7 @@ _REQUIRED = ("backbone", "llm_width", "vision_width", "slots")
 
 def _config_from_json(raw, path) -> ReasonerConfig:
     """ReasonerConfig from reasoner.json, every value type- and range-checked (one-line EdgevrError)."""
-    from edgevr.presets import MODEL_CLASSES
+    from edgevr.backbones import ADAPTERS
     from edgevr.sequence import ORDERS
 
     def bad(key, problem):
@@ -125,8 +125,8 @@ def _config_from_json(raw, path) -> ReasonerConfig:
     for key in _REQUIRED:
         if key not in raw:
             bad(key, "is missing")
-    if raw["backbone"] not in MODEL_CLASSES:
-        bad("backbone", f"{raw['backbone']!r} is not a known backbone ({', '.join(MODEL_CLASSES)})")
+    if raw["backbone"] not in ADAPTERS:
+        bad("backbone", f"{raw['backbone']!r} is not a known backbone ({', '.join(ADAPTERS)})")
 
     def integer(key, lo, hi):
         v = raw.get(key)
