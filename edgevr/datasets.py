@@ -243,7 +243,7 @@ def _to_rgb(img: Image.Image) -> Image.Image:
 MAX_ASPECT = 200  # Qwen2-VL's smart_resize (and ours in edgevr.deploy) refuses longer/shorter side ratios above this
 
 
-def _exif_upright(im: Image.Image, path: Path) -> Image.Image:
+def _exif_upright(im: Image.Image, path) -> Image.Image:
     """Apply the EXIF orientation tag, as transformers' load_image does (PIL.ImageOps.exif_transpose). A broken
     EXIF block is not worth refusing a photo for: it is ignored with a warning."""
     from PIL import ImageOps
@@ -256,38 +256,52 @@ def _exif_upright(im: Image.Image, path: Path) -> Image.Image:
 
 
 def load_image(path, max_side: int = MAX_SIDE) -> Image.Image:
-    """An RGB image, upright (EXIF orientation applied); transparency is composited on white and images with a
-    side longer than max_side are downscaled (with a warning). Unreadable files and extreme aspect ratios
-    (above MAX_ASPECT:1) raise a one-line EdgevrError."""
+    """An RGB image from a file, as decode_image makes it."""
     path = Path(path)
     if not path.is_file():
         raise EdgevrError(f"{path}: image not found")
     if path.stat().st_size == 0:
         raise EdgevrError(f"{path}: image file is empty (0 bytes)")
+    return decode_image(lambda: path, str(path), max_side)
+
+
+def decode_bytes(data: bytes, what: str = "image", max_side: int = MAX_SIDE) -> Image.Image:
+    """An RGB image from encoded bytes (PNG, JPEG, ...), exactly as load_image makes the same file."""
+    import io
+
+    if not data:
+        raise EdgevrError(f"{what}: the image is empty (0 bytes)")
+    return decode_image(lambda: io.BytesIO(data), what, max_side)
+
+
+def decode_image(source, what: str, max_side: int = MAX_SIDE) -> Image.Image:
+    """source() opens the encoded image afresh. RGB, upright (EXIF orientation applied); transparency is
+    composited on white and images with a side longer than max_side are downscaled (with a warning).
+    Undecodable data and extreme aspect ratios (above MAX_ASPECT:1) raise a one-line EdgevrError."""
     try:
-        with Image.open(path) as probe:
+        with Image.open(source()) as probe:
             probe.verify()
-        with Image.open(path) as im:
+        with Image.open(source()) as im:
             im.load()
-            up = _exif_upright(im, path)
+            up = _exif_upright(im, what)
             img = _to_rgb(up)
             if img is im:
                 img = im.copy()
     except Image.DecompressionBombError as e:
-        raise EdgevrError(f"{path}: image too large to decode safely: {e}") from None
+        raise EdgevrError(f"{what}: image too large to decode safely: {e}") from None
     except (OSError, SyntaxError, ValueError) as e:
         msg = " ".join(str(e).split()) or type(e).__name__
-        raise EdgevrError(f"{path}: cannot read image: {msg}") from None
+        raise EdgevrError(f"{what}: cannot read image: {msg}") from None
     w, h = img.size
     if min(w, h) < 1:
-        raise EdgevrError(f"{path}: image has no pixels ({w}x{h})")
+        raise EdgevrError(f"{what}: image has no pixels ({w}x{h})")
     if max(w, h) / min(w, h) > MAX_ASPECT:
-        raise EdgevrError(f"{path}: {w}x{h} image has an extreme aspect ratio ({max(w, h) / min(w, h):.0f}:1, "
+        raise EdgevrError(f"{what}: {w}x{h} image has an extreme aspect ratio ({max(w, h) / min(w, h):.0f}:1, "
                           f"at most {MAX_ASPECT}:1); crop or pad it")
     if max(w, h) > max_side:
         scale = max_side / max(w, h)
         new = (max(1, round(w * scale)), max(1, round(h * scale)))
-        warnings.warn(f"{path}: {w}x{h} image downscaled to {new[0]}x{new[1]} (max side {max_side})", stacklevel=2)
+        warnings.warn(f"{what}: {w}x{h} image downscaled to {new[0]}x{new[1]} (max side {max_side})", stacklevel=2)
         img = img.resize(new, Image.LANCZOS)
     return img
 

@@ -16,12 +16,10 @@ This module imports neither torch nor transformers: the onnx backend runs withou
 
 from __future__ import annotations
 
-import io
 import itertools
 import math
 import threading
 import time
-import warnings
 from collections import deque
 from concurrent.futures import Future
 from concurrent.futures import TimeoutError as FutureTimeout
@@ -61,32 +59,10 @@ class SessionClosed(EdgevrError):
 
 # --- images ---------------------------------------------------------------------------------------------------
 def decode_image_bytes(data: bytes, what: str = "image") -> Image.Image:
-    """An encoded image (PNG, JPEG, ...) as RGB, exactly as `edgevr run` would load the same file (transparency
-    on white, downscaled past the maximum side). Undecodable bytes raise a one-line EdgevrError."""
-    from edgevr.datasets import MAX_SIDE, _to_rgb
+    """An encoded image as RGB, exactly as `edgevr run` would load the same file."""
+    from edgevr.datasets import decode_bytes
 
-    if not data:
-        raise EdgevrError(f"{what}: the image is empty (0 bytes)")
-    try:
-        with Image.open(io.BytesIO(data)) as probe:
-            probe.verify()
-        with Image.open(io.BytesIO(data)) as im:
-            im.load()
-            img = _to_rgb(im)
-            if img is im:
-                img = im.copy()
-    except Image.DecompressionBombError as e:
-        raise EdgevrError(f"{what}: image too large to decode safely: {e}") from None
-    except (OSError, SyntaxError, ValueError, Image.UnidentifiedImageError) as e:
-        msg = " ".join(str(e).split()) or type(e).__name__
-        raise EdgevrError(f"{what}: cannot decode image: {msg}") from None
-    w, h = img.size
-    if max(w, h) > MAX_SIDE:
-        scale = MAX_SIDE / max(w, h)
-        new = (max(1, round(w * scale)), max(1, round(h * scale)))
-        warnings.warn(f"{what}: {w}x{h} image downscaled to {new[0]}x{new[1]} (max side {MAX_SIDE})", stacklevel=2)
-        img = img.resize(new, Image.LANCZOS)
-    return img
+    return decode_bytes(data, what)
 
 
 def to_image(x) -> Image.Image:
