@@ -5,7 +5,8 @@ shape and the Qwen2.5-VL-7B shape (d=3584, T=299, n=4, V=1280, P=4T). Reports th
 fraction of a measured matmul roofline (torch.matmul fp32 GFLOP/s of a big square GEMM) and the max-abs error
 against an fp64 reference.
 
---device cuda: edgevr._C_cuda (no torch needed) with weights resident on the GPU, after a parity check against an
+--device cuda: edgevr._C_cuda (no torch needed) with weights resident on the GPU (uploaded once by a PackedReasoner;
+the timed loop runs on device pointers), after a parity check against an
 fp64 numpy reference on the CPU: the kernel's error must be <= 2x that of the same math in numpy at the working
 precision (fp32, or bf16 rounding after every op). Exits 1 if parity fails.
 
@@ -129,7 +130,7 @@ def bench_cpu(shapes, use_compile):
         compiled = torch.compile(kernels.reasoner_reference) if use_compile else None
         for dtype in ("fp32", "bf16"):
             tt = [a.to(torch.bfloat16) if dtype == "bf16" and a.is_floating_point() else a for a in targs]
-            na = [kernels._np(a) for a in tt]
+            na = [a.view(torch.uint16).numpy() if a.dtype == torch.bfloat16 else a.numpy() for a in tt]
             out = np.empty_like(na[-1])
             impls = {
                 "edgevr._C": lambda: kernels_np._C.reasoner_fused_out(*na, out),
@@ -170,8 +171,10 @@ def bench_cuda(shapes):
             cv = to_bf16_bits if dtype == "bf16" else (lambda a: a)
             arrs = [cv(z)] + [cv(w[k]) for k in KEYS] + [tok, slot, cv(pe)]
             t0 = time.perf_counter()
-            got = kernels_np.reasoner_fused_np(arrs[0], dict(zip(KEYS, arrs[1:11])), tok, slot, arrs[-1],
-                                               device="cuda")
+            pack = kernels_np.PackedReasoner(dict(zip(KEYS, arrs[1:11])), device="cuda")  # uploads once
+            upload_s = time.perf_counter() - t0
+            t0 = time.perf_counter()
+            got = pack.run(arrs[0], tok, slot, arrs[-1])
             host_s = time.perf_counter() - t0
             got = from_bf16_bits(got) if dtype == "bf16" else got
             err = float(np.abs(got.astype(np.float64) - want).max())
@@ -183,14 +186,17 @@ def bench_cuda(shapes):
                 ptrs.append(cuda.malloc(a.nbytes))
                 cuda.to_device(a, ptrs[-1])
             out_ptr = cuda.malloc(arrs[-1].nbytes)
-            run = lambda: cuda.reasoner_fused_ptr(*ptrs, out_ptr, T=T, d=d, H=2 * d, n=n, V=V, P=len(tok),
-                                                  bf16=dtype == "bf16", idx64=True)
+            dev = cuda.ReasonerPack.from_ptrs(*ptrs[1:11], d=d, H=2 * d, nV=n * V, bf16=dtype == "bf16")
+            run = lambda: dev.run_ptr(ptrs[0], ptrs[11], ptrs[12], ptrs[13], out_ptr, T=T, P=len(tok), V=V,
+                                      idx64=True)
             s = median_s(run, reps, warmup=2, sync=cuda.synchronize)
+            del dev
             for p in ptrs + [out_ptr]:
                 cuda.free(p)
             rows.append(dict(shape=name, T=T, d=d, n=n, V=V, impl="edgevr._C_cuda", dtype=dtype, ms=s * 1e3,
                              gflops=fl / s / 1e9, roofline_frac=None, max_err_vs_fp64=err,
-                             numpy_ref_err=ref_err, parity_ok=passed, host_path_ms=host_s * 1e3))
+                             numpy_ref_err=ref_err, parity_ok=passed, host_path_ms=host_s * 1e3,
+                             upload_ms=upload_s * 1e3))
             print(f"  {name} cuda {dtype}: {s * 1e3:.2f} ms, err {err:.3g} (numpy {dtype} {ref_err:.3g})",
                   file=sys.stderr)
     return rows, {"parity_ok": ok}

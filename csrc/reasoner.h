@@ -1,39 +1,65 @@
-// The fused visual-reasoner op (H = hidden width, 2d in edgevr): gated MLP -> patch unmerger -> scatter-add onto patch embeddings.
-//   h1 = gelu(z w1^T + b1); h2 = h1 w2^T + b2; m = h2 wp^T + bp; g = sigmoid(z wg^T + bg)
-//   r = no_mlp ? z : g * m;  u = (r wu^T + bu).view(T, n, V)
-//   out[p] = patch_embeds[p] + u[patch_token[p], patch_slot[p]]
-// Every float array has one dtype: fp32, or bf16 stored as uint16 bits. Accumulation is fp32.
+// The fused visual-reasoner op: gated MLP -> patch unmerger -> scatter-add onto the patch embeddings.
+//   h1 = gelu(z w1^T + b1)            (T, H)   H = hidden width, 2d in edgevr
+//   h2 = h1 w2^T + b2                 (T, H)
+//   g  = sigmoid(z wg^T + bg)         (T, d)
+//   r  = no_mlp ? z : g * (h2 wp^T + bp)   (T, d)
+//   u  = (r wu^T + bu).view(T, n, V)  (T, n, V)   n = slots per token, nV = n * V
+//   out[p] = patch_embeds[p] + u[patch_token[p], patch_slot[p]]   (P, V)
+//
+// Storage / accumulation contract (CPU and CUDA alike):
+//   * every float array -- z, the ten weights/biases, patch_embeds and out -- has one dtype, the I/O dtype:
+//     fp32, or bf16 (stored as its 16-bit pattern);
+//   * every GEMM accumulates in fp32, and its epilogue (bias, GELU, sigmoid, gate multiply, the residual add
+//     onto patch_embeds) runs in fp32 on the fp32 accumulator;
+//   * the activations that are stored between GEMMs -- h1, h2, g and r -- are rounded to the I/O dtype
+//     (round to nearest even, as eager PyTorch does in bf16; exact in fp32). The GEMM outputs that stay
+//     inside an epilogue (the pre-activations, h2 wp^T + bp, and u) are not rounded;
+//   * out = round(patch_embeds + u): one rounding. out may alias patch_embeds.
+// GELU is the erf form (std::erf on CPU, erff on CUDA).
+//
+// This header is the math's interface; csrc/reasoner_api.cpp is the only place arguments are checked.
 #pragma once
 #include <cstddef>
 #include <cstdint>
 
-struct ReasonerParams {
-  const void *z;                        // (T, d)
-  const void *w1, *b1;                  // (H, d), (H)   H = hidden width, 2d in edgevr's reasoner
-  const void *w2, *b2;                  // (H, H), (H)
-  const void *wp, *bp;                  // (d, H), (d)
-  const void *wg, *bg;                  // (d, d), (d)
-  const void *wu, *bu;                  // (n*V, d), (n*V)
-  const void *patch_token, *patch_slot; // (P), int32 or int64
-  const void *patch_embeds;             // (P, V)
-  void *out;                            // (P, V); may alias patch_embeds
-  int64_t T, d, H, n, V, P;
-  bool bf16, idx64, no_mlp;
-  int num_threads;                      // CPU only; <= 0 means omp_get_max_threads()
+enum class DType : int { f32 = 0, bf16 = 1 };
+
+// One reasoner's weights (torch nn.Linear layout), C-contiguous, all of `dtype`. Host pointers for the CPU
+// kernel, device pointers for the CUDA kernel. In no_mlp mode w1..bg are unused (may be null) and H = 0.
+struct ReasonerWeights {
+  const void *w1 = nullptr, *b1 = nullptr;  // (H, d), (H,)
+  const void *w2 = nullptr, *b2 = nullptr;  // (H, H), (H,)
+  const void *wp = nullptr, *bp = nullptr;  // (d, H), (d,)
+  const void *wg = nullptr, *bg = nullptr;  // (d, d), (d,)
+  const void *wu = nullptr, *bu = nullptr;  // (nV, d), (nV,)
+  int64_t d = 0, H = 0, nV = 0;
+  DType dtype = DType::f32;
+  bool no_mlp = false;
 };
 
-// All pointers are host pointers; indices must already be range-checked.
-void reasoner_forward_cpu(const ReasonerParams &p);
+// One call's tensors, C-contiguous, on the same side as the weights. Indices already range-checked on CPU
+// (on CUDA an out-of-range patch gets a NaN row).
+struct ReasonerInputs {
+  const void *z = nullptr;             // (T, d), weights' dtype
+  const void *patch_token = nullptr;   // (P,), int32 or int64
+  const void *patch_slot = nullptr;    // (P,), same dtype as patch_token
+  const void *patch_embeds = nullptr;  // (P, V), weights' dtype
+  void *out = nullptr;                 // (P, V), weights' dtype; may alias patch_embeds
+  int64_t T = 0, P = 0, V = 0;         // n = nV / V slots per token
+  bool idx64 = true;
+};
 
-// All pointers are device pointers; `stream` is a cudaStream_t. Out-of-range indices give NaN rows.
-void reasoner_forward_cuda(const ReasonerParams &p, void *stream);
-// Host pointers, checked: copies to the current device, runs, copies `out` back. Synchronous.
-void reasoner_forward_cuda_host(const ReasonerParams &p);
-// 0 when there is no usable driver or GPU.
-int cuda_device_count();
-// The CUDA entries throw std::runtime_error (RuntimeError in Python) on any CUDA error.
-// Buffer helpers for callers without a CUDA framework (benchmarks, tests). cuda_memcpy: any direction.
+// ---- CPU (reasoner_cpu.cpp) ----
+// num_threads <= 0: omp_get_max_threads().
+void reasoner_forward_cpu(const ReasonerWeights &w, const ReasonerInputs &in, int num_threads);
+
+// ---- CUDA (reasoner_cuda.cu); every entry throws std::runtime_error on a CUDA error or without a GPU ----
+int cuda_device_count();  // 0 when there is no usable driver or GPU
+// Device pointers; enqueued on `stream` (a cudaStream_t, 0 = the default stream), asynchronous.
+void reasoner_forward_cuda(const ReasonerWeights &w, const ReasonerInputs &in, void *stream);
+// Device weights, host inputs: copies the call's inputs in, runs, copies `out` back. Synchronous.
+void reasoner_forward_cuda_host_inputs(const ReasonerWeights &w, const ReasonerInputs &in);
 void *cuda_malloc(size_t bytes);
 void cuda_free(void *ptr);
-void cuda_memcpy(void *dst, const void *src, size_t bytes);
+void cuda_memcpy(void *dst, const void *src, size_t bytes);  // any direction
 void cuda_synchronize();

@@ -1,6 +1,7 @@
 // CPU implementation: cache-blocked fp32 GEMM (packed weight panels, register-blocked micro-kernel on
 // compiler vector types), OpenMP over output tiles, fused epilogues (GELU, sigmoid gate, scatter-add).
-// bf16 weights are widened to fp32 while packing; activations and accumulation stay fp32.
+// bf16 weights are widened to fp32 while packing; accumulation is fp32, stored activations are rounded to
+// the I/O dtype (the contract in reasoner.h).
 #include "reasoner.h"
 
 #include <omp.h>
@@ -108,14 +109,22 @@ void gemm(int64_t M, int64_t N, int64_t K, const float *A, const W *B, const W *
 inline float gelu(float x) { return 0.5f * x * (1.f + std::erf(x * 0.70710678118654752f)); }
 inline float sigmoid(float x) { return 1.f / (1.f + std::exp(-x)); }
 
+// Rounds to the I/O dtype W, keeping fp32 storage (the contract: stored activations are W values).
+template <class W> inline float round_io(float v) { return v; }
+template <> inline float round_io<bf16>(float v) {
+  bf16 b;
+  store(&b, v);
+  return to_f32(b);
+}
+
 template <class W>
-void forward(const ReasonerParams &p) {
-  const int nt = p.num_threads > 0 ? p.num_threads : omp_get_max_threads();
-  const int64_t T = p.T, d = p.d, H = p.H, V = p.V, nV = p.n * p.V, P = p.P;
+void forward(const ReasonerWeights &p, const ReasonerInputs &in, int num_threads) {
+  const int nt = num_threads > 0 ? num_threads : omp_get_max_threads();
+  const int64_t T = in.T, d = p.d, H = p.H, V = in.V, n = p.nV / in.V, nV = p.nV, P = in.P;
   const auto w = [](const void *ptr) { return static_cast<const W *>(ptr); };
 
   std::vector<float> zf(size_t(T * d));
-  const W *z = w(p.z);
+  const W *z = w(in.z);
 #pragma omp parallel for num_threads(nt)
   for (int64_t i = 0; i < T * d; ++i) zf[i] = to_f32(z[i]);
 
@@ -127,37 +136,37 @@ void forward(const ReasonerParams &p) {
     g.resize(size_t(T * d));
     r.resize(size_t(T * d));
     gemm(T, H, d, zf.data(), w(p.w1), w(p.b1), nt, [&](int64_t row, int64_t c0, const float *v, int nc) {
-      for (int j = 0; j < nc; ++j) h1[row * H + c0 + j] = gelu(v[j]);
+      for (int j = 0; j < nc; ++j) h1[row * H + c0 + j] = round_io<W>(gelu(v[j]));
     });
     gemm(T, H, H, h1.data(), w(p.w2), w(p.b2), nt, [&](int64_t row, int64_t c0, const float *v, int nc) {
-      std::copy(v, v + nc, &h2[row * H + c0]);
+      for (int j = 0; j < nc; ++j) h2[row * H + c0 + j] = round_io<W>(v[j]);
     });
     gemm(T, d, d, zf.data(), w(p.wg), w(p.bg), nt, [&](int64_t row, int64_t c0, const float *v, int nc) {
-      for (int j = 0; j < nc; ++j) g[row * d + c0 + j] = sigmoid(v[j]);
+      for (int j = 0; j < nc; ++j) g[row * d + c0 + j] = round_io<W>(sigmoid(v[j]));
     });
     gemm(T, d, H, h2.data(), w(p.wp), w(p.bp), nt, [&](int64_t row, int64_t c0, const float *v, int nc) {
-      for (int j = 0; j < nc; ++j) r[row * d + c0 + j] = g[row * d + c0 + j] * v[j];
+      for (int j = 0; j < nc; ++j) r[row * d + c0 + j] = round_io<W>(g[row * d + c0 + j] * v[j]);
     });
     rin = r.data();
   }
 
   // Inverse of the patch map: row q = token * n + slot of u -> the patches that take it (counting sort).
   const auto idx = [&](const void *a, int64_t i) {
-    return p.idx64 ? static_cast<const int64_t *>(a)[i] : int64_t(static_cast<const int32_t *>(a)[i]);
+    return in.idx64 ? static_cast<const int64_t *>(a)[i] : int64_t(static_cast<const int32_t *>(a)[i]);
   };
-  std::vector<int64_t> start(static_cast<size_t>(T * p.n + 1), 0), order(static_cast<size_t>(P));
-  for (int64_t i = 0; i < P; ++i) ++start[idx(p.patch_token, i) * p.n + idx(p.patch_slot, i) + 1];
-  for (int64_t q = 0; q < T * p.n; ++q) start[q + 1] += start[q];
+  std::vector<int64_t> start(static_cast<size_t>(T * n + 1), 0), order(static_cast<size_t>(P));
+  for (int64_t i = 0; i < P; ++i) ++start[idx(in.patch_token, i) * n + idx(in.patch_slot, i) + 1];
+  for (int64_t q = 0; q < T * n; ++q) start[q + 1] += start[q];
   {
     std::vector<int64_t> fill(start.begin(), start.end() - 1);
-    for (int64_t i = 0; i < P; ++i) order[fill[idx(p.patch_token, i) * p.n + idx(p.patch_slot, i)]++] = i;
+    for (int64_t i = 0; i < P; ++i) order[fill[idx(in.patch_token, i) * n + idx(in.patch_slot, i)]++] = i;
   }
 
-  const W *pe = w(p.patch_embeds);
-  W *out = static_cast<W *>(p.out);
+  const W *pe = w(in.patch_embeds);
+  W *out = static_cast<W *>(in.out);
   gemm(T, nV, d, rin, w(p.wu), w(p.bu), nt, [&](int64_t row, int64_t c0, const float *v, int nc) {
     for (int j = 0; j < nc;) {
-      const int64_t col = c0 + j, q = row * p.n + col / V, c = col % V;
+      const int64_t col = c0 + j, q = row * n + col / V, c = col % V;
       const int len = int(std::min<int64_t>(nc - j, V - c));
       for (int64_t s = start[q]; s < start[q + 1]; ++s) {
         const int64_t off = order[s] * V + c;
@@ -170,7 +179,7 @@ void forward(const ReasonerParams &p) {
 
 }  // namespace
 
-void reasoner_forward_cpu(const ReasonerParams &p) {
-  if (p.bf16) forward<bf16>(p);
-  else forward<float>(p);
+void reasoner_forward_cpu(const ReasonerWeights &w, const ReasonerInputs &in, int num_threads) {
+  if (w.dtype == DType::bf16) forward<bf16>(w, in, num_threads);
+  else forward<float>(w, in, num_threads);
 }

@@ -1,5 +1,7 @@
 // CUDA implementation: own tiled GEMMs (bf16 on tensor cores via mma.sync m16n8k16, fp32 on CUDA cores),
 // fused epilogues (bias, GELU, sigmoid, gate multiply), then a gather kernel for the scatter-add. No cuBLAS.
+// Follows the contract in reasoner.h: fp32 accumulation and epilogues, h1/h2/g/r stored in the I/O dtype,
+// u kept fp32 until the single rounding of out.
 #include <cuda_bf16.h>
 #include <cuda_runtime.h>
 
@@ -21,7 +23,7 @@
 namespace {
 
 using bf16 = __nv_bfloat16;
-enum Epi { BIAS, GELU, SIGMOID, GATE };  // GATE: v * gate[row, col]
+enum Epi { BIAS, GELU, SIGMOID, GATE };  // GATE: v * gate[row, col] (gate in the I/O dtype W)
 
 __device__ __forceinline__ float to_f(float x) { return x; }
 __device__ __forceinline__ float to_f(bf16 x) { return __bfloat162float(x); }
@@ -30,13 +32,13 @@ template <> __device__ __forceinline__ float from_f<float>(float x) { return x; 
 template <> __device__ __forceinline__ bf16 from_f<bf16>(float x) { return __float2bfloat16_rn(x); }
 
 template <Epi E, class W, class Out>
-__device__ __forceinline__ void epilogue(Out *C, const W *bias, const float *gate, int64_t M, int64_t N, int64_t r,
+__device__ __forceinline__ void epilogue(Out *C, const W *bias, const W *gate, int64_t M, int64_t N, int64_t r,
                                          int64_t c, float v) {
   if (r >= M || c >= N) return;
   v += to_f(bias[c]);
   if (E == GELU) v = 0.5f * v * (1.f + erff(v * 0.70710678118654752f));
   if (E == SIGMOID) v = 1.f / (1.f + expf(-v));
-  if (E == GATE) v *= gate[r * N + c];
+  if (E == GATE) v *= to_f(gate[r * N + c]);
   C[r * N + c] = from_f<Out>(v);
 }
 
@@ -62,7 +64,7 @@ __device__ __forceinline__ void load8(bf16 *dst, const bf16 *src, int64_t r, int
 }
 
 template <Epi E, class Out>
-__global__ void __launch_bounds__(128) gemm_bf16(const bf16 *A, const bf16 *B, const bf16 *bias, const float *gate,
+__global__ void __launch_bounds__(128) gemm_bf16(const bf16 *A, const bf16 *B, const bf16 *bias, const bf16 *gate,
                                                  Out *C, int64_t M, int64_t N, int64_t K, bool vec) {
   __shared__ __align__(16) bf16 As[TBM][TBK + TPAD];
   __shared__ __align__(16) bf16 Bs[TBN][TBK + TPAD];
@@ -116,7 +118,7 @@ constexpr int FBM = 64, FBN = 64, FBK = 16;
 
 template <Epi E, class Out>
 __global__ void __launch_bounds__(256) gemm_f32(const float *A, const float *B, const float *bias, const float *gate,
-                                                Out *C, int64_t M, int64_t N, int64_t K, bool) {
+                                                Out *C, int64_t M, int64_t N, int64_t K) {
   __shared__ float As[FBK][FBM + 4], Bs[FBK][FBN + 4];  // k-major
   const int tid = threadIdx.x, tx = tid % 16, ty = tid / 16;
   const int64_t m0 = int64_t(blockIdx.y) * FBM, n0 = int64_t(blockIdx.x) * FBN;
@@ -147,7 +149,7 @@ __global__ void __launch_bounds__(256) gemm_f32(const float *A, const float *B, 
 }
 
 template <Epi E, class W, class Out>
-void gemm(const W *A, const W *B, const W *bias, const float *gate, Out *C, int64_t M, int64_t N, int64_t K,
+void gemm(const W *A, const W *B, const W *bias, const W *gate, Out *C, int64_t M, int64_t N, int64_t K,
           cudaStream_t st) {
   if constexpr (std::is_same_v<W, bf16>) {
     const bool vec = K % 8 == 0 && reinterpret_cast<uintptr_t>(A) % 16 == 0 && reinterpret_cast<uintptr_t>(B) % 16 == 0;
@@ -155,7 +157,7 @@ void gemm(const W *A, const W *B, const W *bias, const float *gate, Out *C, int6
     gemm_bf16<E, Out><<<grid, 128, 0, st>>>(A, B, bias, gate, C, M, N, K, vec);
   } else {
     const dim3 grid(unsigned((N + FBN - 1) / FBN), unsigned((M + FBM - 1) / FBM));
-    gemm_f32<E, Out><<<grid, 256, 0, st>>>(A, B, bias, gate, C, M, N, K, false);
+    gemm_f32<E, Out><<<grid, 256, 0, st>>>(A, B, bias, gate, C, M, N, K);
   }
   CUDA_CHECK(cudaGetLastError());
 }
@@ -186,37 +188,36 @@ void require_device() {
 size_t align256(size_t x) { return (x + 255) / 256 * 256; }
 
 template <class T>
-void forward(const ReasonerParams &p, cudaStream_t st) {
-  const int64_t T_ = p.T, d = p.d, H = p.no_mlp ? 0 : p.H, nV = p.n * p.V;
+void forward(const ReasonerWeights &p, const ReasonerInputs &in, cudaStream_t st) {
+  const int64_t T_ = in.T, d = p.d, H = p.no_mlp ? 0 : p.H, nV = p.nV, n = p.nV / in.V;
   const auto w = [](const void *ptr) { return static_cast<const T *>(ptr); };
   const size_t sz_h = align256(T_ * H * sizeof(T)), sz_d = align256(T_ * d * sizeof(T));
-  const size_t sz_g = align256(T_ * d * sizeof(float)), sz_u = align256(T_ * nV * sizeof(float));
-  void *raw = nullptr;
-  CUDA_CHECK(cudaMallocAsync(&raw, 2 * sz_h + sz_d + sz_g + sz_u, st));
+  const size_t sz_u = align256(T_ * nV * sizeof(float));
+  void *raw = nullptr;  // workspace: h1, h2 (T, H), g, r (T, d) in T; u (T, nV) fp32
+  CUDA_CHECK(cudaMallocAsync(&raw, 2 * sz_h + 2 * sz_d + sz_u, st));
   std::unique_ptr<void, AsyncFree> ws(raw, AsyncFree{st});
   char *base = static_cast<char *>(raw);
   T *h1 = reinterpret_cast<T *>(base), *h2 = reinterpret_cast<T *>(base + sz_h);
-  T *r = reinterpret_cast<T *>(base + 2 * sz_h);
-  float *g = reinterpret_cast<float *>(base + 2 * sz_h + sz_d);
-  float *u = reinterpret_cast<float *>(base + 2 * sz_h + sz_d + sz_g);
+  T *g = reinterpret_cast<T *>(base + 2 * sz_h), *r = reinterpret_cast<T *>(base + 2 * sz_h + sz_d);
+  float *u = reinterpret_cast<float *>(base + 2 * sz_h + 2 * sz_d);
 
-  const T *rin = w(p.z);
+  const T *rin = w(in.z), *nogate = nullptr;
   if (!p.no_mlp) {
-    gemm<GELU>(w(p.z), w(p.w1), w(p.b1), nullptr, h1, T_, H, d, st);
-    gemm<BIAS>(h1, w(p.w2), w(p.b2), nullptr, h2, T_, H, H, st);
-    gemm<SIGMOID>(w(p.z), w(p.wg), w(p.bg), nullptr, g, T_, d, d, st);
+    gemm<GELU>(w(in.z), w(p.w1), w(p.b1), nogate, h1, T_, H, d, st);
+    gemm<BIAS>(h1, w(p.w2), w(p.b2), nogate, h2, T_, H, H, st);
+    gemm<SIGMOID>(w(in.z), w(p.wg), w(p.bg), nogate, g, T_, d, d, st);
     gemm<GATE>(h2, w(p.wp), w(p.bp), g, r, T_, d, H, st);
     rin = r;
   }
-  gemm<BIAS>(rin, w(p.wu), w(p.bu), nullptr, u, T_, nV, d, st);
-  if (p.idx64)
-    scatter_add<<<unsigned(p.P), 256, 0, st>>>(w(p.patch_embeds), u, static_cast<const int64_t *>(p.patch_token),
-                                                static_cast<const int64_t *>(p.patch_slot), static_cast<T *>(p.out),
-                                                p.V, T_, p.n);
+  gemm<BIAS>(rin, w(p.wu), w(p.bu), nogate, u, T_, nV, d, st);
+  if (in.idx64)
+    scatter_add<<<unsigned(in.P), 256, 0, st>>>(w(in.patch_embeds), u, static_cast<const int64_t *>(in.patch_token),
+                                                 static_cast<const int64_t *>(in.patch_slot), static_cast<T *>(in.out),
+                                                 in.V, T_, n);
   else
-    scatter_add<<<unsigned(p.P), 256, 0, st>>>(w(p.patch_embeds), u, static_cast<const int32_t *>(p.patch_token),
-                                                static_cast<const int32_t *>(p.patch_slot), static_cast<T *>(p.out),
-                                                p.V, T_, p.n);
+    scatter_add<<<unsigned(in.P), 256, 0, st>>>(w(in.patch_embeds), u, static_cast<const int32_t *>(in.patch_token),
+                                                 static_cast<const int32_t *>(in.patch_slot), static_cast<T *>(in.out),
+                                                 in.V, T_, n);
   CUDA_CHECK(cudaGetLastError());
 }
 
@@ -231,44 +232,40 @@ int cuda_device_count() {
   return n;
 }
 
-void reasoner_forward_cuda(const ReasonerParams &p, void *stream) {
+void reasoner_forward_cuda(const ReasonerWeights &w, const ReasonerInputs &in, void *stream) {
   require_device();
+  if (in.P == 0) return;
+  cudaPointerAttributes attr{};  // run on the device that holds the data (this module has its own cudart)
+  CUDA_CHECK(cudaPointerGetAttributes(&attr, in.z));
+  if (attr.type == cudaMemoryTypeDevice) CUDA_CHECK(cudaSetDevice(attr.device));
   const auto st = static_cast<cudaStream_t>(stream);
-  if (p.bf16) forward<bf16>(p, st);
-  else forward<float>(p, st);
+  if (w.dtype == DType::bf16) forward<bf16>(w, in, st);
+  else forward<float>(w, in, st);
 }
 
-void reasoner_forward_cuda_host(const ReasonerParams &h) {
+void reasoner_forward_cuda_host_inputs(const ReasonerWeights &w, const ReasonerInputs &h) {
   require_device();
-  const size_t e = h.bf16 ? 2 : 4, ix = h.idx64 ? 8 : 4;
-  const int64_t T_ = h.T, d = h.d, H = h.no_mlp ? 0 : h.H, nV = h.n * h.V;
-  const void *ReasonerParams::*fields[] = {&ReasonerParams::z,  &ReasonerParams::w1, &ReasonerParams::b1,
-                                           &ReasonerParams::w2, &ReasonerParams::b2, &ReasonerParams::wp,
-                                           &ReasonerParams::bp, &ReasonerParams::wg, &ReasonerParams::bg,
-                                           &ReasonerParams::wu, &ReasonerParams::bu, &ReasonerParams::patch_token,
-                                           &ReasonerParams::patch_slot, &ReasonerParams::patch_embeds};
-  const size_t bytes[] = {T_ * d * e, H * d * e, H * e,   H * H * e,  H * e,     d * H * e,        d * e,
-                          d * d * e,  d * e,     nV * d * e, nV * e, h.P * ix, h.P * ix, h.P * h.V * e};
-  size_t total = align256(h.P * h.V * e);  // `out` first
-  for (size_t b : bytes) total += align256(b);
-  void *raw = nullptr;
-  CUDA_CHECK(cudaMalloc(&raw, total));
+  if (h.P == 0) return;
+  const size_t e = w.dtype == DType::bf16 ? 2 : 4, ix = h.idx64 ? 8 : 4;
+  const size_t bz = h.T * w.d * e, bi = h.P * ix, bpe = h.P * h.V * e;
+  void *raw = nullptr;  // z, patch_token, patch_slot, patch_embeds, out
+  CUDA_CHECK(cudaMalloc(&raw, align256(bz) + 2 * align256(bi) + 2 * align256(bpe)));
   std::unique_ptr<void, SyncFree> buf(raw);
   char *at = static_cast<char *>(raw);
-  ReasonerParams dp = h;
-  dp.out = at;
-  at += align256(h.P * h.V * e);
-  for (int i = 0; i < 14; ++i) {
-    if (bytes[i] == 0 || h.*fields[i] == nullptr) {
-      dp.*fields[i] = nullptr;
-      continue;
-    }
-    CUDA_CHECK(cudaMemcpy(at, h.*fields[i], bytes[i], cudaMemcpyHostToDevice));
-    dp.*fields[i] = at;
-    at += align256(bytes[i]);
-  }
-  reasoner_forward_cuda(dp, nullptr);
-  CUDA_CHECK(cudaMemcpy(h.out, dp.out, h.P * h.V * e, cudaMemcpyDeviceToHost));
+  ReasonerInputs d = h;
+  const auto up = [&](const void *src, size_t bytes) {
+    CUDA_CHECK(cudaMemcpy(at, src, bytes, cudaMemcpyHostToDevice));
+    void *dst = at;
+    at += align256(bytes);
+    return dst;
+  };
+  d.z = up(h.z, bz);
+  d.patch_token = up(h.patch_token, bi);
+  d.patch_slot = up(h.patch_slot, bi);
+  d.patch_embeds = up(h.patch_embeds, bpe);
+  d.out = at;
+  reasoner_forward_cuda(w, d, nullptr);
+  CUDA_CHECK(cudaMemcpy(h.out, d.out, bpe, cudaMemcpyDeviceToHost));
 }
 
 void *cuda_malloc(size_t bytes) {

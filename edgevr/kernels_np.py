@@ -1,7 +1,13 @@
 """Torch-free entry to the fused reasoner kernels, for the onnxruntime + numpy deploy runtime.
 
 Float arrays are all float32, or all bf16 as uint16 bits (``t.view(torch.uint16).numpy()``,
-``arr.view(np.uint16)`` of an ml_dtypes bfloat16 array). Indices are int32 or int64.
+``arr.view(np.uint16)`` of an ml_dtypes bfloat16 array). Indices are int32 or int64. The dtype contract
+(fp32 accumulation, h1/h2/g/r stored in the I/O dtype, one rounding of the output) is in csrc/reasoner.h.
+
+Weights are checked (and on CUDA uploaded) once per reasoner with :class:`PackedReasoner`::
+
+    pack = PackedReasoner(weights, device="cpu", no_mlp=False)
+    out = pack.run(z, patch_token, patch_slot, patch_embeds, out=None, num_threads=0)
 """
 
 from __future__ import annotations
@@ -20,6 +26,7 @@ except ImportError:
 HAVE_C = _C is not None
 HAVE_CUDA = _C_cuda is not None
 MLP_KEYS = ("w1", "b1", "w2", "b2", "wp", "bp", "wg", "bg")
+WEIGHT_KEYS = MLP_KEYS + ("wu", "bu")
 
 
 def _module(device: str):
@@ -34,18 +41,45 @@ def _module(device: str):
     raise EdgevrError(f"device {device!r}: expected 'cpu' or 'cuda'")
 
 
-def reasoner_fused_np(z, weights: dict, patch_token, patch_slot, patch_embeds, no_mlp: bool = False,
+class PackedReasoner:
+    """One reasoner's weights for the native kernel, checked once: on CPU the arrays are read in place (keep
+    them unchanged while the pack lives), on CUDA they are uploaded to the device once and freed with the pack.
+
+    weights: w1 (H, d), b1 (H), w2 (H, H), b2 (H), wp (d, H), bp (d), wg (d, d), bg (d), wu (n*V, d),
+    bu (n*V) in torch Linear layout -- the MLP weights may be absent when no_mlp.
+    """
+
+    def __init__(self, weights: dict, device: str = "cpu", no_mlp: bool = False):
+        mod = _module(device)
+        mlp = [None if no_mlp else weights.get(k) for k in MLP_KEYS]
+        self.device, self.no_mlp = device, no_mlp
+        self.native = mod.ReasonerPack(*mlp, weights.get("wu"), weights.get("bu"), no_mlp=no_mlp)
+
+    @property
+    def shape(self) -> dict:
+        return dict(d=self.native.d, H=self.native.H, nV=self.native.nV, bf16=self.native.bf16)
+
+    def run(self, z, patch_token, patch_slot, patch_embeds, out=None, num_threads: int = 0):
+        """patch_embeds + the reasoner's hint for tokens z (T, d) at patches (patch_token, patch_slot) (P,),
+        as a new (P, V) array, or written into `out`. n = nV // V slots per token. num_threads: CPU only
+        (<= 0: all of OpenMP's)."""
+        return self.native.run(z, patch_token, patch_slot, patch_embeds, out, num_threads=num_threads)
+
+
+def reasoner_fused_np(z, weights, patch_token, patch_slot, patch_embeds, no_mlp: bool = False,
                       device: str = "cpu", out=None, num_threads: int = 0):
     """patch_embeds + the reasoner's hint for tokens z, as a new (P, V) array (or written into `out`).
 
-    z (T, d); weights: w1 (H, d), b1 (H), w2 (H, H), b2 (H), wp (d, H), bp (d), wg (d, d), bg (d),
-    wu (n*V, d), bu (n*V) -- MLP weights may be absent when no_mlp; patch_token, patch_slot (P);
-    patch_embeds (P, V). The number of slots per token is n = wu.shape[0] // V.
+    weights: a :class:`PackedReasoner` (checked/uploaded once; its own device and no_mlp are used), or a dict
+    as PackedReasoner takes -- then the weights are checked, and on CUDA uploaded, for this call only.
+    z (T, d); patch_token, patch_slot (P); patch_embeds (P, V).
     """
+    if isinstance(weights, PackedReasoner):
+        if weights.no_mlp != no_mlp:
+            raise EdgevrError(f"reasoner_fused_np: no_mlp={no_mlp} but the pack was made with no_mlp="
+                              f"{weights.no_mlp}")
+        return weights.run(z, patch_token, patch_slot, patch_embeds, out=out, num_threads=num_threads)
     mod = _module(device)
     mlp = [None if no_mlp else weights.get(k) for k in MLP_KEYS]
-    args = (z, *mlp, weights.get("wu"), weights.get("bu"), patch_token, patch_slot, patch_embeds)
-    kw = {"no_mlp": no_mlp} if device == "cuda" else {"no_mlp": no_mlp, "num_threads": num_threads}
-    if out is None:
-        return mod.reasoner_fused(*args, **kw)
-    return mod.reasoner_fused_out(*args, out, **kw)
+    return mod.reasoner_fused_out(z, *mlp, weights.get("wu"), weights.get("bu"), patch_token, patch_slot,
+                                  patch_embeds, out, no_mlp=no_mlp, num_threads=num_threads)

@@ -74,21 +74,29 @@ class VisualReasoner(nn.Module):
         return u[patch_token, patch_slot]
 
     def add_hint(self, z, patch_embeds, patch_token, patch_slot) -> torch.Tensor:
-        """patch_embeds + hint, in the patch embeddings' dtype. Uses the fused kernel for inference on CPU."""
+        """patch_embeds + hint, in the patch embeddings' dtype. Inference (eval, no grad) on CPU or CUDA runs the
+        fused op (edgevr._C / edgevr._C_cuda) in fp32 on the weights in place; anything else the module."""
         if not self.training and not torch.is_grad_enabled():
-            if kernels.can_fuse(z, patch_embeds):
-                out = kernels.fused_reasoner(z.float(), self.weights(), patch_token, patch_slot,
-                                             patch_embeds.float(), no_mlp=self.cfg.no_mlp)
+            z32, pe32, w = z.float(), patch_embeds.float(), self.weights()
+            if kernels.can_fuse(z32, pe32, w):
+                out = kernels.fused_reasoner(z32, w, patch_token, patch_slot, pe32, no_mlp=self.cfg.no_mlp)
                 return out.to(patch_embeds.dtype)
         return (patch_embeds.float() + self.hint(z, patch_token, patch_slot)).to(patch_embeds.dtype)
 
     def weights(self) -> dict[str, torch.Tensor]:
-        names = dict(w1=self.w1, w2=self.w2, wp=self.wp, wg=self.wg, wu=self.unmerge)
-        out = {}
-        for k, lin in names.items():
-            out[k] = lin.weight.detach()
-            out["b" + k[1:]] = lin.bias.detach()
-        return out
+        """The kernel's view of the weights (w1, b1, ..., wu, bu: detached, sharing memory with the parameters),
+        built once and reused until a parameter is replaced, moved (`.to`) or changed in place (its version
+        counter moves, as an optimizer step does)."""
+        lins = dict(w1=self.w1, w2=self.w2, wp=self.wp, wg=self.wg, wu=self.unmerge)
+        key = tuple((id(p), p._version, p.data_ptr(), p.device) for lin in lins.values() for p in (lin.weight, lin.bias))
+        cached = getattr(self, "_packed", None)
+        if cached is None or cached[0] != key:
+            out = {}
+            for k, lin in lins.items():
+                out[k] = lin.weight.detach()
+                out["b" + k[1:]] = lin.bias.detach()
+            self._packed = cached = (key, out)
+        return dict(cached[1])
 
     # --- files ---------------------------------------------------------------------------------------------
     def save(self, out_dir: str | Path) -> Path:

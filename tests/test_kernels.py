@@ -1,5 +1,6 @@
 """The native reasoner kernels (edgevr._C, edgevr._C_cuda) against an fp64 PyTorch reference, their argument
-checks, and the torch custom op's fake impl and FLOP formula."""
+checks, the packed weights, and the torch custom op: per-device kernels by address, its fake impl (which checks
+what the C++ host API checks), torch.compile/export, and its FLOP formula."""
 
 import subprocess
 import sys
@@ -63,8 +64,14 @@ def max_err(a, b):
     return (a.double() - b.double()).abs().max().item()
 
 
+def to_np(t):
+    """A tensor's numpy view; bf16 as its uint16 bits."""
+    t = t.detach().contiguous()
+    return t.view(torch.uint16).numpy() if t.dtype == torch.bfloat16 else t.numpy()
+
+
 def np_args(args):
-    return [kernels._np(a) for a in args]
+    return [to_np(a) for a in args]
 
 
 def run_np(args, no_mlp, **kw):
@@ -143,7 +150,7 @@ def _mutations(T, d, n, V):
         (6, lambda a: a.astype(np.float16), TypeError, "bp must be float32"),
         (7, lambda a: a[:, ::2], ValueError, "wg must have shape"),
         (8, lambda a: None, ValueError, "bg is required"),
-        (9, lambda a: np.zeros((a.shape[0] + 1, a.shape[1]), f32), ValueError, "multiple of V"),
+        (9, lambda a: np.zeros((a.shape[0] + 1, a.shape[1]), f32), ValueError, "bu must have shape (n*V,)"),
         (9, lambda a: a.view(np.uint16)[:, ::2].copy(), TypeError, "wu must be float32"),
         (10, lambda a: a[::-1], ValueError, "bu must be C-contiguous"),
         (11, lambda a: np.where(np.arange(len(a)) == 3, T, a), ValueError, "patch_token[3] = %d is out of range" % T),
@@ -174,12 +181,66 @@ def test_argument_checks(i):
     assert msg in str(e.value)
 
 
+def test_wu_rows_must_be_a_multiple_of_v():
+    args, n = make_case(3, 4, 16, 8)
+    arrs = np_args(args)
+    arrs[9], arrs[10] = np.zeros((n * 8 + 1, 16), np.float32), np.zeros(n * 8 + 1, np.float32)
+    with pytest.raises(ValueError, match="multiple of V"):
+        kernels_np._C.reasoner_fused(*arrs)
+
+
 def test_bf16_arrays_must_all_be_bf16():
     args, _ = make_case(2, 2, 16, 8, dtype=torch.bfloat16)
     arrs = np_args(args)
     arrs[1] = arrs[1].view(np.int16).astype(np.float32)
     with pytest.raises(TypeError, match="w1 must be bf16"):
         kernels_np._C.reasoner_fused(*arrs)
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, torch.bfloat16], ids=["fp32", "bf16"])
+def test_packed_reasoner_is_made_once_and_reused(dtype, monkeypatch):
+    made = []
+    native = kernels_np._C.ReasonerPack
+
+    def counting(*a, **kw):
+        made.append(1)
+        return native(*a, **kw)
+
+    monkeypatch.setattr(kernels_np._C, "ReasonerPack", counting)
+    args, _ = make_case(4, 5, 48, 32, dtype=dtype)
+    z, *w, tok, slot, pe = np_args(args)
+    weights = dict(zip(KEYS, w))
+    pack = kernels_np.PackedReasoner(weights)
+    assert made == [1] and pack.shape == dict(d=48, H=96, nV=128, bf16=dtype == torch.bfloat16)
+    first = pack.run(z, tok, slot, pe)
+    second = kernels_np.reasoner_fused_np(z, pack, tok, slot, pe, num_threads=1)
+    assert made == [1], "the pack must be reused, not rebuilt per call"
+    assert np.array_equal(first, second)
+    assert np.array_equal(first, kernels_np.reasoner_fused_np(z, weights, tok, slot, pe))  # dict path: same result
+    out = np.zeros_like(pe)
+    assert pack.run(z, tok, slot, pe, out) is out and np.array_equal(out, first)
+    with pytest.raises(EdgevrError, match="no_mlp"):
+        kernels_np.reasoner_fused_np(z, pack, tok, slot, pe, no_mlp=True)
+    with pytest.raises(TypeError, match="z must be"):  # the call's dtype must be the pack's
+        pack.run(z.view(np.uint16)[:, ::2].copy() if dtype == torch.float32 else z.astype(np.float32), tok, slot, pe)
+
+
+def test_reasoner_weights_are_cached_until_they_change():
+    from edgevr.reasoner import ReasonerConfig, VisualReasoner
+
+    r = VisualReasoner(ReasonerConfig("qwen2_5_vl", 16, 8, 4)).randomize(0).eval()
+    a, b = r.weights(), r.weights()
+    assert all(a[k] is b[k] for k in a) and a["w1"].data_ptr() == r.w1.weight.data_ptr()
+    with torch.no_grad():
+        r.w1.weight.add_(1.0)  # an in-place update (as an optimizer step) moves the version counter
+    c = r.weights()
+    assert c["w1"] is not a["w1"] and torch.equal(c["w1"], r.w1.weight)
+    z, pe = torch.randn(6, 16), torch.randn(24, 8)
+    tok, slot = torch.arange(6).repeat_interleave(4), torch.arange(4).repeat(6)
+    with torch.no_grad():
+        fused = r.add_hint(z, pe, tok, slot)
+        want = pe + r.hint(z, tok, slot)
+    assert max_err(fused, want) < 1e-5
 
 
 def test_custom_op_opcheck_and_export():
@@ -213,14 +274,71 @@ def test_fused_reasoner_dispatch():
     z, tok, slot, pe = args[0], args[11], args[12], args[13]
     fused = kernels.fused_reasoner(z, weights, tok, slot, pe)
     assert max_err(fused, ref64(args, False)) < 1e-4
+    assert torch.equal(kernels.fused_reasoner(z, weights, tok.int(), slot, pe), fused)  # mixed index dtypes
     z.requires_grad_(True)  # a gradient is needed: the reference runs
     out = kernels.fused_reasoner(z, weights, tok, slot, pe)
     out.sum().backward()
     assert z.grad is not None and max_err(out.detach(), fused) < 1e-4
-    assert kernels.can_fuse(z.detach(), pe) and not kernels.can_fuse(z.detach().double(), pe)
+    assert kernels.can_fuse(z.detach(), pe, weights) and not kernels.can_fuse(z.detach().double(), pe)
+    assert not kernels.can_fuse(z.detach(), pe, {**weights, "w1": weights["w1"].bfloat16()})
     w64 = {k: v.double() for k, v in weights.items()}  # fp64: not a kernel dtype, the reference runs
     out64 = kernels.fused_reasoner(z.detach().double(), w64, tok, slot, pe.double())
     assert out64.dtype == torch.float64 and max_err(out64, fused) < 1e-4
+
+
+def test_op_never_falls_back_to_the_reference():
+    args, _ = make_case(2, 3, 16, 8)
+    with pytest.raises(TypeError, match="z must be float32 or bfloat16"):
+        torch.ops.edgevr.reasoner_fused(*[a.double() if a.is_floating_point() else a for a in args])
+    bad = list(args)
+    bad[11] = bad[11].clone()
+    bad[11][2] = 6  # T = 6 tokens
+    with pytest.raises(ValueError, match=r"patch_token\[2\] = 6 is out of range"):  # the C++ range check
+        torch.ops.edgevr.reasoner_fused(*bad)
+    strided = list(args)
+    strided[3] = args[3].t().contiguous().t()  # not contiguous: the op makes it so, same numbers
+    assert torch.equal(torch.ops.edgevr.reasoner_fused(*strided), torch.ops.edgevr.reasoner_fused(*args))
+
+
+def _op_mutations(n, V):
+    """Bad arguments the fake impl and the C++ host API must both refuse: (index, replacement, error, C++ text)."""
+    return [
+        (9, lambda a: torch.zeros(a.shape[0] + 1, a.shape[1]), ValueError, "bu must have shape"),  # bu is (nV,)
+        (1, lambda a: a[:, :-1].contiguous(), ValueError, "w1 must have shape"),
+        (3, lambda a: a.bfloat16(), TypeError, "w2 must be"),
+        (6, lambda a: torch.zeros(len(a) + 1), ValueError, "bp must have shape"),
+        (13, lambda a: a[:, :-1].contiguous(), ValueError, "multiple of V"),  # V - 1 does not divide n*V
+        (12, lambda a: a.int(), TypeError, "same dtype"),
+        (11, lambda a: a[:-1].contiguous(), ValueError, "patch_token must have shape"),
+        (11, lambda a: a.float(), TypeError, "patch_token must be int32 or int64"),
+        (0, lambda a: a[:, :-1].contiguous(), ValueError, "z must have shape"),
+        (0, lambda a: a.half(), TypeError, "z must be"),
+    ]
+
+
+@pytest.mark.parametrize("i", range(10))
+def test_fake_impl_checks_what_the_host_api_checks(i):
+    from torch._subclasses.fake_tensor import FakeTensorMode
+
+    args, n = make_case(3, 4, 16, 8)
+    where, mutate, err, msg = _op_mutations(n, 8)[i]
+    args[where] = mutate(args[where])
+    with pytest.raises(err, match=msg):  # the C++ host API
+        kernels_np._C.reasoner_fused(*np_args(args))
+    with FakeTensorMode() as mode:
+        fake = [mode.from_tensor(a) for a in args]
+        with pytest.raises(err, match=msg):
+            torch.ops.edgevr.reasoner_fused(*fake)
+    with pytest.raises(err, match=msg):  # the real op: the same checks run before the kernel
+        torch.ops.edgevr.reasoner_fused(*args)
+
+
+def test_op_under_torch_compile_with_dynamic_shapes():
+    f = torch.compile(lambda *a: torch.ops.edgevr.reasoner_fused(*a) * 1.0, backend="aot_eager", fullgraph=True,
+                      dynamic=True)
+    for gh, gw in [(3, 5), (4, 6)]:
+        args, _ = make_case(gh, gw, 24, 16)
+        assert torch.equal(f(*args), torch.ops.edgevr.reasoner_fused(*args))
 
 
 def test_kernels_np_imports_without_torch():
@@ -257,19 +375,32 @@ def test_cuda_module():
         assert kernels_np._C_cuda is None
         with pytest.raises(EdgevrError, match="EDGEVR_CUDA=ON"):
             kernels_np.reasoner_fused_np(z, weights, tok, slot, pe, device="cuda")
+        with pytest.raises(EdgevrError, match="EDGEVR_CUDA=ON"):
+            kernels_np.PackedReasoner(weights, device="cuda")
         return
     cuda = kernels_np._C_cuda
-    if cuda.device_count() == 0:  # built, but no GPU here: a clean error, not a crash
+    assert cuda.MODULE == "edgevr._C_cuda"
+    if cuda.device_count() == 0:  # built, but no GPU here: one clean error, not a crash
         with pytest.raises(RuntimeError, match="no CUDA device"):
             kernels_np.reasoner_fused_np(z, weights, tok, slot, pe, device="cuda")
         with pytest.raises(RuntimeError, match="no CUDA device"):
-            cuda.reasoner_fused_ptr(*([0] * 15), T=12, d=32, H=64, n=4, V=16, P=48, bf16=False, idx64=True)
+            kernels_np.PackedReasoner(weights, device="cuda")
+        pack = cuda.ReasonerPack.from_ptrs(*range(1, 11), d=32, H=64, nV=64, bf16=False)  # borrows, no upload
+        with pytest.raises(RuntimeError, match="no CUDA device"):
+            pack.run_ptr(1, 2, 3, 4, 5, T=12, P=48, V=16, idx64=True)
         with pytest.raises(ValueError, match="patch_token"):  # the host checks still run first
             cuda.reasoner_fused(z, *w, tok + 100, slot, pe)
+        with pytest.raises(ValueError, match="multiple of V"):
+            pack.run_ptr(1, 2, 3, 4, 5, T=12, P=48, V=15, idx64=True)
         return
-    for dtype, slack in [(torch.float32, 2), (torch.bfloat16, 4)]:  # bf16 on GPU rounds intermediates
+    for dtype in (torch.float32, torch.bfloat16):  # a GPU: the same contract and bound as the CPU kernel
         args, _ = make_case(13, 23, 128, 64, dtype=dtype)
         want = ref64(args, False)
-        torch_err = max_err(kernels.reasoner_reference(*args), want)
-        got = run_np(args, False, device="cuda")
-        assert max_err(got, want) <= slack * max(torch_err, 2 * torch.finfo(dtype).eps * want.abs().max().item())
+        bound = 2 * max(max_err(kernels.reasoner_reference(*args), want),
+                        2 * torch.finfo(dtype).eps * want.abs().max().item())
+        z, *w, tok, slot, pe = np_args(args)
+        pack = kernels_np.PackedReasoner(dict(zip(KEYS, w)), device="cuda")
+        got = pack.run(z, tok, slot, pe)
+        got = torch.from_numpy(got).view(torch.bfloat16) if dtype == torch.bfloat16 else torch.from_numpy(got)
+        assert max_err(got, want) <= bound
+        assert np.array_equal(pack.run(z, tok, slot, pe), to_np(got))  # the uploaded weights are reused
