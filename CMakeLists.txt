@@ -21,7 +21,8 @@ endif()
 
 pybind11_add_module(_C csrc/reasoner_api.cpp csrc/reasoner_cpu.cpp)
 target_compile_definitions(_C PRIVATE EDGEVR_MODULE=_C)
-target_link_libraries(_C PRIVATE OpenMP::OpenMP_CXX)
+# OpenBLAS (scipy-openblas32) is dlopen()ed at import time, so nothing BLAS is needed to build.
+target_link_libraries(_C PRIVATE OpenMP::OpenMP_CXX ${CMAKE_DL_LIBS})
 target_compile_options(_C PRIVATE -O3)
 if(EDGEVR_NATIVE)
   include(CheckCXXCompilerFlag)

@@ -11,6 +11,12 @@ fp64 numpy reference on the CPU: the kernel's error must be <= 2x that of the sa
 precision (fp32, or bf16 rounding after every op). Exits 1 if parity fails.
 
   python benchmarks/bench_kernels.py [--device cpu|cuda] [--json PATH] [--shapes small,7b] [--no-compile]
+      [--dtypes fp32,bf16] [--reps N] [--baseline-so OLD_C.so]
+
+CPU rows: edgevr._C (a PackedReasoner, numpy arrays: the deploy runtime's path), torch op
+(torch.ops.edgevr.reasoner_fused, by address), torch eager, numpy unfused (numpy matmuls + elementwise, fp32),
+optionally an older edgevr._C build; all interleaved round by round (the machine may be shared: compare rows of
+one run, meta.ratios).
 """
 
 from __future__ import annotations
@@ -18,6 +24,7 @@ from __future__ import annotations
 import argparse
 import json
 import math
+import os
 import platform
 import statistics
 import sys
@@ -103,6 +110,26 @@ def reference_np(z, w, tok, slot, pe, dtype):
     return q(pe + u[tok, slot]).astype(np.float64)
 
 
+def erf_np(x):
+    """Abramowitz-Stegun 7.1.26 in numpy (the erf PyTorch's vectorised CPU GELU and edgevr._C use)."""
+    a = np.abs(x)
+    t = 1.0 / (1.0 + 0.3275911 * a)
+    y = 1.0 - (((((1.061405429 * t - 1.453152027) * t) + 1.421413741) * t - 0.284496736) * t + 0.254829592) * t \
+        * np.exp(-a * a)
+    return np.copysign(y, x)
+
+
+def numpy_unfused(z, w, tok, slot, pe):
+    """The op as a numpy-only deploy runtime would run it: numpy's matmuls (its own OpenBLAS) and elementwise."""
+    x = z @ w["w1"].T
+    x += w["b1"]
+    h = 0.5 * x * (1.0 + erf_np(x * np.float32(0.7071067811865476)))
+    m = (h @ w["w2"].T + w["b2"]) @ w["wp"].T + w["bp"]
+    g = 1.0 / (1.0 + np.exp(-(z @ w["wg"].T + w["bg"])))
+    u = ((g * m) @ w["wu"].T + w["bu"]).reshape(z.shape[0], -1, pe.shape[1])
+    return pe + u[tok, slot]
+
+
 def fp32_roofline():
     import torch
 
@@ -111,47 +138,80 @@ def fp32_roofline():
     return 2 * 2048**3 / s / 1e9
 
 
-def bench_cpu(shapes, use_compile):
+def load_baseline(path):
+    """An older build of edgevr._C (e.g. main's), loaded beside this one for a before/after in the same run."""
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location("_C", path)
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
+
+
+def bench_cpu(shapes, use_compile, dtypes, reps_override=None, baseline=None):
+    """Every implementation runs once per round, round after round (interleaved), so load on this shared
+    machine hits all of them alike; each row is the median over the rounds, ratios are from the same run."""
     import torch
 
     from edgevr import kernels
 
     if not kernels.HAVE_C:
-        sys.exit("edgevr._C is not built: pip install -e .")
+        sys.exit(f"edgevr._C cannot run: {kernels_np.C_ERROR}")
+    old = load_baseline(baseline) if baseline else None
     roof = fp32_roofline()
-    rows = []
+    rows, ratios = [], []
     for name in shapes:
         T, d, n, V, reps = SHAPES[name]
+        reps = reps_override or reps
         z, w, tok, slot, pe = make_inputs(T, d, n, V)
         fl = flops(T, d, n, V)
         targs = [torch.from_numpy(z)] + [torch.from_numpy(w[k]) for k in KEYS]
         targs += [torch.from_numpy(tok), torch.from_numpy(slot), torch.from_numpy(pe)]
         want = kernels.reasoner_reference(*[a.double() if a.is_floating_point() else a for a in targs]).numpy()
         compiled = torch.compile(kernels.reasoner_reference) if use_compile else None
-        for dtype in ("fp32", "bf16"):
+        for dtype in dtypes:
             tt = [a.to(torch.bfloat16) if dtype == "bf16" and a.is_floating_point() else a for a in targs]
             na = [a.view(torch.uint16).numpy() if a.dtype == torch.bfloat16 else a.numpy() for a in tt]
             out = np.empty_like(na[-1])
+            pack = kernels_np.PackedReasoner(dict(zip(KEYS, na[1:11])))
             impls = {
-                "edgevr._C": lambda: kernels_np._C.reasoner_fused_out(*na, out),
+                "edgevr._C": lambda: pack.run(na[0], na[11], na[12], na[13], out),
+                "torch op": lambda: torch.ops.edgevr.reasoner_fused(*tt),
                 "torch eager": lambda: kernels.reasoner_reference(*tt),
             }
+            if dtype == "fp32":
+                impls["numpy unfused"] = lambda: numpy_unfused(z, w, tok, slot, pe)
+            if old is not None:
+                out_old = np.empty_like(out)
+                impls["edgevr._C (baseline build)"] = lambda: old.reasoner_fused_out(*na, out_old)
             if compiled is not None:
                 impls["torch.compile"] = lambda: compiled(*tt)
+            first, errs, times = {}, {}, {k: [] for k in impls}
             for impl, fn in impls.items():
                 t0 = time.perf_counter()
                 res = fn()  # warm-up (and compilation) run, also used for the error
-                first = time.perf_counter() - t0
+                first[impl] = time.perf_counter() - t0
                 if isinstance(res, np.ndarray):
-                    res = torch.from_numpy(res).view(torch.bfloat16 if dtype == "bf16" else torch.float32)
-                err = float(np.abs(res.double().numpy() - want).max())
-                s = median_s(fn, reps, warmup=0)
+                    res = torch.from_numpy(res.copy()).view(torch.bfloat16 if dtype == "bf16" else torch.float32)
+                errs[impl] = float(np.abs(res.double().numpy() - want).max())
+            for _ in range(reps):
+                for impl, fn in impls.items():
+                    t0 = time.perf_counter()
+                    fn()
+                    times[impl].append(time.perf_counter() - t0)
+            med = {k: statistics.median(v) for k, v in times.items()}
+            for impl in impls:
+                s = med[impl]
                 rows.append(dict(shape=name, T=T, d=d, n=n, V=V, impl=impl, dtype=dtype, ms=s * 1e3,
-                                 gflops=fl / s / 1e9, roofline_frac=fl / s / 1e9 / roof, max_err_vs_fp64=err,
-                                 first_call_s=first))
+                                 gflops=fl / s / 1e9, roofline_frac=fl / s / 1e9 / roof, max_err_vs_fp64=errs[impl],
+                                 first_call_s=first[impl], reps=reps, all_ms=[t * 1e3 for t in times[impl]]))
                 print(f"  {name} {impl} {dtype}: {s * 1e3:.1f} ms", file=sys.stderr)
+            ratios.append(dict(shape=name, dtype=dtype, **{
+                f"edgevr._C_speedup_vs_{k.replace(' ', '_')}": med[k] / med["edgevr._C"] for k in impls
+                if k != "edgevr._C"}))
     return rows, {"roofline": "torch.matmul fp32 2048^3", "roofline_gflops": roof, "torch": torch.__version__,
-                  "threads": torch.get_num_threads()}
+                  "threads": torch.get_num_threads(), "blas": kernels_np._C.blas_config(), "ratios": ratios,
+                  "timing": "interleaved rounds, median per implementation"}
 
 
 def bench_cuda(shapes):
@@ -216,6 +276,9 @@ def main(argv=None):
     ap.add_argument("--device", choices=["cpu", "cuda"], default="cpu")
     ap.add_argument("--shapes", default="small,7b")
     ap.add_argument("--no-compile", action="store_true", help="skip torch.compile (CPU)")
+    ap.add_argument("--dtypes", default="fp32,bf16", help="CPU: comma-separated fp32,bf16")
+    ap.add_argument("--reps", type=int, help="rounds per shape (default: per shape)")
+    ap.add_argument("--baseline-so", help="CPU: an older edgevr._C build to time alongside (before/after)")
     ap.add_argument("--json", help="write the results here")
     a = ap.parse_args(argv)
     shapes = [s for s in a.shapes.split(",") if s]
@@ -223,10 +286,12 @@ def main(argv=None):
         if s not in SHAPES:
             ap.error(f"unknown shape {s!r}; choose from {', '.join(SHAPES)}")
     if a.device == "cpu":
-        rows, meta = bench_cpu(shapes, not a.no_compile)
+        rows, meta = bench_cpu(shapes, not a.no_compile, [t for t in a.dtypes.split(",") if t], a.reps,
+                               a.baseline_so)
     else:
         rows, meta = bench_cuda(shapes)
-    meta.update(device=a.device, machine=platform.processor() or platform.machine(), cpus=_cpu_count())
+    meta.update(device=a.device, machine=_cpu_name(), cpus=_cpu_count(), loadavg_after=os.getloadavg(),
+                command="python " + " ".join([sys.argv[0]] + (argv if argv is not None else sys.argv[1:])))
     print(markdown(rows))
     if a.json:
         Path(a.json).parent.mkdir(parents=True, exist_ok=True)
@@ -234,9 +299,17 @@ def main(argv=None):
     return 0 if meta.get("parity_ok", True) else 1
 
 
-def _cpu_count():
-    import os
+def _cpu_name():
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return platform.processor() or platform.machine()
 
+
+def _cpu_count():
     return len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count()
 
 

@@ -15,12 +15,14 @@
 //     (round to nearest even, as eager PyTorch does in bf16; exact in fp32). The GEMM outputs that stay
 //     inside an epilogue (the pre-activations, h2 wp^T + bp, and u) are not rounded;
 //   * out = round(patch_embeds + u): one rounding. out may alias patch_embeds.
-// GELU is the erf form (std::erf on CPU, erff on CUDA).
+// GELU is the erf form: erf as PyTorch's vectorised CPU kernel evaluates it (Abramowitz-Stegun 7.1.26,
+// |error| <= 1.5e-7) on CPU, erff on CUDA.
 //
 // This header is the math's interface; csrc/reasoner_api.cpp is the only place arguments are checked.
 #pragma once
 #include <cstddef>
 #include <cstdint>
+#include <string>
 
 enum class DType : int { f32 = 0, bf16 = 1 };
 
@@ -49,8 +51,12 @@ struct ReasonerInputs {
   bool idx64 = true;
 };
 
-// ---- CPU (reasoner_cpu.cpp) ----
-// num_threads <= 0: omp_get_max_threads().
+// ---- CPU (reasoner_cpu.cpp): GEMMs through OpenBLAS (the scipy-openblas32 wheel), loaded at run time ----
+// dlopen()s the library at `path` and resolves scipy_cblas_sgemm: "" on success, else the reason.
+std::string cpu_blas_load(const std::string &path);
+bool cpu_blas_ready();
+std::string cpu_blas_config();  // OpenBLAS's build string ("" before cpu_blas_load)
+// num_threads <= 0: omp_get_max_threads(). Throws std::runtime_error before cpu_blas_load succeeded.
 void reasoner_forward_cpu(const ReasonerWeights &w, const ReasonerInputs &in, int num_threads);
 
 // ---- CUDA (reasoner_cuda.cu); every entry throws std::runtime_error on a CUDA error or without a GPU ----

@@ -353,6 +353,12 @@ PYBIND11_MODULE(EDGEVR_MODULE, m) {
       "z"_a, WEIGHT_NAMES, "patch_token"_a, "patch_slot"_a, "patch_embeds"_a, py::kw_only(), "no_mlp"_a = false,
       "num_threads"_a = 0, "Like reasoner_fused_out, returning a new (P, V) array.");
   m.attr("MODULE") = kModule;
+#ifndef EDGEVR_WITH_CUDA
+  m.def("load_blas", &cpu_blas_load, "path"_a,
+        "Load OpenBLAS (scipy-openblas32's libscipy_openblas.so) for the CPU kernel; '' on success, else why not.");
+  m.def("blas_config", &cpu_blas_config, "OpenBLAS's build string ('' when not loaded).");
+  m.def("blas_ready", &cpu_blas_ready);
+#endif
 #ifdef EDGEVR_WITH_CUDA
   m.def("device_count", &cuda_device_count, "Number of visible CUDA devices (0 when there is no usable driver/GPU).");
   m.def("synchronize", &cuda_synchronize);

@@ -1,153 +1,136 @@
-// CPU implementation: cache-blocked fp32 GEMM (packed weight panels, register-blocked micro-kernel on
-// compiler vector types), OpenMP over output tiles, fused epilogues (GELU, sigmoid gate, scatter-add).
-// bf16 weights are widened to fp32 while packing; accumulation is fp32, stored activations are rounded to
-// the I/O dtype (the contract in reasoner.h).
-#include "reasoner.h"
-
+// CPU implementation. The GEMMs go through OpenBLAS's sgemm -- the scipy-openblas32 wheel, loaded at run time
+// (cpu_blas_load) and kept single-threaded -- while OpenMP splits every GEMM into column chunks of ~512
+// outputs. Each thread computes its chunk (T rows x nc columns, ~600 KB: in L2) and runs the epilogue on it
+// at once, so no GEMM output is written out and read back:
+//   h1 = round(gelu(z w1^T + b1))                 chunk of (T, H)
+//   h2 = round(h1 w2^T + b2)                      chunk of (T, H)
+//   r  = round(round(sigmoid(z wg^T + bg)) * (h2 wp^T + bp))   both GEMMs on the same chunk of (T, d): g is
+//                                                              never stored
+//   out[p] = round(patch_embeds[p] + (r wu^T + bu)[token, slot])  scatter from the chunk: u is never stored
+// round() is the contract's rounding to the I/O dtype (identity for fp32). bf16 weights are widened to fp32
+// per (chunk, 512-wide k block) just before OpenBLAS reads them. Elementwise math is branch-free so the
+// compiler vectorises it; erf is the Abramowitz-Stegun 7.1.26 form PyTorch's vectorised CPU GELU uses.
+#include <dlfcn.h>
 #include <omp.h>
 
 #include <algorithm>
 #include <cmath>
 #include <cstring>
+#include <mutex>
+#include <stdexcept>
+#include <type_traits>
 #include <vector>
+
+#include "reasoner.h"
 
 namespace {
 
-// Register tile MR x NR = MR x (NV vectors of VL floats). GCC/Clang vector types: the compiler picks the
-// instructions (AVX-512, AVX2, NEON, ...); no intrinsics.
-#if defined(__AVX512F__)
-constexpr int VL = 16, MR = 8;  // 8 x 2 zmm accumulators
-#elif defined(__AVX__)
-constexpr int VL = 8, MR = 6;   // 6 x 2 ymm
-#else
-constexpr int VL = 4, MR = 8;   // 8 x 2 q registers (NEON); 8 x 2 xmm spills a little on SSE
-#endif
-constexpr int NV = 2, NR = NV * VL;
-typedef float vec __attribute__((vector_size(VL * 4), aligned(4)));  // aligned(4): unaligned loads/stores
-constexpr int NC = 2 * NR;  // output columns per task
-constexpr int KC = 256;     // packed block KC x NC fp32 = 64 KiB in L2; one KC x NR panel (32 KiB) in L1
+// ---- OpenBLAS, resolved at run time ------------------------------------------------------------------------
+using sgemm_t = void (*)(int order, int transa, int transb, int M, int N, int K, float alpha, const float *A,
+                         int lda, const float *B, int ldb, float beta, float *C, int ldc);
+using set_threads_t = void (*)(int);
+using config_t = char *(*)();
+constexpr int kRowMajor = 101, kNoTrans = 111, kTrans = 112;  // CBLAS enums
+sgemm_t g_sgemm = nullptr;
+config_t g_config = nullptr;
+std::mutex g_load;
 
 using bf16 = uint16_t;
 
+inline float bits_f(uint32_t u) { return __builtin_bit_cast(float, u); }
+inline uint32_t f_bits(float f) { return __builtin_bit_cast(uint32_t, f); }
 inline float to_f32(float x) { return x; }
-inline float to_f32(bf16 x) {
-  uint32_t u = uint32_t(x) << 16;
-  float f;
-  std::memcpy(&f, &u, 4);
-  return f;
+inline float to_f32(bf16 x) { return bits_f(uint32_t(x) << 16); }
+// Round to nearest even bf16, as bits in the high half; NaN stays a (quiet) NaN.
+inline uint32_t bf16_hi(float v) {
+  const uint32_t u = f_bits(v);
+  const uint32_t r = (u + 0x7fffu + ((u >> 16) & 1u)) & 0xffff0000u;
+  return (u & 0x7fffffffu) > 0x7f800000u ? ((u | 0x00400000u) & 0xffff0000u) : r;
 }
+template <class W> inline float round_io(float v) { return v; }
+template <> inline float round_io<bf16>(float v) { return bits_f(bf16_hi(v)); }
 inline void store(float *o, float v) { *o = v; }
-inline void store(bf16 *o, float v) {
-  uint32_t u;
-  std::memcpy(&u, &v, 4);
-  if ((u & 0x7fffffffu) > 0x7f800000u) *o = bf16((u >> 16) | 0x40);  // quiet NaN
-  else *o = bf16((u + 0x7fffu + ((u >> 16) & 1u)) >> 16);            // round to nearest even
+inline void store(bf16 *o, float v) { *o = bf16(bf16_hi(v) >> 16); }
+
+// exp for x in float range: 2^n * p(r), |r| <= ln2/2, Cephes' degree-6 polynomial (relative error ~1e-7).
+inline float exp_f(float x) {
+  x = x < -87.0f ? -87.0f : x;
+  x = x > 88.0f ? 88.0f : x;
+  const float t = x * 1.44269504088896341f + 12582912.0f;  // 1.5 * 2^23: round to nearest integer
+  const float n = t - 12582912.0f;
+  const int32_t i = int32_t(f_bits(t)) - 0x4B400000;
+  const float r = x - n * 0.693359375f + n * 2.12194440e-4f;
+  float p = 1.9875691500e-4f;
+  p = p * r + 1.3981999507e-3f;
+  p = p * r + 8.3334519073e-3f;
+  p = p * r + 4.1665795894e-2f;
+  p = p * r + 1.6666665459e-1f;
+  p = p * r + 5.0000001201e-1f;
+  p = p * r * r + r + 1.0f;
+  return p * bits_f(uint32_t(i + 127) << 23);
 }
+inline float erf_f(float x) {  // Abramowitz-Stegun 7.1.26, |error| <= 1.5e-7
+  const float a = std::fabs(x), t = 1.0f / (1.0f + 0.3275911f * a);
+  const float poly = ((((1.061405429f * t - 1.453152027f) * t + 1.421413741f) * t - 0.284496736f) * t +
+                      0.254829592f) * t;
+  return std::copysign(1.0f - poly * exp_f(-a * a), x);
+}
+inline float gelu(float x) { return 0.5f * x * (1.0f + erf_f(x * 0.70710678118654752f)); }
+inline float sigmoid(float x) { return 1.0f / (1.0f + exp_f(-x)); }
 
 inline int64_t cdiv(int64_t a, int64_t b) { return (a + b - 1) / b; }
 
-// Weight rows [n0, n0+nc) x cols [k0, k0+kc) of B (N, K) -> NR-wide panels, bp[panel][k][NR], zero padded.
+// Column chunks of an N-wide GEMM output: about 512 wide (a multiple of 16), a multiple of 4 of them (so 1, 2
+// and 4 threads get equal shares). They depend on N only, so the result does not depend on the thread count.
+struct Chunks {
+  int64_t width, count;
+};
+Chunks chunks(int64_t N) {
+  const int64_t want = cdiv(std::max<int64_t>(1, cdiv(N, 512)), 4) * 4;
+  const int64_t width = std::max<int64_t>(16, cdiv(cdiv(N, want), 16) * 16);  // N = 0 (no_mlp's H): 0 chunks
+  return {width, cdiv(N, width)};
+}
+
+constexpr int64_t KB = 512;  // k block for widening bf16 weights: nc x KB fp32 = 1 MiB at most
+
+// C (M, nc) = A (M, K; row stride lda) . B[n0 : n0+nc, :]^T with B (N, K) of W. `wide`: nc x KB scratch.
 template <class W>
-void pack_b(const W *B, int64_t K, int64_t n0, int nc, int64_t k0, int kc, float *bp) {
-  for (int jp = 0; jp < nc; jp += NR) {
-    const W *src[NR];
-    for (int j = 0; j < NR; ++j) src[j] = B + (n0 + std::min(jp + j, nc - 1)) * K + k0;
-    float *dst = bp + int64_t(jp) * kc;
-    for (int k = 0; k < kc; ++k)
-      for (int j = 0; j < NR; ++j) dst[k * NR + j] = jp + j < nc ? to_f32(src[j][k]) : 0.f;
-  }
-}
-
-// c[MR x NR] (+)= a[MR rows] . bp[kc x NR]. Rows >= mr are duplicates of a valid row and not stored.
-inline void micro(const float *const *a, const float *bp, int kc, float *c, int ldc, int mr, bool first) {
-  vec acc[MR][NV] = {};
-  for (int k = 0; k < kc; ++k) {
-    const vec *b = reinterpret_cast<const vec *>(bp + k * NR);
-    for (int i = 0; i < MR; ++i)
-      for (int v = 0; v < NV; ++v) acc[i][v] += a[i][k] * b[v];
-  }
-  for (int i = 0; i < mr; ++i)
-    for (int v = 0; v < NV; ++v) {
-      vec *o = reinterpret_cast<vec *>(c + i * ldc + v * VL);
-      *o = first ? acc[i][v] : *o + acc[i][v];
-    }
-}
-
-// For each row and NC-wide column block: v = A (M, K) . B (N, K)^T + bias, then epi(row, col0, v, ncols).
-template <class W, class Epi>
-void gemm(int64_t M, int64_t N, int64_t K, const float *A, const W *B, const W *bias, int nt, Epi epi) {
-  const int64_t nb = cdiv(N, NC);
-  const int64_t mb_want = std::clamp<int64_t>(cdiv(4 * nt, nb), 1, cdiv(M, MR));  // split M only if N is narrow
-  const int64_t mc = cdiv(cdiv(M, mb_want), MR) * MR;
-  const int64_t mb = cdiv(M, mc);
-#pragma omp parallel num_threads(nt)
-  {
-    std::vector<float> bp(size_t(KC) * NC), cbuf(size_t(mc) * NC);
-#pragma omp for schedule(dynamic)
-    for (int64_t task = 0; task < nb * mb; ++task) {
-      const int64_t n0 = task / mb * NC, m0 = task % mb * mc;
-      const int nc = int(std::min<int64_t>(NC, N - n0)), mcur = int(std::min(mc, M - m0));
-      for (int64_t k0 = 0; k0 < K; k0 += KC) {
-        const int kc = int(std::min<int64_t>(KC, K - k0));
-        pack_b(B, K, n0, nc, k0, kc, bp.data());
-        for (int jp = 0; jp < nc; jp += NR)  // one NR panel (KC x NR fp32 = 32 KiB) stays in L1 over all rows
-          for (int i = 0; i < mcur; i += MR) {
-            const float *a[MR];
-            for (int r = 0; r < MR; ++r) a[r] = A + (m0 + std::min(i + r, mcur - 1)) * K + k0;
-            micro(a, bp.data() + int64_t(jp) * kc, kc, cbuf.data() + i * NC + jp, NC, std::min(MR, mcur - i), k0 == 0);
-          }
+void product(int64_t M, int64_t K, const float *A, int64_t lda, const W *B, int64_t n0, int64_t nc, float *C,
+             float *wide) {
+  if constexpr (std::is_same_v<W, float>) {
+    (void)wide;
+    g_sgemm(kRowMajor, kNoTrans, kTrans, int(M), int(nc), int(K), 1.0f, A, int(lda), B + n0 * K, int(K), 0.0f, C,
+            int(nc));
+  } else {
+    for (int64_t k0 = 0; k0 < K; k0 += KB) {
+      const int64_t kb = std::min(KB, K - k0);
+      for (int64_t j = 0; j < nc; ++j) {
+        const W *src = B + (n0 + j) * K + k0;
+        float *dst = wide + j * kb;
+#pragma omp simd
+        for (int64_t k = 0; k < kb; ++k) dst[k] = to_f32(src[k]);
       }
-      for (int i = 0; i < mcur; ++i) {
-        float *v = cbuf.data() + i * NC;
-        for (int j = 0; j < nc; ++j) v[j] += to_f32(bias[n0 + j]);
-        epi(m0 + i, n0, v, nc);
-      }
+      g_sgemm(kRowMajor, kNoTrans, kTrans, int(M), int(nc), int(kb), 1.0f, A + k0, int(lda), wide, int(kb),
+              k0 == 0 ? 0.0f : 1.0f, C, int(nc));
     }
   }
 }
 
-inline float gelu(float x) { return 0.5f * x * (1.f + std::erf(x * 0.70710678118654752f)); }
-inline float sigmoid(float x) { return 1.f / (1.f + std::exp(-x)); }
-
-// Rounds to the I/O dtype W, keeping fp32 storage (the contract: stored activations are W values).
-template <class W> inline float round_io(float v) { return v; }
-template <> inline float round_io<bf16>(float v) {
-  bf16 b;
-  store(&b, v);
-  return to_f32(b);
-}
-
 template <class W>
-void forward(const ReasonerWeights &p, const ReasonerInputs &in, int num_threads) {
-  const int nt = num_threads > 0 ? num_threads : omp_get_max_threads();
+void forward(const ReasonerWeights &p, const ReasonerInputs &in, int nt) {
   const int64_t T = in.T, d = p.d, H = p.H, V = in.V, n = p.nV / in.V, nV = p.nV, P = in.P;
   const auto w = [](const void *ptr) { return static_cast<const W *>(ptr); };
 
-  std::vector<float> zf(size_t(T * d));
-  const W *z = w(in.z);
-#pragma omp parallel for num_threads(nt)
-  for (int64_t i = 0; i < T * d; ++i) zf[i] = to_f32(z[i]);
-
-  std::vector<float> h1, h2, g, r;
-  const float *rin = zf.data();
-  if (!p.no_mlp) {
-    h1.resize(size_t(T * H));
-    h2.resize(size_t(T * H));
-    g.resize(size_t(T * d));
-    r.resize(size_t(T * d));
-    gemm(T, H, d, zf.data(), w(p.w1), w(p.b1), nt, [&](int64_t row, int64_t c0, const float *v, int nc) {
-      for (int j = 0; j < nc; ++j) h1[row * H + c0 + j] = round_io<W>(gelu(v[j]));
-    });
-    gemm(T, H, H, h1.data(), w(p.w2), w(p.b2), nt, [&](int64_t row, int64_t c0, const float *v, int nc) {
-      for (int j = 0; j < nc; ++j) h2[row * H + c0 + j] = round_io<W>(v[j]);
-    });
-    gemm(T, d, d, zf.data(), w(p.wg), w(p.bg), nt, [&](int64_t row, int64_t c0, const float *v, int nc) {
-      for (int j = 0; j < nc; ++j) g[row * d + c0 + j] = round_io<W>(sigmoid(v[j]));
-    });
-    gemm(T, d, H, h2.data(), w(p.wp), w(p.bp), nt, [&](int64_t row, int64_t c0, const float *v, int nc) {
-      for (int j = 0; j < nc; ++j) r[row * d + c0 + j] = round_io<W>(g[row * d + c0 + j] * v[j]);
-    });
-    rin = r.data();
+  // z as fp32 (read in place when it already is).
+  std::vector<float> zbuf;
+  const float *zf = nullptr;
+  if constexpr (std::is_same_v<W, float>) {
+    zf = static_cast<const float *>(in.z);
+  } else {
+    zbuf.resize(size_t(T * d));
+    const W *z = w(in.z);
+    for (int64_t i = 0; i < T * d; ++i) zbuf[i] = to_f32(z[i]);
+    zf = zbuf.data();
   }
 
   // Inverse of the patch map: row q = token * n + slot of u -> the patches that take it (counting sort).
@@ -159,27 +142,108 @@ void forward(const ReasonerWeights &p, const ReasonerInputs &in, int num_threads
   for (int64_t q = 0; q < T * n; ++q) start[q + 1] += start[q];
   {
     std::vector<int64_t> fill(start.begin(), start.end() - 1);
-    for (int64_t i = 0; i < P; ++i) order[fill[idx(in.patch_token, i) * n + idx(in.patch_slot, i)]++] = i;
+    for (int64_t i = 0; i < P; ++i) order[size_t(fill[idx(in.patch_token, i) * n + idx(in.patch_slot, i)]++)] = i;
   }
 
+  std::vector<float> h1, h2, r;
+  if (!p.no_mlp) h1.resize(size_t(T * H)), h2.resize(size_t(T * H)), r.resize(size_t(T * d));
+  const float *rin = p.no_mlp ? zf : r.data();
+  const Chunks cH = chunks(H), cd = chunks(d), cu = chunks(nV);
+  const int64_t maxw = std::max({p.no_mlp ? int64_t(0) : std::max(cH.width, cd.width), cu.width});
   const W *pe = w(in.patch_embeds);
   W *out = static_cast<W *>(in.out);
-  gemm(T, nV, d, rin, w(p.wu), w(p.bu), nt, [&](int64_t row, int64_t c0, const float *v, int nc) {
-    for (int j = 0; j < nc;) {
-      const int64_t col = c0 + j, q = row * n + col / V, c = col % V;
-      const int len = int(std::min<int64_t>(nc - j, V - c));
-      for (int64_t s = start[q]; s < start[q + 1]; ++s) {
-        const int64_t off = order[s] * V + c;
-        for (int jj = 0; jj < len; ++jj) store(out + off + jj, to_f32(pe[off + jj]) + v[j + jj]);
+
+#pragma omp parallel num_threads(nt)
+  {
+    std::vector<float> c1(size_t(T * maxw)), c2(p.no_mlp ? 0 : size_t(T * cd.width));
+    std::vector<float> wide(std::is_same_v<W, float> ? 0 : size_t(maxw * KB));
+    if (!p.no_mlp) {
+#pragma omp for schedule(static)
+      for (int64_t c = 0; c < cH.count; ++c) {  // h1 = round(gelu(z w1^T + b1))
+        const int64_t n0 = c * cH.width, nc = std::min(cH.width, H - n0);
+        product(T, d, zf, d, w(p.w1), n0, nc, c1.data(), wide.data());
+        const W *b = w(p.b1) + n0;
+        for (int64_t i = 0; i < T; ++i) {
+          const float *src = c1.data() + i * nc;
+          float *dst = h1.data() + i * H + n0;
+#pragma omp simd
+          for (int64_t j = 0; j < nc; ++j) dst[j] = round_io<W>(gelu(src[j] + to_f32(b[j])));
+        }
       }
-      j += len;
+#pragma omp for schedule(static)
+      for (int64_t c = 0; c < cH.count; ++c) {  // h2 = round(h1 w2^T + b2)
+        const int64_t n0 = c * cH.width, nc = std::min(cH.width, H - n0);
+        product(T, H, h1.data(), H, w(p.w2), n0, nc, c1.data(), wide.data());
+        const W *b = w(p.b2) + n0;
+        for (int64_t i = 0; i < T; ++i) {
+          const float *src = c1.data() + i * nc;
+          float *dst = h2.data() + i * H + n0;
+#pragma omp simd
+          for (int64_t j = 0; j < nc; ++j) dst[j] = round_io<W>(src[j] + to_f32(b[j]));
+        }
+      }
+#pragma omp for schedule(static)
+      for (int64_t c = 0; c < cd.count; ++c) {  // r = round(round(sigmoid(z wg^T + bg)) * (h2 wp^T + bp))
+        const int64_t n0 = c * cd.width, nc = std::min(cd.width, d - n0);
+        product(T, d, zf, d, w(p.wg), n0, nc, c1.data(), wide.data());
+        product(T, H, h2.data(), H, w(p.wp), n0, nc, c2.data(), wide.data());
+        const W *bg = w(p.bg) + n0, *bp = w(p.bp) + n0;
+        for (int64_t i = 0; i < T; ++i) {
+          const float *gs = c1.data() + i * nc, *ms = c2.data() + i * nc;
+          float *dst = r.data() + i * d + n0;
+#pragma omp simd
+          for (int64_t j = 0; j < nc; ++j)
+            dst[j] = round_io<W>(round_io<W>(sigmoid(gs[j] + to_f32(bg[j]))) * (ms[j] + to_f32(bp[j])));
+        }
+      }
     }
-  });
+#pragma omp for schedule(static)
+    for (int64_t c = 0; c < cu.count; ++c) {  // out[p] = round(pe[p] + (r wu^T + bu)[token, slot])
+      const int64_t n0 = c * cu.width, nc = std::min(cu.width, nV - n0);
+      product(T, d, rin, d, w(p.wu), n0, nc, c1.data(), wide.data());
+      const W *bu = w(p.bu) + n0;
+      for (int64_t i = 0; i < T; ++i) {
+        const float *u = c1.data() + i * nc;
+        for (int64_t j = 0; j < nc;) {  // a run of columns inside one slot: (slot, c .. c + len)
+          const int64_t col = n0 + j, q = i * n + col / V, c0 = col % V, len = std::min(nc - j, V - c0);
+          for (int64_t s = start[q]; s < start[q + 1]; ++s) {
+            const int64_t off = order[s] * V + c0;
+            const W *src = pe + off;
+            W *dst = out + off;
+#pragma omp simd
+            for (int64_t jj = 0; jj < len; ++jj) store(dst + jj, to_f32(src[jj]) + (u[j + jj] + to_f32(bu[j + jj])));
+          }
+          j += len;
+        }
+      }
+    }
+  }
 }
 
 }  // namespace
 
+std::string cpu_blas_load(const std::string &path) {
+  std::lock_guard<std::mutex> lock(g_load);
+  if (g_sgemm) return "";
+  void *h = dlopen(path.c_str(), RTLD_NOW | RTLD_LOCAL);
+  if (!h) return std::string("cannot load ") + path + ": " + dlerror();
+  auto sgemm = reinterpret_cast<sgemm_t>(dlsym(h, "scipy_cblas_sgemm"));
+  auto set_threads = reinterpret_cast<set_threads_t>(dlsym(h, "scipy_openblas_set_num_threads"));
+  if (!sgemm || !set_threads) return path + " has no scipy_cblas_sgemm / scipy_openblas_set_num_threads";
+  set_threads(1);  // parallelism is ours (OpenMP over output chunks); OpenBLAS runs inside each thread
+  g_config = reinterpret_cast<config_t>(dlsym(h, "scipy_openblas_get_config"));
+  g_sgemm = sgemm;
+  return "";
+}
+
+bool cpu_blas_ready() { return g_sgemm != nullptr; }
+
+std::string cpu_blas_config() { return g_config ? std::string(g_config()) : std::string(); }
+
 void reasoner_forward_cpu(const ReasonerWeights &w, const ReasonerInputs &in, int num_threads) {
-  if (w.dtype == DType::bf16) forward<bf16>(w, in, num_threads);
-  else forward<float>(w, in, num_threads);
+  if (!g_sgemm) throw std::runtime_error("edgevr._C: OpenBLAS is not loaded (the scipy-openblas32 package)");
+  if (in.P == 0) return;
+  const int nt = num_threads > 0 ? num_threads : omp_get_max_threads();
+  if (w.dtype == DType::bf16) forward<bf16>(w, in, nt);
+  else forward<float>(w, in, nt);
 }

@@ -26,7 +26,7 @@ __all__ = ["HAVE_C", "HAVE_CUDA", "MLP_KEYS", "reasoner_reference", "reasoner_fu
            "reasoner_flops"]
 _FUSED_DTYPES = (torch.float32, torch.bfloat16)
 _INDEX_DTYPES = (torch.int32, torch.int64)
-_NATIVE = {"cpu": _C, "cuda": _C_cuda}  # device type -> native module (None: not built)
+_NATIVE = {"cpu": _C if HAVE_C else None, "cuda": _C_cuda}  # device type -> native module (None: cannot run)
 
 
 def reasoner_reference(z, w1, b1, w2, b2, wp, bp, wg, bg, wu, bu, patch_token, patch_slot, patch_embeds,

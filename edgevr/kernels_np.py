@@ -23,7 +23,23 @@ try:
 except ImportError:
     _C_cuda = None
 
-HAVE_C = _C is not None
+
+def _load_blas() -> str:
+    """The CPU kernel's GEMMs run in OpenBLAS from the scipy-openblas32 wheel: hand its library to edgevr._C."""
+    if _C is None:
+        return "edgevr._C is not built: install edgevr with `pip install .` (needs a C++ compiler)"
+    try:
+        import scipy_openblas32
+    except ImportError:
+        return "edgevr._C needs the scipy-openblas32 package (pip install scipy-openblas32)"
+    import os
+
+    lib = os.path.join(scipy_openblas32.get_lib_dir(), scipy_openblas32.get_library(fullname=True))
+    return _C.load_blas(lib)
+
+
+C_ERROR = _load_blas()  # "" when the CPU kernel can run, else why it cannot
+HAVE_C = not C_ERROR
 HAVE_CUDA = _C_cuda is not None
 MLP_KEYS = ("w1", "b1", "w2", "b2", "wp", "bp", "wg", "bg")
 WEIGHT_KEYS = MLP_KEYS + ("wu", "bu")
@@ -31,8 +47,8 @@ WEIGHT_KEYS = MLP_KEYS + ("wu", "bu")
 
 def _module(device: str):
     if device == "cpu":
-        if _C is None:
-            raise EdgevrError("edgevr._C is not built: install edgevr with `pip install .` (needs a C++ compiler)")
+        if not HAVE_C:
+            raise EdgevrError(C_ERROR)
         return _C
     if device == "cuda":
         if _C_cuda is None:
