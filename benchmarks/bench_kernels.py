@@ -5,7 +5,7 @@ shape and the Qwen2.5-VL-7B shape (d=3584, T=299, n=4, V=1280, P=4T). Reports th
 fraction of a measured matmul roofline (torch.matmul fp32 GFLOP/s of a big square GEMM) and the max-abs error
 against an fp64 reference.
 
---device cuda: edgevr._C_cuda (no torch needed) with weights resident on the GPU (uploaded once by a PackedReasoner;
+--device cuda: edgevr._C_cuda (no torch needed; with a CUDA torch also the torch op on CUDA tensors vs eager/cuBLAS) with weights resident on the GPU (uploaded once by a PackedReasoner;
 the timed loop runs on device pointers), after a parity check against an
 fp64 numpy reference on the CPU: the kernel's error must be <= 2x that of the same math in numpy at the working
 precision (fp32, or bf16 rounding after every op). Exits 1 if parity fails.
@@ -149,8 +149,9 @@ def load_baseline(path):
 
 
 def bench_cpu(shapes, use_compile, dtypes, reps_override=None, baseline=None):
-    """Every implementation runs once per round, round after round (interleaved), so load on this shared
-    machine hits all of them alike; each row is the median over the rounds, ratios are from the same run."""
+    """Every implementation runs once per round, round after round (interleaved, the order rotated each round),
+    so load on this shared machine hits all of them alike; each row is the median over the rounds, ratios are
+    from the same run."""
     import torch
 
     from edgevr import kernels
@@ -194,8 +195,10 @@ def bench_cpu(shapes, use_compile, dtypes, reps_override=None, baseline=None):
                 if isinstance(res, np.ndarray):
                     res = torch.from_numpy(res.copy()).view(torch.bfloat16 if dtype == "bf16" else torch.float32)
                 errs[impl] = float(np.abs(res.double().numpy() - want).max())
-            for _ in range(reps):
-                for impl, fn in impls.items():
+            order = list(impls)
+            for i in range(reps):  # rotate the order each round: no row always follows the same neighbour
+                for impl in order[i % len(order):] + order[:i % len(order)]:
+                    fn = impls[impl]
                     t0 = time.perf_counter()
                     fn()
                     times[impl].append(time.perf_counter() - t0)
@@ -259,7 +262,47 @@ def bench_cuda(shapes):
                              upload_ms=upload_s * 1e3))
             print(f"  {name} cuda {dtype}: {s * 1e3:.2f} ms, err {err:.3g} (numpy {dtype} {ref_err:.3g})",
                   file=sys.stderr)
-    return rows, {"parity_ok": ok}
+    torch_rows, torch_ok = bench_cuda_torch_op(shapes)
+    return rows + torch_rows, {"parity_ok": ok and torch_ok}
+
+
+def bench_cuda_torch_op(shapes):
+    """The device-aware torch op on CUDA tensors (edgevr._C_cuda by address, on torch's current stream) against
+    eager PyTorch (cuBLAS) on the same tensors; parity bound: 2x eager's own error vs an fp64 reference."""
+    try:
+        import torch
+
+        from edgevr import kernels
+    except ImportError as e:
+        print(f"  torch op on CUDA: skipped ({e})", file=sys.stderr)
+        return [], True
+    if not torch.cuda.is_available():
+        print("  torch op on CUDA: skipped (torch has no CUDA)", file=sys.stderr)
+        return [], True
+    rows, ok = [], True
+    for name in shapes:
+        T, d, n, V, reps = SHAPES[name]
+        z, w, tok, slot, pe = make_inputs(T, d, n, V)
+        args = [torch.from_numpy(a).cuda() for a in [z] + [w[k] for k in KEYS] + [tok, slot, pe]]
+        want = kernels.reasoner_reference(*[a.double() if a.is_floating_point() else a for a in args])
+        fl = flops(T, d, n, V)
+        for dtype in (torch.float32, torch.bfloat16):
+            tt = [a.to(dtype) if a.is_floating_point() else a for a in args]
+            sync = torch.cuda.synchronize
+            for impl, fn in [("torch op (edgevr._C_cuda)", lambda: torch.ops.edgevr.reasoner_fused(*tt)),
+                             ("torch eager (cuBLAS)", lambda: kernels.reasoner_reference(*tt))]:
+                err = (fn().double() - want).abs().max().item()
+                s = median_s(fn, max(reps, 20), warmup=2, sync=sync)
+                rows.append(dict(shape=name, T=T, d=d, n=n, V=V, impl=impl, dtype=str(dtype).split(".")[-1],
+                                 ms=s * 1e3, gflops=fl / s / 1e9, roofline_frac=None, max_err_vs_fp64=err))
+            eager_err = rows[-1]["max_err_vs_fp64"]
+            passed = rows[-2]["max_err_vs_fp64"] <= 2 * max(eager_err, 2 * torch.finfo(dtype).eps *
+                                                            want.abs().max().item())
+            rows[-2]["parity_ok"] = passed
+            ok &= passed
+            print(f"  {name} torch op cuda {dtype}: {rows[-2]['ms']:.2f} ms (eager {rows[-1]['ms']:.2f} ms), "
+                  f"err {rows[-2]['max_err_vs_fp64']:.3g} (eager {eager_err:.3g})", file=sys.stderr)
+    return rows, ok
 
 
 def markdown(rows):

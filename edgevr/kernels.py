@@ -5,6 +5,11 @@ API checks, and a FLOP formula for FlopCounterMode. The op never falls back to t
 run is an error. It has no autograd formula (inference only); ``fused_reasoner`` picks the reference whenever a
 gradient is needed or ``can_fuse`` says no.
 
+On CPU the GEMMs run in OpenBLAS (the scipy-openblas32 wheel, loaded by edgevr.kernels_np) with the epilogues
+(GELU, gate, unmerge, scatter-add) fused per output chunk. The op reads torch's tensors in place: the weights
+are never copied (on CUDA they already live on the device); kernels_np.PackedReasoner is the numpy runtime's
+way to check and (on CUDA) upload a reasoner's weights once.
+
 Dtype contract (csrc/reasoner.h, the same on CPU and CUDA): all float tensors share one dtype, fp32 or bf16;
 every GEMM accumulates in fp32 and runs its epilogue (bias, GELU, sigmoid, gate, residual add) in fp32; the
 activations stored between GEMMs (h1, h2, g, r) are rounded to that dtype, as eager PyTorch does; the output is

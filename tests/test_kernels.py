@@ -19,7 +19,8 @@ KEYS = ("w1", "b1", "w2", "b2", "wp", "bp", "wg", "bg", "wu", "bu")
 
 
 def test_native_module_is_built():
-    assert kernels.HAVE_C, "edgevr._C is missing: run `pip install -e .` from the repo root"
+    assert kernels.HAVE_C, f"edgevr._C cannot run: {kernels_np.C_ERROR}"
+    assert "OpenBLAS" in kernels_np._C.blas_config()
 
 
 def patch_map(gh, gw, layout):
@@ -365,6 +366,28 @@ print("ok")
 """
     r = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True, timeout=60)
     assert r.returncode == 0 and r.stdout.strip() == "ok", r.stderr
+
+
+def test_missing_openblas_is_one_clear_error():
+    code = r"""
+import sys
+class NoBlas:
+    def find_spec(self, name, path=None, target=None):
+        if name == "scipy_openblas32":
+            raise ImportError("blocked in this test")
+sys.meta_path.insert(0, NoBlas())
+import numpy as np
+from edgevr import kernels_np
+from edgevr.errors import EdgevrError
+assert not kernels_np.HAVE_C and "scipy-openblas32" in kernels_np.C_ERROR
+try:
+    kernels_np.reasoner_fused_np(np.zeros((1, 4), np.float32), {}, np.zeros(1, int), np.zeros(1, int),
+                                 np.zeros((1, 4), np.float32), no_mlp=True)
+except EdgevrError as e:
+    print(e)
+"""
+    r = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True, timeout=60)
+    assert r.returncode == 0 and "pip install scipy-openblas32" in r.stdout, r.stderr
 
 
 def test_cuda_module():
