@@ -38,6 +38,7 @@ from edgevr import kernels_np  # noqa: E402
 
 SHAPES = {  # name: (T, d, n, V, reps)
     "small": (64, 512, 4, 256, 20),
+    "small-preset": (299, 512, 4, 384, 20),  # the small-qwen2.5-vl preset's reasoner (640x360 frame)
     "7b": (299, 3584, 4, 1280, 3),
 }
 KEYS = ("w1", "b1", "w2", "b2", "wp", "bp", "wg", "bg", "wu", "bu")
