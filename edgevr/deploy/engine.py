@@ -100,6 +100,7 @@ class OnnxBackend:
             with np.load(self.root / files["reasoner"]) as f:
                 self.reasoner = {k: np.ascontiguousarray(f[k], dtype=np.float32) for k in f.files}
         self.no_mlp = bool((m.get("reasoner") or {}).get("no_mlp", False))
+        self._packed = None
         self.text = Text((self.root / files["tokenizer"]).read_text(), (self.root / files["chat_template"]).read_text(),
                          m["sequence"])
         self.proc = build_processor(m["preprocess"])
@@ -203,20 +204,27 @@ class OnnxBackend:
 
     def hint(self, z: np.ndarray, px) -> np.ndarray:
         """r(z) unmerged onto the image's patches: (n_patches, vision_width)."""
-        from edgevr.kernels_np import reasoner_fused_np
-
         if self.reasoner is None:
             raise EdgevrError(f"artifact {self.root} has no reasoner (exported for the duplicate_image ablation)")
         pt, ps = self.proc.patch_map(px)
         zeros = np.zeros((px.n_patches, self.bb["vision_width"]), dtype=np.float32)
-        device = "cuda" if self.decoder.cuda and _have_cuda_kernel() else "cpu"
         z = np.ascontiguousarray(z, dtype=np.float32)
-        if device == "cuda":
-            return reasoner_fused_np(z, self.reasoner, pt, ps, zeros, no_mlp=self.no_mlp, device=device)
+        pack = self._pack()
+        if pack.device == "cuda":
+            return pack.run(z, pt, ps, zeros)
         w = self.reasoner
         work = z.shape[0] * w["wu"].size + (0 if self.no_mlp else z.shape[0] * (w["w1"].size * 2 + w["w2"].size))
         threads = self.kernel_threads or (1 if work < 1 << 24 else 0)  # OpenMP start-up costs more than tiny work
-        return reasoner_fused_np(z, w, pt, ps, zeros, no_mlp=self.no_mlp, num_threads=threads)
+        return pack.run(z, pt, ps, zeros, num_threads=threads)
+
+    def _pack(self):
+        """The reasoner's weights for the native kernel, checked (and on CUDA uploaded) once per engine."""
+        if self._packed is None:
+            from edgevr.kernels_np import PackedReasoner
+
+            device = "cuda" if self.decoder.cuda and _have_cuda_kernel() else "cpu"
+            self._packed = PackedReasoner(self.reasoner, device=device, no_mlp=self.no_mlp)
+        return self._packed
 
     def embed(self, ids, image_embeds: np.ndarray | None) -> np.ndarray:
         ids = np.asarray(ids, dtype=np.int64)
