@@ -289,6 +289,8 @@ def decode_image(source, what: str, max_side: int = MAX_SIDE) -> Image.Image:
                 img = im.copy()
     except Image.DecompressionBombError as e:
         raise EdgevrError(f"{what}: image too large to decode safely: {e}") from None
+    except Image.UnidentifiedImageError:
+        raise EdgevrError(f"{what}: cannot read image: not an image format PIL can decode") from None
     except (OSError, SyntaxError, ValueError) as e:
         msg = " ".join(str(e).split()) or type(e).__name__
         raise EdgevrError(f"{what}: cannot read image: {msg}") from None

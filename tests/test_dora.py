@@ -83,7 +83,8 @@ def test_dora_run_the_example_dataflow(tmp_path):
            "PATH": os.path.dirname(sys.executable) + os.pathsep + os.environ.get("PATH", "")}
     r = subprocess.run([dora, "run", "dataflow.yml", "--stop-after", "100"], cwd=tmp_path, env=env,
                        capture_output=True, text=True, timeout=150)
-    assert r.returncode == 0, (r.stdout + r.stderr)[-4000:]
+    out = r.stdout + r.stderr
+    assert r.returncode == 0, out[:3000] + "\n...\n" + out[-1500:]
     rows = [json.loads(x) for x in (tmp_path / "answers.jsonl").read_text().splitlines()]
     assert rows and rows[-1]["image_id"] == "frame_004.png"  # the newest frame is always answered
     assert len(rows) + rows[-1]["dropped_frames"] == len(imgs)  # every other frame was answered or dropped

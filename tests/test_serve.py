@@ -166,7 +166,7 @@ def test_bad_requests_are_400_with_an_error_object(client, server, caplog):
     img = random_image(0)
     assert "no image" in _bad(client, messages=user(None))
     assert "empty" in _bad(client, messages=user(data_url(img), "   "))
-    assert "cannot decode" in _bad(client, messages=user("data:image/png;base64," + base64.b64encode(b"junk").decode()))
+    assert "cannot read image" in _bad(client, messages=user("data:image/png;base64," + base64.b64encode(b"junk").decode()))
     assert "base64" in _bad(client, messages=user("data:image/png;base64,!!!notbase64"))
     assert "unsupported image type" in _bad(client, messages=user("data:image/gif;base64,R0lGODdh"))
     assert "never fetched" in _bad(client, messages=user("https://example.com/frame.png"))

@@ -108,7 +108,7 @@ def test_bad_input(session):
         session.answer(img, PROMPT, mode="adaptive", tau=2)
     with pytest.raises(EdgevrError, match="too long"):
         session.answer(img, "word " * 5000, max_new_tokens=2)
-    with pytest.raises(EdgevrError, match="cannot decode"):
+    with pytest.raises(EdgevrError, match="cannot read image"):
         decode_image_bytes(b"certainly not a png")
     assert session.answer(img, PROMPT, max_new_tokens=2).tokens  # the worker survived all of it
 
