@@ -1,0 +1,211 @@
+"""`edgevr bench` command line: the table, the plot, and the --compare / --flops-only entry points."""
+
+from __future__ import annotations
+
+import json
+
+from edgevr.benchlib.common import MODES, STAGES, BenchConfig
+from edgevr.errors import EdgevrError
+
+
+def _ci(r: dict, key: str) -> str:
+    v, ci = r.get(key), r.get(key + "_ci")
+    if v is None:
+        return "-"
+    return f"{v:.2f} [{ci[0]:.2f}, {ci[1]:.2f}]" if ci else f"{v:.2f}"
+
+
+def table(report: dict) -> str:
+    warn = (report.get("noise") or {}).get("warning")
+    rows = [warn] if warn else []
+    rows += ["| mode | p50 ms | p90 ms | samples/s | x baseline (lat, 95% CI) | x naive (lat, 95% CI) | "
+             "TFLOPs/sample | x baseline (FLOPs) | peak MB | " + " | ".join(STAGES) + " |",
+             "|" + "---|" * (9 + len(STAGES))]
+    for m, r in report["modes"].items():
+        f = lambda k, fmt="{:.2f}": fmt.format(r[k]) if r.get(k) is not None else "-"  # noqa: E731
+        st = " | ".join(f"{r['stages_ms'][k]:.1f}" if k in r.get("stages_ms", {}) else "-" for k in STAGES)
+        rows.append(f"| {m} | {f('latency_ms_p50', '{:.1f}')} | {f('latency_ms_p90', '{:.1f}')} | "
+                    f"{f('samples_per_s')} | {_ci(r, 'latency_vs_baseline')} | {_ci(r, 'latency_vs_naive')} | "
+                    f"{f('tflops_per_sample', '{:.4f}')} | {f('flops_vs_baseline')} | {f('peak_mem_mb', '{:.0f}')} | "
+                    f"{st} |")
+    ms = report.get("measurement") or {}
+    if ms:
+        rows.append(f"\n{ms['rounds']} interleaved rounds after {ms['warmup_per_mode']} warm-up call(s) per mode, "
+                    f"stopped by {ms['stopped_by']} after {ms['seconds']:.0f} s; per-round ratios, median "
+                    f"[95 % bootstrap interval]:")
+        for k, r in (report.get("ratios") or {}).items():
+            rows.append(f"  {k}: {r['median']:.3f} [{r['ci'][0]:.3f}, {r['ci'][1]:.3f}] "
+                        f"(+-{100 * r['rel_halfwidth']:.1f} %)")
+    hf = report.get("hf_generate")
+    if hf:
+        rows.append(f"transformers generate (plain prompt, same model, interleaved): p50 "
+                    f"{hf['latency_ms_p50']:.1f} ms; our baseline / generate "
+                    + (f"{1 / hf['latency_vs_baseline']:.3f}" if hf.get("latency_vs_baseline") else "-"))
+    nz = report.get("noise")
+    if nz:
+        b, d = nz.get("before") or {}, nz.get("during") or {}
+        load = (b.get("loadavg") or [None])[0]
+        rows.append(f"noise: load {load if load is None else round(load, 2)} on {b.get('usable_cpus')} cores before, "
+                    f"other processes {d.get('other_cores', float('nan')):.2f} cores during the run; "
+                    f"{'CONTENDED' if nz['contended'] else 'quiet'}" + ("; " + "; ".join(nz["notes"]) if nz.get("notes") else ""))
+    p = report.get("paper_table3")
+    if p and p.get("ours"):
+        o, pr = p["ours"], p["paper_ratios"]
+        thr = o["ratios"]["throughput"]
+        ci = o["ratios"].get("throughput_ci")
+        mem = o["ratios"].get("memory")
+        rows.append(f"paper Table 3 ({p['model']}, {p['gpu']}): samples/s {p['baseline']['samples_per_s']} -> "
+                    f"{p['loop']['samples_per_s']} (loop/baseline {pr['throughput']:.3f}), memory "
+                    f"{p['baseline']['memory_gb']} -> {p['loop']['memory_gb']} GB ({pr['memory']:.3f}); ours "
+                    f"({report['model']}): samples/s {o['baseline']['samples_per_s']:.2f} -> {o['loop']['samples_per_s']:.2f} "
+                    f"(loop/baseline {thr:.3f} [{ci[0]:.3f}, {ci[1]:.3f}]), peak memory "
+                    f"{o['baseline']['memory_gb']:.2f} -> {o['loop']['memory_gb']:.2f} GB"
+                    + (f" ({mem:.3f})" if mem else ""))
+    return "\n".join(rows)
+
+
+def plot(report: dict, path: str) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    modes = list(report["modes"])
+    fig, ax = plt.subplots(figsize=(7, 3.5))
+    bottom = [0.0] * len(modes)
+    for stage in STAGES:
+        vals = [report["modes"][m].get("stages_ms", {}).get(stage, 0.0) for m in modes]
+        if any(vals):
+            ax.bar(modes, vals, bottom=bottom, label=stage)
+            bottom = [b + v for b, v in zip(bottom, vals)]
+    err = [[report["modes"][m]["latency_ms_p50"] - report["modes"][m]["latency_ms_ci"][0] for m in modes],
+           [report["modes"][m]["latency_ms_ci"][1] - report["modes"][m]["latency_ms_p50"] for m in modes]]
+    ax.errorbar(modes, [report["modes"][m]["latency_ms_p50"] for m in modes], yerr=err, fmt="none", ecolor="k",
+                capsize=3, label="p50, 95% CI")
+    title = f"edgevr bench: {report['model']} ({report['machine'].get('processor', '')})"
+    if (report.get("noise") or {}).get("contended"):
+        title += " - CONTENDED"
+    ax.set_ylabel("median latency per call (ms)")
+    ax.set_title(title, fontsize=9)
+    ax.legend(fontsize=7, ncol=2)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+
+
+def _size(s: str) -> tuple:
+    try:
+        w, h = s.lower().split("x")
+        return int(w), int(h)
+    except ValueError:
+        raise EdgevrError(f"--image-size {s!r}: expected WxH, e.g. 640x360") from None
+
+
+def _reps(s: str):
+    if s == "auto":
+        return None
+    try:
+        n = int(s)
+    except ValueError:
+        raise EdgevrError(f"--reps {s!r}: expected a number of rounds or auto") from None
+    if n < 1:
+        raise EdgevrError("--reps must be at least 1")
+    return n
+
+
+def add_parser(sub) -> None:
+    p = sub.add_parser("bench", help="latency, FLOPs and memory of each mode against the baseline",
+                       description="Interleaved rounds (A B C A B C ...) after a warm-up per mode; per-round "
+                                   "ratios as median and 95%% bootstrap interval; noise readings and a contention "
+                                   "warning; per-mode peak memory; traces; comparisons of two runs.")
+    p.add_argument("--model", default="small-qwen2.5-vl")
+    p.add_argument("--modes", default="baseline,naive,loop,adaptive")
+    p.add_argument("--reasoner", default="random:0")
+    p.add_argument("--image-size", default="640x360")
+    p.add_argument("--batch-size", type=int, default=1)
+    p.add_argument("--dtype", default="fp32", choices=["fp32", "bf16"])
+    p.add_argument("--device", default="cpu", choices=["cpu", "cuda"])
+    p.add_argument("--warmup", type=int, default=1, help="warm-up calls per mode before the rounds")
+    p.add_argument("--reps", default="auto",
+                   help="interleaved rounds; auto (default): until every ratio against --reference is known to "
+                        "+-target (95%% interval), between --min-rounds and --max-rounds")
+    p.add_argument("--min-rounds", type=int, default=8)
+    p.add_argument("--max-rounds", type=int, default=40)
+    p.add_argument("--target", type=float, default=5.0, help="auto rounds: interval half-width goal, percent")
+    p.add_argument("--max-seconds", type=float, default=300.0,
+                   help="bound the timing: no round is started that would end after this")
+    p.add_argument("--reference", default="baseline", help="the mode every ratio is taken against")
+    p.add_argument("--max-new-tokens", type=int, default=8)
+    p.add_argument("--tau", type=float, default=0.5)
+    p.add_argument("--backend", default="torch", choices=["torch", "onnx"])
+    p.add_argument("--artifact", default=None)
+    p.add_argument("--memory", default="auto", choices=["auto", "subprocess", "inprocess", "off"],
+                   help="peak memory per mode: auto = a fresh process per mode on CPU, allocator peak reset per "
+                        "mode on CUDA; inprocess is cheap but biased by earlier modes")
+    p.add_argument("--no-flops", action="store_true", help="skip the executed FLOP count")
+    p.add_argument("--no-hf-generate", action="store_true", help="skip the transformers-generate reference row")
+    p.add_argument("--noise-window", type=float, default=1.0,
+                   help="seconds of other processes' CPU share sampled before and after the run")
+    p.add_argument("--json", default=None, help="write the report (with raw repetitions) here")
+    p.add_argument("--plot", default=None, help="write a stacked latency-breakdown PNG here")
+    p.add_argument("--trace", default=None, help="write Chrome trace-event JSON here (Perfetto, chrome://tracing)")
+    p.add_argument("--flops-only", action="store_true",
+                   help="count FLOPs and parameters only (works on the shape-only 7B/4B presets)")
+    p.add_argument("--compare", nargs=2, metavar=("A.json", "B.json"), default=None,
+                   help="compare two --json reports (B against A) instead of running")
+    p.add_argument("--fail-on-regression", type=float, default=None, metavar="PCT",
+                   help="with --compare: exit 1 when a mode's total is slower by more than PCT percent "
+                        "(interval above 0)")
+    p.add_argument("--allow-cross-machine", action="store_true",
+                   help="with --compare: compare runs from different machines anyway (flagged on every line)")
+    p.set_defaults(func=cmd_bench)
+
+
+def cmd_compare(args) -> int:
+    from edgevr.benchlib import compare as cmp
+
+    a, b = cmp.load(args.compare[0]), cmp.load(args.compare[1])
+    thr = args.fail_on_regression if args.fail_on_regression is not None else 5.0
+    c = cmp.compare(a, b, threshold_pct=thr, allow_cross_machine=args.allow_cross_machine)
+    print(cmp.render(c, args.compare[0], args.compare[1]))
+    if args.json:
+        with open(args.json, "w") as f:
+            json.dump(c, f, indent=2)
+    return 1 if args.fail_on_regression is not None and c["regressions"] else 0
+
+
+def cmd_bench(args) -> int:
+    if args.compare:
+        return cmd_compare(args)
+    if args.fail_on_regression is not None:
+        raise EdgevrError("--fail-on-regression goes with --compare A.json B.json")
+    modes = [m.strip() for m in args.modes.split(",") if m.strip()]
+    bad = [m for m in modes if m not in MODES]
+    if bad or not modes:
+        raise EdgevrError(f"unknown mode(s) {', '.join(bad) or '(none given)'}; use {', '.join(MODES)}")
+    if args.warmup < 0 or args.min_rounds < 1 or args.max_rounds < args.min_rounds or args.max_seconds <= 0:
+        raise EdgevrError("--warmup >= 0, 1 <= --min-rounds <= --max-rounds and --max-seconds > 0, please")
+    cfg = BenchConfig(model=args.model, modes=modes, reasoner=args.reasoner, image_size=_size(args.image_size),
+                      batch_size=args.batch_size, dtype=args.dtype, device=args.device, warmup=args.warmup,
+                      reps=_reps(args.reps), min_rounds=args.min_rounds, max_rounds=args.max_rounds,
+                      target=args.target / 100, max_seconds=args.max_seconds, reference=args.reference,
+                      max_new_tokens=args.max_new_tokens, tau=args.tau, backend=args.backend, artifact=args.artifact,
+                      memory=args.memory, noise_window_s=args.noise_window, flops=not args.no_flops,
+                      hf_generate=not args.no_hf_generate)
+    command = getattr(args, "command_line", "edgevr bench")
+    if args.flops_only:
+        from edgevr.benchlib import flops
+
+        report = flops.flops_report(cfg, command)
+        print(flops.flops_table(report))
+    else:
+        from edgevr.benchlib.run import run_bench
+
+        report = run_bench(cfg, command, trace_path=args.trace)
+        print(table(report))
+    if args.json:
+        with open(args.json, "w") as f:
+            json.dump(report, f, indent=2)
+    if args.plot and not args.flops_only:
+        plot(report, args.plot)
+    return 0

@@ -1,0 +1,49 @@
+"""Names shared by the bench modules (no torch here)."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+SCHEMA_VERSION = 2
+STAGES = ["preprocess", "layout", "vision", "pass1", "pass1_no_lora", "reasoner+reencode", "pass2", "decode",
+          "generate"]
+MODES = ("baseline", "naive", "loop", "adaptive")
+PROMPT = "Which person wants the robot's attention, and how are they asking for it?"
+
+# The paper's Table 3 (Qwen2.5-VL-7B on an RTX 3090): plain model vs the loop.
+PAPER_TABLE3 = dict(source="Lightweight Visual Reasoning for Socially-Aware Robots, Table 3", gpu="RTX 3090",
+                    model="Qwen2.5-VL-7B", baseline=dict(samples_per_s=4.24, memory_gb=15.9),
+                    loop=dict(samples_per_s=1.27, memory_gb=16.32))
+
+
+@dataclass
+class BenchConfig:
+    model: str = "small-qwen2.5-vl"
+    modes: list = field(default_factory=lambda: ["baseline", "naive", "loop", "adaptive"])
+    reasoner: str = "random:0"
+    image_size: tuple = (640, 360)
+    batch_size: int = 1
+    dtype: str = "fp32"
+    device: str = "cpu"
+    warmup: int = 1
+    reps: int | None = None  # None: rounds until every ratio's interval is within +-target (min/max rounds)
+    min_rounds: int = 8
+    max_rounds: int = 40
+    target: float = 0.05
+    max_seconds: float = 300.0
+    reference: str = "baseline"
+    max_new_tokens: int = 8
+    tau: float = 0.5
+    backend: str = "torch"
+    artifact: str | None = None
+    memory: str = "auto"  # auto: a subprocess per mode on CPU, reset peak stats per mode on CUDA; inprocess; off
+    noise_window_s: float = 1.0
+    flops: bool = True
+    hf_generate: bool = True
+
+
+def frames(n: int, size: tuple, seed: int = 0):
+    """Synthetic social-scene frames from the built-in generator (the images the trainer and eval use)."""
+    from edgevr.synth import generate
+
+    return [s.image for s in generate(n, seed=seed, size=size)]

@@ -1,0 +1,102 @@
+"""Peak memory per mode, measured so one mode's allocations do not hide another's.
+
+CPU: a fresh subprocess per mode (`python -m edgevr.benchlib.memory CONFIG_JSON MODE`) loads the engine, resets
+its peak RSS (VmHWM, via /proc/self/clear_refs) after loading, runs one warm-up and one measured call, and
+reports the peak during the calls and the RSS after loading. CUDA: in-process, the allocator's peak is reset
+before each mode's call and torch.cuda.max_memory_allocated read after it."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from dataclasses import asdict
+
+
+def _status(key: str) -> float | None:
+    try:
+        with open("/proc/self/status") as f:
+            for line in f:
+                if line.startswith(key + ":"):
+                    return int(line.split()[1]) / 1024
+    except OSError:
+        return None
+    return None
+
+
+def reset_hwm() -> bool:
+    """Linux: writing 5 to clear_refs resets this process's peak RSS to its current RSS."""
+    try:
+        with open("/proc/self/clear_refs", "w") as f:
+            f.write("5")
+        return True
+    except OSError:
+        return False
+
+
+def peak_rss_mb() -> float | None:
+    v = _status("VmHWM")
+    if v is None:
+        import resource
+
+        v = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+    return v
+
+
+def cuda_peak(call) -> float:
+    import torch
+
+    torch.cuda.synchronize()
+    torch.cuda.empty_cache()
+    torch.cuda.reset_peak_memory_stats()
+    call()
+    torch.cuda.synchronize()
+    return torch.cuda.max_memory_allocated() / 2**20
+
+
+def measure_mode(cfg, mode: str) -> dict:
+    """In this (fresh) process: load, reset the peak, warm up once, call once; MB."""
+    from edgevr.benchlib.run import make_runners
+
+    runners, _ = make_runners(cfg, [mode])
+    loaded = _status("VmRSS")
+    load_peak = peak_rss_mb()
+    reset = reset_hwm()
+    runners[mode]()
+    runners[mode]()
+    return dict(peak_rss_mb=peak_rss_mb(), loaded_rss_mb=loaded, load_peak_rss_mb=load_peak, hwm_reset=reset,
+                method="subprocess")
+
+
+def subprocess_peaks(cfg, modes: list[str], timeout: float = 600) -> dict:
+    out = {}
+    conf = json.dumps(asdict(cfg))
+    for m in modes:
+        p = subprocess.run([sys.executable, "-m", "edgevr.benchlib.memory", conf, m], capture_output=True, text=True,
+                           timeout=timeout)
+        lines = [ln for ln in p.stdout.splitlines() if ln.startswith("{")]
+        if p.returncode != 0 or not lines:
+            tail = (p.stderr.strip().splitlines() or ["no output"])[-1]
+            out[m] = dict(error=f"memory subprocess for {m} failed (exit {p.returncode}): {tail}")
+        else:
+            out[m] = json.loads(lines[-1])
+    return out
+
+
+def main(argv=None) -> int:
+    import os
+
+    os.environ.setdefault("HF_HUB_OFFLINE", "1")
+    os.environ.setdefault("TOKENIZERS_PARALLELISM", "false")
+    from edgevr.benchlib.common import BenchConfig
+
+    argv = sys.argv[1:] if argv is None else argv
+    d = json.loads(argv[0])
+    d["image_size"] = tuple(d["image_size"])
+    cfg = BenchConfig(**d)
+    print(json.dumps(measure_mode(cfg, argv[1])))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,165 @@
+"""`edgevr bench` (timing): engines for the torch and onnx backends, the interleaved measurement, FLOPs on
+the executed model, per-mode peak memory, noise readings and the report."""
+
+from __future__ import annotations
+
+import time
+from dataclasses import asdict
+
+from edgevr.benchlib import measure, memory, noise, stats
+from edgevr.benchlib import trace as tracing
+from edgevr.benchlib.common import PAPER_TABLE3, PROMPT, SCHEMA_VERSION, frames
+from edgevr.benchlib.env import fingerprint, machine_info, software
+from edgevr.errors import EdgevrError
+
+
+def hf_generate(eng, images, prompts, mode=None, tau=None, max_new_tokens=8):
+    """transformers' own generate on the plain prompt (the baseline's reference), one sample at a time."""
+    from edgevr.loop import prepare, run_naive
+
+    out = []
+    for im, p in zip(images, prompts):
+        img, plan = prepare(eng.bb, im, p, eng.order, None, baseline=True)
+        out.append(run_naive(eng.bb, None, img, plan, max_new_tokens))
+    return out
+
+
+def make_runners(cfg, modes: list[str]):
+    """{mode: zero-argument call} for the configured backend, and (engine, params)."""
+    images = frames(cfg.batch_size, cfg.image_size)
+    prompts = [PROMPT] * cfg.batch_size
+    kw = dict(tau=cfg.tau, max_new_tokens=cfg.max_new_tokens)
+    if cfg.backend == "onnx":
+        from edgevr.deploy import DeployEngine
+
+        if cfg.batch_size != 1:
+            raise EdgevrError("--backend onnx benchmarks one sample at a time: use --batch-size 1")
+        dep = DeployEngine(cfg.artifact)
+        runners = {m: (lambda m=m: [dep.answer(images[0], prompts[0], mode=m, **kw)]) for m in modes
+                   if m != "naive"}  # naive is the transformers oracle: torch only
+        return runners, dict(engine=dep, params=getattr(dep, "params", {}), images=images, prompts=prompts)
+    from edgevr.runtime import Engine
+
+    eng = Engine.load(cfg.model, reasoner=cfg.reasoner, dtype=cfg.dtype, device=cfg.device)
+    runners = {m: (lambda m=m: eng.answer_batch(images, prompts, mode=m, **kw)) for m in modes if m in
+               ("baseline", "naive", "loop", "adaptive")}
+    if "hf_generate" in modes:
+        runners["hf_generate"] = lambda: hf_generate(eng, images, prompts, max_new_tokens=cfg.max_new_tokens)
+    params = dict(backbone=sum(p.numel() for p in eng.bb.model.parameters()),
+                  reasoner=sum(p.numel() for p in eng.reasoner.parameters()) if eng.reasoner else 0)
+    return runners, dict(engine=eng, params=params, images=images, prompts=prompts)
+
+
+def run_bench(cfg, command: str = "", trace_path: str | None = None, progress: bool = True) -> dict:
+    t_start = time.perf_counter()
+    before = noise.sample(cfg.noise_window_s)
+    modes = list(cfg.modes)
+    if cfg.backend == "torch" and cfg.hf_generate and "baseline" in modes:
+        modes.append("hf_generate")  # transformers' generate on the same plain prompt, interleaved too
+    runners, info = make_runners(cfg, modes)
+    modes = list(runners)
+    sync, cuda = None, cfg.device == "cuda" and cfg.backend == "torch"
+    cuda_peaks: dict = {}
+    before_rep = after_rep = None
+    if cuda:
+        import torch
+
+        sync = torch.cuda.synchronize
+
+        def before_rep(mode):
+            torch.cuda.reset_peak_memory_stats()
+
+        def after_rep(mode, rep):
+            cuda_peaks[mode] = max(cuda_peaks.get(mode, 0.0), torch.cuda.max_memory_allocated() / 2**20)
+
+    window = noise.CpuWindow().start()
+    run = measure.interleave(runners, warmup=cfg.warmup, reps=cfg.reps, min_rounds=cfg.min_rounds,
+                             max_rounds=cfg.max_rounds, target=cfg.target, max_seconds=cfg.max_seconds,
+                             reference=cfg.reference, sync=sync, progress=progress, before_rep=before_rep,
+                             after_rep=after_rep)
+    during = window.stop()
+    after = noise.sample(cfg.noise_window_s)
+    ratios = measure.ratios(run["reps"], measure.ratio_pairs(modes, cfg.reference))
+    verdict = noise.assess(before, during, after, ratios, target=cfg.target)
+    report = dict(schema_version=SCHEMA_VERSION, kind="latency", model=cfg.model, backend=cfg.backend,
+                  config=asdict(cfg), command=command, machine=machine_info(cfg.device),
+                  fingerprint=fingerprint(cfg.device), software=software(), params=info["params"],
+                  measurement=dict(interleaved=True, rounds=run["rounds"], warmup_per_mode=cfg.warmup,
+                                   stopped_by=run["stopped_by"], seconds=run["seconds"], order=modes,
+                                   reference=cfg.reference if cfg.reference in modes else modes[0],
+                                   interval="95 % percentile bootstrap over rounds of the median per-round ratio"),
+                  noise=dict(verdict, before=before, during=during, after=after), ratios=ratios, modes={})
+    for m in modes:
+        s = measure.mode_summary(run["reps"][m], cfg.batch_size)
+        if m == "hf_generate":
+            report["hf_generate"] = s
+        else:
+            report["modes"][m] = s
+    for key, r in ratios.items():  # per-mode shortcuts, as in the first version of the schema
+        m, against = key.split("/")
+        target = report["hf_generate"] if m == "hf_generate" else report["modes"].get(m)
+        if target is not None and against in ("baseline", "naive"):
+            target[f"latency_vs_{against}"] = r["median"]
+            target[f"latency_vs_{against}_ci"] = r["ci"]
+    if "baseline" in report["modes"]:
+        report["modes"]["baseline"]["latency_vs_baseline"] = 1.0
+        report["modes"]["baseline"]["latency_vs_baseline_ci"] = [1.0, 1.0]
+    if "naive" in report["modes"]:
+        report["modes"]["naive"]["latency_vs_naive"] = 1.0
+    if cfg.flops and cfg.backend == "torch":
+        from edgevr.benchlib.flops import count_flops
+
+        eng = info["engine"]
+        for m, r in report["modes"].items():
+            r["tflops_per_sample"] = count_flops(eng, info["images"], info["prompts"], m, cfg.tau,
+                                                 cfg.max_new_tokens) / 1e12 / cfg.batch_size
+        base = report["modes"].get("baseline")
+        for r in report["modes"].values():
+            if base and r.get("tflops_per_sample") and base.get("tflops_per_sample"):
+                r["flops_vs_baseline"] = r["tflops_per_sample"] / base["tflops_per_sample"]
+    mem_modes = list(report["modes"])
+    how = cfg.memory if cfg.memory != "auto" else ("cuda" if cuda else "subprocess")
+    if how == "cuda" or (cuda and how != "off"):
+        for m in mem_modes:
+            report["modes"][m].update(peak_mem_mb=cuda_peaks.get(m), peak_mem_method="torch.cuda.max_memory_allocated, reset per repetition")
+    elif how == "subprocess":
+        del info, runners  # the parent's engine is not measured; free it before the children load theirs
+        peaks = memory.subprocess_peaks(cfg, mem_modes)
+        for m in mem_modes:
+            p = peaks[m]
+            report["modes"][m].update(peak_mem_mb=p.get("peak_rss_mb"), loaded_rss_mb=p.get("loaded_rss_mb"),
+                                      peak_mem_method="peak RSS of a fresh process per mode", **(
+                                          {"peak_mem_error": p["error"]} if "error" in p else {}))
+    elif how == "inprocess":  # cheap and biased: the allocator keeps what earlier modes freed
+        for m in mem_modes:
+            memory.reset_hwm()
+            runners[m]()
+            report["modes"][m].update(peak_mem_mb=memory.peak_rss_mb(),
+                                      peak_mem_method="peak RSS in-process (biased by earlier modes)")
+    report["paper_table3"] = paper_comparison(report)
+    report["seconds"] = time.perf_counter() - t_start
+    if trace_path:
+        tracing.write(trace_path, tracing.events(run["reps"], run["t0_ms"], run["warmup"], meta=dict(
+            model=cfg.model, backend=cfg.backend, device=cfg.device, command=command)))
+        report["trace"] = trace_path
+    return report
+
+
+def paper_comparison(report: dict) -> dict:
+    """Ours beside the paper's Table 3 (RTX 3090, Qwen2.5-VL-7B): absolute numbers differ by hardware and
+    model, so the comparable figures are the loop/baseline ratios."""
+    out = dict(PAPER_TABLE3)
+    p = PAPER_TABLE3
+    out["paper_ratios"] = dict(throughput=p["loop"]["samples_per_s"] / p["baseline"]["samples_per_s"],
+                               memory=p["loop"]["memory_gb"] / p["baseline"]["memory_gb"])
+    b, lp = report["modes"].get("baseline"), report["modes"].get("loop")
+    if b and lp:
+        r = report["ratios"].get("loop/baseline")
+        ours = dict(baseline=dict(samples_per_s=b["samples_per_s"], memory_gb=(b.get("peak_mem_mb") or 0) / 1024),
+                    loop=dict(samples_per_s=lp["samples_per_s"], memory_gb=(lp.get("peak_mem_mb") or 0) / 1024))
+        ours["ratios"] = dict(throughput=1 / r["median"] if r else None,
+                              throughput_ci=[1 / r["ci"][1], 1 / r["ci"][0]] if r else None,
+                              memory=(lp["peak_mem_mb"] / b["peak_mem_mb"]) if lp.get("peak_mem_mb") and
+                              b.get("peak_mem_mb") else None)
+        out["ours"] = ours
+    return out
