@@ -32,7 +32,7 @@ def machines(a: dict, b: dict) -> dict:
     fa, fb = a.get("fingerprint"), b.get("fingerprint")
     if not fa or not fb:
         return dict(same=False, known=False, differences=["no machine fingerprint (schema version 1 report)"])
-    diff = [f"{k}: {fa.get(k)} vs {fb.get(k)}" for k in sorted(set(fa) | set(fb)) - {"id"} if fa.get(k) != fb.get(k)]
+    diff = [f"{k}: {fa.get(k)} vs {fb.get(k)}" for k in sorted((set(fa) | set(fb)) - {"id"}) if fa.get(k) != fb.get(k)]
     sa, sb = a.get("software") or {}, b.get("software") or {}
     soft = [f"{k}: {sa.get(k)} vs {sb.get(k)}" for k in sorted(set(sa) | set(sb)) if sa.get(k) != sb.get(k)]
     return dict(same=not diff, known=True, differences=diff, software_differences=soft, a=fa.get("id"), b=fb.get("id"))

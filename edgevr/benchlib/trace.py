@@ -46,7 +46,7 @@ def events(reps: dict, t0_ms: float, warmup: dict | None = None, meta: dict | No
                 step = {}
                 for s, a, b in spans:
                     args = dict(synthetic=not measured)
-                    if s == "decode":
+                    if s == "decode" and measured:  # one span per decode step from the engine
                         step[s] = step.get(s, -1) + 1
                         args["step"] = step[s]
                     ev.append(dict(ph="X", pid=PID, tid=tid, cat="stage", name=s, ts=us(a),
