@@ -18,6 +18,8 @@ import time
 from tqdm import tqdm
 
 from edgevr.bench import count_flops, machine_info
+from edgevr.benchlib import noise
+from edgevr.benchlib.env import fingerprint, software
 from edgevr.runtime import Engine
 from edgevr.synth import format_mcq, generate
 
@@ -37,6 +39,8 @@ def main(argv=None) -> int:
     args = ap.parse_args(argv)
     w, h = (int(x) for x in args.image_size.split("x"))
     samples = generate(args.n, seed=args.seed, size=(w, h))
+    before = noise.sample(1.0)
+    window = noise.CpuWindow().start()
     eng = Engine.load(args.model, reasoner=args.reasoner)
     prompts = [format_mcq(s.question, s.options) for s in samples]
 
@@ -68,8 +72,13 @@ def main(argv=None) -> int:
     for r in rows:
         print(f"| {r['tau']:.4g} | {r['skipped_fraction']:.2f} | {r['latency_ms_mean']:.1f} | "
               f"{r['tflops_per_sample_first5']:.5f} | {r['agree_with_loop']:.2f} | {r['agree_with_baseline']:.2f} |")
+    during = window.stop()
+    verdict = noise.assess(before, during, noise.sample(1.0), {})
+    if verdict["warning"]:  # latencies here are single passes over the split, not interleaved: say so
+        print(verdict["warning"], file=sys.stderr)
     report = dict(model=args.model, reasoner=args.reasoner, n=args.n, command="python " + " ".join(sys.argv),
-                  machine=machine_info("cpu"), rows=rows)
+                  machine=machine_info("cpu"), fingerprint=fingerprint("cpu"), software=software(),
+                  noise=dict(verdict, before=before, during=during), rows=rows)
     if args.json:
         with open(args.json, "w") as f:
             json.dump(report, f, indent=2)

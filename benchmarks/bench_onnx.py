@@ -10,7 +10,6 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import statistics
 import sys
 import tempfile
 import time
@@ -23,6 +22,8 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 os.environ.setdefault("HF_HUB_OFFLINE", "1")
 
 from edgevr.backbones import load_backbone  # noqa: E402
+from edgevr.benchlib import measure, noise  # noqa: E402
+from edgevr.benchlib.env import fingerprint, software  # noqa: E402
 from edgevr.deploy import DeployEngine  # noqa: E402
 from edgevr.export import ExportConfig, export_artifact, fixture_image  # noqa: E402
 from edgevr.reasoner import resolve_reasoner  # noqa: E402
@@ -32,19 +33,18 @@ PROMPT = "Is it safe for the robot to pass between the two people on the left?"
 STAGES = ("vision", "pass1", "reasoner+reencode", "pass2", "decode")
 
 
-def timed(fns: dict, reps: int) -> dict:
-    """Median latency of each callable; the runs are interleaved so a busy machine slows all of them alike."""
-    runs = {k: [] for k in fns}
-    for fn in fns.values():
-        fn()  # warm-up
-    for _ in range(reps):
-        for k, fn in fns.items():
-            t = time.perf_counter()
-            res = fn()
-            runs[k].append(((time.perf_counter() - t) * 1e3, res.timings_ms, res.tokens))
-    return {k: dict(total_ms=statistics.median(r[0] for r in rs),
-                    stages_ms={s: statistics.median(r[1].get(s, 0.0) for r in rs) for s in STAGES},
-                    tokens=rs[-1][2]) for k, rs in runs.items()}
+def timed(fns: dict, reps: int) -> tuple[dict, dict]:
+    """Median latency of each callable, one warm-up each, then interleaved rounds (edgevr bench's measurement),
+    and every backend's per-round ratio against the first (torch) with its 95 % bootstrap interval."""
+    run = measure.interleave(fns, warmup=1, reps=reps)
+    out = {}
+    for k, rs in run["reps"].items():
+        s = measure.mode_summary(rs, 1)
+        out[k] = dict(total_ms=s["latency_ms_p50"], total_ms_ci=s["latency_ms_ci"], reps_ms=s["reps_ms"],
+                      stages_ms={st: s["stages_ms"].get(st, 0.0) for st in STAGES}, tokens=rs[-1]["token_ids"])
+    first = next(iter(fns))
+    ratios = measure.ratios(run["reps"], [(k, first) for k in fns if k != first])
+    return out, {k: {x: v[x] for x in ("median", "ci", "rel_halfwidth", "n")} for k, v in ratios.items()}
 
 
 def drift(ref, got) -> dict:
@@ -75,7 +75,8 @@ def main(argv=None) -> int:
     ref = torch_eng.answer(frame, PROMPT, mode="loop", max_new_tokens=args.tokens)
     report = dict(model=args.model, frame=[w, h], image_tokens=bb.preprocess(frame).n_tokens, tokens=args.tokens,
                   threads=args.threads or torch.get_num_threads(), cpu_count=os.cpu_count(),
-                  load_average=os.getloadavg(), onnx={})
+                  load_average=os.getloadavg(), fingerprint=fingerprint("cpu"), software=software(), onnx={})
+    before = noise.sample(1.0)
     torch_eng.keep_logits = False
     runners = {"torch": lambda: torch_eng.answer(frame, PROMPT, mode="loop", max_new_tokens=args.tokens)}
     with tempfile.TemporaryDirectory() as tmp:
@@ -97,11 +98,15 @@ def main(argv=None) -> int:
                            quantized=b["decoder"]["quantized"], quantized_fp16=b["decoder"]["quantized_fp16"],
                            quantized_ratio_vs_fp16=b["quantized_ratio_vs_fp16"], vision=b["vision"]["total"],
                            files=sum(b["files"].values())))
-        lat = timed(runners, args.reps)
+        window = noise.CpuWindow().start()
+        lat, ratios = timed(runners, args.reps)
+        during = window.stop()
     report["torch"] = lat.pop("torch")
     for q, v in lat.items():
         report["onnx"][q]["latency"] = v
     report["load_average_after"] = os.getloadavg()
+    report["ratios_vs_torch"] = ratios
+    report["noise"] = dict(noise.assess(before, during, noise.sample(1.0), ratios), before=before, during=during)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     (out / "onnx.json").write_text(json.dumps(report, indent=2) + "\n")
@@ -115,14 +120,18 @@ def markdown(r: dict) -> str:
     t = r["torch"]
     lines = [f"# ORT vs torch, {r['model']} at {r['frame'][0]}x{r['frame'][1]} ({r['image_tokens']} image tokens, "
              f"{r['tokens']} new tokens, {r['threads']} threads, {r['cpu_count']} CPUs, load average "
-             f"{r['load_average'][0]:.1f} before / {r['load_average_after'][0]:.1f} after)", "",
-             "| backend | total ms | " + " | ".join(STAGES) + " | tokens = torch |",
+             f"{r['load_average'][0]:.1f} before / {r['load_average_after'][0]:.1f} after)", ""]
+    if (r.get("noise") or {}).get("warning"):
+        lines += [r["noise"]["warning"], ""]
+    lines += ["| backend | total ms | " + " | ".join(STAGES) + " | tokens = torch |",
              "|---|---:|" + "---:|" * len(STAGES) + "---|",
              f"| torch fp32 | {t['total_ms']:.1f} | " + " | ".join(f"{t['stages_ms'][s]:.1f}" for s in STAGES)
              + " | - |"]
     for q, o in r["onnx"].items():
         lat = o["latency"]
-        lines.append(f"| ORT {q} | {lat['total_ms']:.1f} | " + " | ".join(f"{lat['stages_ms'][s]:.1f}" for s in STAGES)
+        rt = (r.get("ratios_vs_torch") or {}).get(f"{q}/torch")
+        vs = f" ({rt['median']:.2f}x torch [{rt['ci'][0]:.2f}, {rt['ci'][1]:.2f}])" if rt else ""
+        lines.append(f"| ORT {q} | {lat['total_ms']:.1f}{vs} | " + " | ".join(f"{lat['stages_ms'][s]:.1f}" for s in STAGES)
                      + f" | {lat['tokens'] == t['tokens']} |")
     lines += ["", "| artifact | LLM MiB | x fp16 (LLM) | quantised MatMul weights x fp16 | vision MiB | "
                   "max abs dlogits | max rel dlogits | token agreement |", "|---|---:|---:|---:|---:|---:|---:|---:|"]

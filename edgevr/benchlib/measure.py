@@ -20,7 +20,7 @@ def _rep(out, t0: float, t1: float, round_: int | None) -> dict:
     rep = dict(ms=t1 - t0, t0_ms=t0, t1_ms=t1, round=round_)
     if first is not None and hasattr(first, "timings_ms"):
         rep.update(stages=dict(first.timings_ms), spans=[tuple(s) for s in (getattr(first, "spans", None) or [])],
-                   tokens=statistics.mean(len(r.tokens) for r in res),
+                   tokens=statistics.mean(len(r.tokens) for r in res), token_ids=list(first.tokens),
                    skipped=statistics.mean(float(r.skipped_pass2) for r in res))
     return rep
 

@@ -59,14 +59,17 @@ def threads() -> dict:
 
 
 def _stat_cpu():
-    """(busy, total) jiffies of the whole machine from /proc/stat."""
+    """(busy, total) jiffies of the whole machine from /proc/stat, and how many CPUs it counts (a container
+    may see more CPUs there than it may use)."""
     try:
         with open("/proc/stat") as f:
-            vals = [int(x) for x in f.readline().split()[1:]]
-    except (OSError, ValueError):
+            lines = f.read().splitlines()
+        vals = [int(x) for x in lines[0].split()[1:]]
+    except (OSError, ValueError, IndexError):
         return None
+    n = sum(1 for ln in lines if ln.startswith("cpu") and ln[3:4].isdigit())
     idle = vals[3] + (vals[4] if len(vals) > 4 else 0)
-    return sum(vals) - idle, sum(vals)
+    return sum(vals) - idle, sum(vals), max(n, 1)
 
 
 def _own_cpu_s() -> float:
@@ -100,7 +103,7 @@ class CpuWindow:
             return None
         busy = (stat[0] - self.stat[0]) / CLK
         ours = own - self.own
-        cpus = usable_cpus()
+        cpus = stat[2]
         other = max(0.0, busy - ours) / wall
         return dict(seconds=wall, other_cores=other, other_share=min(1.0, other / cpus), own_cores=ours / wall)
 

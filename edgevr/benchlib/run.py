@@ -6,7 +6,7 @@ from __future__ import annotations
 import time
 from dataclasses import asdict
 
-from edgevr.benchlib import measure, memory, noise, stats
+from edgevr.benchlib import measure, memory, noise
 from edgevr.benchlib import trace as tracing
 from edgevr.benchlib.common import PAPER_TABLE3, PROMPT, SCHEMA_VERSION, frames
 from edgevr.benchlib.env import fingerprint, machine_info, software
@@ -123,7 +123,10 @@ def run_bench(cfg, command: str = "", trace_path: str | None = None, progress: b
         for m in mem_modes:
             report["modes"][m].update(peak_mem_mb=cuda_peaks.get(m), peak_mem_method="torch.cuda.max_memory_allocated, reset per repetition")
     elif how == "subprocess":
+        import gc
+
         del info, runners  # the parent's engine is not measured; free it before the children load theirs
+        gc.collect()
         peaks = memory.subprocess_peaks(cfg, mem_modes)
         for m in mem_modes:
             p = peaks[m]
