@@ -209,6 +209,16 @@ def test_trace_events_from_engine_spans_one_per_decode_step():
 
 
 # --- --compare ---------------------------------------------------------------------------------------------------
+def _steady(report):
+    """The real report's schema with repetitions replaced by steady ones (the real ones are as noisy as the
+    machine: this test is about compare's logic, not about this machine's noise)."""
+    r = copy.deepcopy(report)
+    for m in r["modes"].values():
+        m["reps_ms"] = [100.0 * (1 + 0.01 * i) for i in (0, 1, -1, 2, -2, 0.5)]
+        m["stages_reps_ms"] = [{k: 10.0 * (1 + 0.01 * i) for k in m["stages_ms"]} for i in (0, 1, -1, 2, -2, 0.5)]
+    return r
+
+
 def _slower(report, mode, factor):
     r = copy.deepcopy(report)
     m = r["modes"][mode]
@@ -224,7 +234,7 @@ def _write(tmp_path, name, r):
 
 
 def test_compare_marks_regressions_and_fails_on_them(tiny_run, tmp_path, capsys):
-    a = tiny_run["report"]
+    a = _steady(tiny_run["report"])
     pa, pb = _write(tmp_path, "a.json", a), _write(tmp_path, "b.json", _slower(a, "loop", 1.5))
     assert main(["bench", "--compare", pa, pa, "--fail-on-regression", "10"]) == 0
     assert "regressions: none" in capsys.readouterr().out
@@ -236,6 +246,8 @@ def test_compare_marks_regressions_and_fails_on_them(tiny_run, tmp_path, capsys)
     c = json.loads(cj.read_text())
     assert c["regressions"] == ["loop total"] and c["modes"]["loop"]["total"]["delta"] == pytest.approx(0.5)
     assert c["modes"]["loop"]["total"]["ci"][0] > 0.1 and c["modes"]["baseline"]["total"]["regression"] is False
+    assert c["stage_regressions"] and all(s.startswith("loop ") for s in c["stage_regressions"])
+    assert main(["bench", "--compare", _write(tmp_path, "raw.json", tiny_run["report"]), str(tiny_run["json"])]) == 0
     assert main(["bench", "--compare", pb, pa, "--fail-on-regression", "10"]) == 0  # faster is no regression
 
 
