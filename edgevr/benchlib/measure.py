@@ -21,7 +21,8 @@ def _rep(out, t0: float, t1: float, round_: int | None) -> dict:
     if first is not None and hasattr(first, "timings_ms"):
         rep.update(stages=dict(first.timings_ms), spans=[tuple(s) for s in (getattr(first, "spans", None) or [])],
                    tokens=statistics.mean(len(r.tokens) for r in res), token_ids=list(first.tokens),
-                   skipped=statistics.mean(float(r.skipped_pass2) for r in res))
+                   skipped=statistics.mean(float(r.skipped_pass2) for r in res),
+                   cache_hit=any(getattr(r, "cache_hit", False) for r in res))
     return rep
 
 
@@ -125,6 +126,9 @@ def mode_summary(reps: list[dict], batch: int) -> dict:
         out["tokens"] = statistics.mean(toks)
         if out["stages_ms"].get("decode") and out["tokens"] > 1:
             out["decode_ms_per_token"] = out["stages_ms"]["decode"] / (out["tokens"] - 1)
+    hits = sum(bool(r.get("cache_hit")) for r in reps)
+    if hits:  # the same frame every repetition: a frame cache would time its hits, not the loop
+        out["frame_cache_hits"] = hits
     sk = [r["skipped"] for r in reps if r.get("skipped") is not None]
     if sk:
         out["skipped_fraction"] = statistics.mean(sk)

@@ -139,6 +139,10 @@ def run_bench(cfg, command: str = "", trace_path: str | None = None, progress: b
             runners[m]()
             report["modes"][m].update(peak_mem_mb=memory.peak_rss_mb(),
                                       peak_mem_method="peak RSS in-process (biased by earlier modes)")
+    hit = [m for m, r in report["modes"].items() if r.get("frame_cache_hits")]
+    if hit:
+        report["noise"]["notes"].append(f"the frame cache served repetitions of {', '.join(hit)}: those are "
+                                        f"cache-hit timings")
     report["paper_table3"] = paper_comparison(report)
     report["seconds"] = time.perf_counter() - t_start
     if trace_path:
