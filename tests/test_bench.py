@@ -269,6 +269,7 @@ def test_compare_refuses_or_flags_other_machines(tiny_run, tmp_path, capsys):
 def test_bad_bench_arguments_are_one_line_errors(tmp_path, capsys):
     assert main(["bench", "--reps", "0"]) == 2
     assert main(["bench", "--fail-on-regression", "5"]) == 2
+    assert main(["bench", "--modes", "baseline,loop", "--reference", "naive"]) == 2
     assert main(["bench", "--compare", str(tmp_path / "x.json"), str(tmp_path / "y.json")]) == 2
     assert "file not found" in capsys.readouterr().err
 

@@ -116,7 +116,7 @@ def _reps(s: str):
 def add_parser(sub) -> None:
     p = sub.add_parser("bench", help="latency, FLOPs and memory of each mode against the baseline",
                        description="Interleaved rounds (A B C A B C ...) after a warm-up per mode; per-round "
-                                   "ratios as median and 95%% bootstrap interval; noise readings and a contention "
+                                   "ratios as median and 95% bootstrap interval; noise readings and a contention "
                                    "warning; per-mode peak memory; traces; comparisons of two runs.")
     p.add_argument("--model", default="small-qwen2.5-vl")
     p.add_argument("--modes", default="baseline,naive,loop,adaptive")
@@ -134,7 +134,8 @@ def add_parser(sub) -> None:
     p.add_argument("--target", type=float, default=5.0, help="auto rounds: interval half-width goal, percent")
     p.add_argument("--max-seconds", type=float, default=300.0,
                    help="bound the timing: no round is started that would end after this")
-    p.add_argument("--reference", default="baseline", help="the mode every ratio is taken against")
+    p.add_argument("--reference", default=None,
+                   help="the mode every ratio is taken against (default: baseline when run, else the first mode)")
     p.add_argument("--max-new-tokens", type=int, default=8)
     p.add_argument("--tau", type=float, default=0.5)
     p.add_argument("--backend", default="torch", choices=["torch", "onnx"])
@@ -183,12 +184,15 @@ def cmd_bench(args) -> int:
     bad = [m for m in modes if m not in MODES]
     if bad or not modes:
         raise EdgevrError(f"unknown mode(s) {', '.join(bad) or '(none given)'}; use {', '.join(MODES)}")
+    if args.reference is not None and args.reference not in modes:
+        raise EdgevrError(f"--reference {args.reference} is not among --modes {','.join(modes)}")
+    reference = args.reference or ("baseline" if "baseline" in modes else modes[0])
     if args.warmup < 0 or args.min_rounds < 1 or args.max_rounds < args.min_rounds or args.max_seconds <= 0:
         raise EdgevrError("--warmup >= 0, 1 <= --min-rounds <= --max-rounds and --max-seconds > 0, please")
     cfg = BenchConfig(model=args.model, modes=modes, reasoner=args.reasoner, image_size=_size(args.image_size),
                       batch_size=args.batch_size, dtype=args.dtype, device=args.device, warmup=args.warmup,
                       reps=_reps(args.reps), min_rounds=args.min_rounds, max_rounds=args.max_rounds,
-                      target=args.target / 100, max_seconds=args.max_seconds, reference=args.reference,
+                      target=args.target / 100, max_seconds=args.max_seconds, reference=reference,
                       max_new_tokens=args.max_new_tokens, tau=args.tau, backend=args.backend, artifact=args.artifact,
                       memory=args.memory, noise_window_s=args.noise_window, flops=not args.no_flops,
                       hf_generate=not args.no_hf_generate)
