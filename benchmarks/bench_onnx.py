@@ -131,7 +131,8 @@ def markdown(r: dict) -> str:
         lat = o["latency"]
         rt = (r.get("ratios_vs_torch") or {}).get(f"{q}/torch")
         vs = f" ({rt['median']:.2f}x torch [{rt['ci'][0]:.2f}, {rt['ci'][1]:.2f}])" if rt else ""
-        lines.append(f"| ORT {q} | {lat['total_ms']:.1f}{vs} | " + " | ".join(f"{lat['stages_ms'][s]:.1f}" for s in STAGES)
+        lines.append(f"| ORT {q} | {lat['total_ms']:.1f}{vs} | "
+                     + " | ".join(f"{lat['stages_ms'][s]:.1f}" for s in STAGES)
                      + f" | {lat['tokens'] == t['tokens']} |")
     lines += ["", "| artifact | LLM MiB | x fp16 (LLM) | quantised MatMul weights x fp16 | vision MiB | "
                   "max abs dlogits | max rel dlogits | token agreement |", "|---|---:|---:|---:|---:|---:|---:|---:|"]

@@ -7,7 +7,8 @@ point and the public names used elsewhere (count_flops, register_cpu_attention_f
 machine_info, ...)."""
 
 from edgevr.benchlib.cli import add_parser, cmd_bench, plot, table  # noqa: F401
-from edgevr.benchlib.common import MODES, PAPER_TABLE3, PROMPT, SCHEMA_VERSION, STAGES, BenchConfig, frames  # noqa: F401
+from edgevr.benchlib.common import (  # noqa: F401
+    MODES, PAPER_TABLE3, PROMPT, SCHEMA_VERSION, STAGES, BenchConfig, frames)
 from edgevr.benchlib.env import fingerprint, machine_info  # noqa: F401
 
 

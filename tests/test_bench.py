@@ -12,12 +12,12 @@ from conftest import tiny_backbone
 
 from edgevr.bench import PROMPT, count_flops, frames
 from edgevr.benchlib import measure, memory, noise, stats, trace
-from edgevr.benchlib.flops import count_flops_shapes, real_param_bytes, shape_backbone
+from edgevr.benchlib.flops import count_flops_shapes
 from edgevr.cli import main
 from edgevr.reasoner import resolve_reasoner
 from edgevr.runtime import Engine
 
-QUICK = ["--image-size", "112x84", "--max-new-tokens", "3", "--noise-window", "0.05"]
+QUICK = ["--image-size", "112x84", "--max-new-tokens", "3", "--noise-window", "0.05", "--threads", "1"]
 
 
 # --- interleaving and statistics (fake runners, fake clock: nothing timed) ------------------------------------
@@ -99,8 +99,10 @@ def _reading(load=0.1, share=0.0, cpus=2):
 def test_contention_verdict():
     narrow = {"loop/baseline": dict(rel_halfwidth=0.02, n=10)}
     assert noise.assess(_reading(), _reading()["cpu"], _reading(), narrow)["contended"] is False
-    v = noise.assess(_reading(load=3.7), None, _reading(), narrow)
+    busy = dict(_reading(load=3.7), threads=dict(torch_intra_op=2))
+    v = noise.assess(busy, None, _reading(), narrow)
     assert v["contended"] and "load average 3.7 on 2 cores" in v["warning"]
+    assert any("--threads 1" in n for n in v["notes"])
     assert noise.assess(_reading(), dict(other_cores=1.2, other_share=0.6), _reading(), narrow)["contended"]
     wide = noise.assess(_reading(), None, _reading(), {"loop/baseline": dict(rel_halfwidth=0.14, n=10)})
     assert wide["contended"] and "+-14 %" in wide["warning"]
@@ -144,7 +146,8 @@ def test_bench_report_schema_ratios_and_plot(tiny_run):
     r, table = tiny_run["report"], tiny_run["table"]
     lines = table.splitlines()
     assert lines[0].startswith("WARNING: contended") == r["noise"]["contended"]
-    assert any(ln.startswith("| mode |") for ln in lines) and all(f"| {m} |" in table for m in ("baseline", "naive", "loop"))
+    assert any(ln.startswith("| mode |") for ln in lines)
+    assert all(f"| {m} |" in table for m in ("baseline", "naive", "loop"))
     assert r["schema_version"] == 2 and r["fingerprint"]["id"] and r["fingerprint"]["cpus"] >= 1
     assert set(r["modes"]) == {"baseline", "naive", "loop", "adaptive"} and "hf_generate" in r
     assert r["measurement"]["rounds"] == 3 and r["measurement"]["interleaved"]
@@ -163,7 +166,8 @@ def test_bench_report_schema_ratios_and_plot(tiny_run):
     assert r["params"]["backbone"] > r["params"]["reasoner"] > 0
     assert "cpus" in r["machine"] and r["command"].startswith("edgevr bench")
     assert 0.0 <= r["modes"]["adaptive"]["skipped_fraction"] <= 1.0
-    assert r["paper_table3"]["baseline"]["samples_per_s"] == 4.24 and r["paper_table3"]["ours"]["ratios"]["throughput"] > 0
+    assert r["paper_table3"]["baseline"]["samples_per_s"] == 4.24
+    assert r["paper_table3"]["ours"]["ratios"]["throughput"] > 0
     assert "paper Table 3" in table and "loop/baseline:" in table
     for k in ("before", "during", "after"):
         assert k in r["noise"]
@@ -278,7 +282,7 @@ def test_bad_bench_arguments_are_one_line_errors(tmp_path, capsys):
 def test_peak_memory_in_a_fresh_process_per_mode():
     from edgevr.benchlib.common import BenchConfig
 
-    cfg = BenchConfig(model="tiny-qwen2.5-vl", modes=["loop"], image_size=(112, 84), max_new_tokens=2)
+    cfg = BenchConfig(model="tiny-qwen2.5-vl", modes=["loop"], image_size=(112, 84), max_new_tokens=2, threads=1)
     got = memory.subprocess_peaks(cfg, ["loop"])["loop"]
     assert "error" not in got, got
     assert got["method"] == "subprocess" and got["peak_rss_mb"] >= got["loaded_rss_mb"] > 50
@@ -299,11 +303,6 @@ def test_meta_layer_flops_equal_the_executed_count(name):
 
 
 def test_flops_only_on_the_7b_shapes_stays_small(tmp_path, capsys):
-    bb = shape_backbone("qwen2.5-vl-7b")
-    layers = list(bb.lm.layers) + list(bb.model.model.visual.blocks)
-    assert len(layers) == 28 + 32 and all(q.device.type == "meta" for m in layers for q in m.parameters())
-    assert real_param_bytes(bb.model) < 400 * 2**20  # embedding at the tokenizer's size, patch embed, merger
-    del bb
     memory.reset_hwm()
     out = tmp_path / "f.json"
     assert main(["bench", "--model", "qwen2.5-vl-7b", "--flops-only", "--modes", "baseline,loop",
@@ -312,6 +311,8 @@ def test_flops_only_on_the_7b_shapes_stays_small(tmp_path, capsys):
     assert "flops: [1/2] baseline" in cap.err and "flops: [2/2] loop" in cap.err  # progress
     r = json.loads(out.read_text())
     assert r["peak_rss_mb"] < 2048 and r["schema_version"] == 2
+    assert r["layers_on_meta"] == dict(layers=28 + 32, all_on_meta=True)  # text layers + vision blocks
+    assert r["real_weight_mb"] < 400  # embedding at the tokenizer's size, patch embed, merger, norms
     assert 1.0 < r["modes"]["loop"]["flops_vs_baseline"] < 3.0 and r["modes"]["baseline"]["tflops_per_sample"] > 1.0
     pct = float(cap.out.split("(")[1].split("%")[0])
     assert 1.0 < pct < 1.7  # the paper's reasoner share at the 7B shapes

@@ -47,7 +47,8 @@ def table(report: dict) -> str:
         load = (b.get("loadavg") or [None])[0]
         rows.append(f"noise: load {load if load is None else round(load, 2)} on {b.get('usable_cpus')} cores before, "
                     f"other processes {d.get('other_cores', float('nan')):.2f} cores during the run; "
-                    f"{'CONTENDED' if nz['contended'] else 'quiet'}" + ("; " + "; ".join(nz["notes"]) if nz.get("notes") else ""))
+                    f"{'CONTENDED' if nz['contended'] else 'quiet'}"
+                    + ("; " + "; ".join(nz["notes"]) if nz.get("notes") else ""))
     p = report.get("paper_table3")
     if p and p.get("ours"):
         o, pr = p["ours"], p["paper_ratios"]
@@ -57,7 +58,8 @@ def table(report: dict) -> str:
         rows.append(f"paper Table 3 ({p['model']}, {p['gpu']}): samples/s {p['baseline']['samples_per_s']} -> "
                     f"{p['loop']['samples_per_s']} (loop/baseline {pr['throughput']:.3f}), memory "
                     f"{p['baseline']['memory_gb']} -> {p['loop']['memory_gb']} GB ({pr['memory']:.3f}); ours "
-                    f"({report['model']}): samples/s {o['baseline']['samples_per_s']:.2f} -> {o['loop']['samples_per_s']:.2f} "
+                    f"({report['model']}): samples/s {o['baseline']['samples_per_s']:.2f} -> "
+                    f"{o['loop']['samples_per_s']:.2f} "
                     f"(loop/baseline {thr:.3f} [{ci[0]:.3f}, {ci[1]:.3f}]), peak memory "
                     f"{o['baseline']['memory_gb']:.2f} -> {o['loop']['memory_gb']:.2f} GB"
                     + (f" ({mem:.3f})" if mem else ""))
@@ -133,7 +135,11 @@ def add_parser(sub) -> None:
     p.add_argument("--max-rounds", type=int, default=40)
     p.add_argument("--target", type=float, default=5.0, help="auto rounds: interval half-width goal, percent")
     p.add_argument("--max-seconds", type=float, default=300.0,
-                   help="bound the timing: no round is started that would end after this")
+                   help="bound the warm-up and the rounds: no round is started that would end after this "
+                        "(FLOP counting and the per-mode memory processes come after it)")
+    p.add_argument("--threads", type=int, default=0,
+                   help="torch / onnxruntime intra-op threads (0: the library default); on a contended box "
+                        "fewer threads than cores avoids spinning against other processes")
     p.add_argument("--reference", default=None,
                    help="the mode every ratio is taken against (default: baseline when run, else the first mode)")
     p.add_argument("--max-new-tokens", type=int, default=8)
@@ -194,7 +200,8 @@ def cmd_bench(args) -> int:
                       reps=_reps(args.reps), min_rounds=args.min_rounds, max_rounds=args.max_rounds,
                       target=args.target / 100, max_seconds=args.max_seconds, reference=reference,
                       max_new_tokens=args.max_new_tokens, tau=args.tau, backend=args.backend, artifact=args.artifact,
-                      memory=args.memory, noise_window_s=args.noise_window, flops=not args.no_flops,
+                      memory=args.memory, noise_window_s=args.noise_window, threads=args.threads,
+                      flops=not args.no_flops,
                       hf_generate=not args.no_hf_generate)
     command = getattr(args, "command_line", "edgevr bench")
     if args.flops_only:

@@ -38,6 +38,7 @@ class BenchConfig:
     artifact: str | None = None
     memory: str = "auto"  # auto: a subprocess per mode on CPU, reset peak stats per mode on CUDA; inprocess; off
     noise_window_s: float = 1.0
+    threads: int = 0  # torch / onnxruntime intra-op threads (0: the library's default)
     flops: bool = True
     hf_generate: bool = True
 

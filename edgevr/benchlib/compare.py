@@ -103,7 +103,8 @@ def render(c: dict, a_name: str, b_name: str) -> str:
             lines.append(f"| {mode} | {s} | {r['a_ms']:.1f} | {r['b_ms']:.1f} | {_pct(r['delta'])} | "
                          f"[{_pct(r['ci'][0])}, {_pct(r['ci'][1])}] | {mark}{flag} |")
     if c["ratios"]:
-        lines += ["", "| ratio | A (95 % interval) | B (95 % interval) | delta | 95 % interval |", "|---|---|---|---|---|"]
+        lines += ["", "| ratio | A (95 % interval) | B (95 % interval) | delta | 95 % interval |",
+                  "|---|---|---|---|---|"]
         for k, r in c["ratios"].items():
             lines.append(f"| {k} | {r['a']:.3f} [{r['a_ci'][0]:.3f}, {r['a_ci'][1]:.3f}] | {r['b']:.3f} "
                          f"[{r['b_ci'][0]:.3f}, {r['b_ci'][1]:.3f}] | {_pct(r['delta'])} | "

@@ -164,6 +164,15 @@ def shape_backbone(name: str):
     return bb
 
 
+_LAST_BUILD: dict = {}
+
+
+def _module_lists(model):
+    from torch import nn
+
+    return [m for m in model.modules() if isinstance(m, nn.ModuleList)]
+
+
 def real_param_bytes(module) -> int:
     return sum(q.numel() * q.element_size() for q in module.parameters() if q.device.type != "meta")
 
@@ -191,6 +200,9 @@ def count_flops_shapes(name: str, modes: list[str], image_size: tuple, max_new_t
     register_cpu_attention_flops()
     bb = shape_backbone(name)
     eng = Engine(bb, resolve_reasoner(reasoner, bb))
+    _LAST_BUILD.update(mb=real_param_bytes(bb.model) / 2**20, on_meta=all(
+        q.device.type == "meta" for lst in _module_lists(bb.model) for m in lst for q in m.parameters()),
+                       layers=sum(len(lst) for lst in _module_lists(bb.model)))
     say(f"built {name} with its layers on the meta device ({real_param_bytes(bb.model) / 2**20:.0f} MB of real "
         f"weights besides the reasoner)")
     imgs, out = frames(batch_size, image_size), {}
@@ -228,10 +240,11 @@ def flops_report(cfg, command: str) -> dict:
     report = dict(schema_version=SCHEMA_VERSION, kind="flops", model=cfg.model, command=command,
                   machine=machine_info("cpu"), fingerprint=fingerprint("cpu"), software=software(),
                   config=asdict(cfg), method="meta-device layers inside FlopCounterMode (exact, not extrapolated)",
-                  seconds=time.perf_counter() - t, peak_rss_mb=_peak_rss_mb(),
+                  seconds=time.perf_counter() - t, peak_rss_mb=_peak_rss_mb(), real_weight_mb=_LAST_BUILD.get("mb"),
                   params=dict(backbone=sum(p.numel() for p in model.parameters()),
                               reasoner=sum(p.numel() for p in r.parameters())),
                   modes={m: dict(tflops_per_sample=f / 1e12 / cfg.batch_size) for m, f in flops.items()})
+    report["layers_on_meta"] = dict(layers=_LAST_BUILD.get("layers"), all_on_meta=_LAST_BUILD.get("on_meta"))
     if "adaptive" in flops:
         report["note"] = "adaptive is counted on its pass-2 branch: the skip decision needs real weights"
     base = report["modes"].get("baseline")

@@ -136,7 +136,7 @@ def assess(before: dict, during: dict | None, after: dict, ratios: dict, target:
     load = (before.get("loadavg") or [None])[0]
     if load is not None and load > cpus:
         reasons.append(f"load average {load:.1f} on {cpus} cores before the run")
-    for name, w in (("before", (before.get("cpu") or {})), ("during", during or {}), ("after", (after.get("cpu") or {}))):
+    for name, w in (("before", before.get("cpu") or {}), ("during", during or {}), ("after", after.get("cpu") or {})):
         share = w.get("other_share")
         if share is not None and share > share_limit:
             reasons.append(f"other processes used {w['other_cores']:.1f} cores ({100 * share:.0f} %) {name} the run")
@@ -153,6 +153,9 @@ def assess(before: dict, during: dict | None, after: dict, ratios: dict, target:
     t = before.get("threads") or {}
     if t.get("torch_intra_op") and t["torch_intra_op"] > cpus:
         notes.append(f"torch uses {t['torch_intra_op']} threads on {cpus} usable cores")
+    if reasons and t.get("torch_intra_op") and t["torch_intra_op"] >= cpus > 1:
+        notes.append(f"torch's {t['torch_intra_op']} threads compete with the other load for {cpus} cores: "
+                     f"--threads {cpus - 1} may time the code rather than the contention")
     warning = None
     if reasons:
         warning = ("WARNING: contended run, the ratios below are not trustworthy: " + "; ".join(reasons))

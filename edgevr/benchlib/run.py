@@ -34,12 +34,16 @@ def make_runners(cfg, modes: list[str]):
 
         if cfg.batch_size != 1:
             raise EdgevrError("--backend onnx benchmarks one sample at a time: use --batch-size 1")
-        dep = DeployEngine(cfg.artifact)
+        dep = DeployEngine(cfg.artifact, threads=cfg.threads)
         runners = {m: (lambda m=m: [dep.answer(images[0], prompts[0], mode=m, **kw)]) for m in modes
                    if m != "naive"}  # naive is the transformers oracle: torch only
         return runners, dict(engine=dep, params=getattr(dep, "params", {}), images=images, prompts=prompts)
+    import torch
+
     from edgevr.runtime import Engine
 
+    if cfg.threads:
+        torch.set_num_threads(cfg.threads)
     eng = Engine.load(cfg.model, reasoner=cfg.reasoner, dtype=cfg.dtype, device=cfg.device)
     runners = {m: (lambda m=m: eng.answer_batch(images, prompts, mode=m, **kw)) for m in modes if m in
                ("baseline", "naive", "loop", "adaptive")}
@@ -51,13 +55,26 @@ def make_runners(cfg, modes: list[str]):
 
 
 def run_bench(cfg, command: str = "", trace_path: str | None = None, progress: bool = True) -> dict:
+    threads = None
+    if cfg.threads and cfg.backend == "torch":
+        import torch
+
+        threads = torch.get_num_threads()
+    try:
+        return _run_bench(cfg, command, trace_path, progress)
+    finally:
+        if threads:  # --threads is this run's setting, not the caller's process's
+            torch.set_num_threads(threads)
+
+
+def _run_bench(cfg, command: str, trace_path: str | None, progress: bool) -> dict:
     t_start = time.perf_counter()
-    before = noise.sample(cfg.noise_window_s)
     modes = list(cfg.modes)
     if cfg.backend == "torch" and cfg.hf_generate and "baseline" in modes:
         modes.append("hf_generate")  # transformers' generate on the same plain prompt, interleaved too
     runners, info = make_runners(cfg, modes)
     modes = list(runners)
+    before = noise.sample(cfg.noise_window_s)  # after loading: our own start-up is not the machine's load
     sync, cuda = None, cfg.device == "cuda" and cfg.backend == "torch"
     cuda_peaks: dict = {}
     before_rep = after_rep = None
@@ -121,7 +138,8 @@ def run_bench(cfg, command: str = "", trace_path: str | None = None, progress: b
     how = cfg.memory if cfg.memory != "auto" else ("cuda" if cuda else "subprocess")
     if how == "cuda" or (cuda and how != "off"):
         for m in mem_modes:
-            report["modes"][m].update(peak_mem_mb=cuda_peaks.get(m), peak_mem_method="torch.cuda.max_memory_allocated, reset per repetition")
+            report["modes"][m].update(peak_mem_mb=cuda_peaks.get(m),
+                                      peak_mem_method="torch.cuda.max_memory_allocated, reset per repetition")
     elif how == "subprocess":
         import gc
 
