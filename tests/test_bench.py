@@ -191,9 +191,21 @@ def _check_trace(t, modes, rounds):
             for e in xs}
 
 
+def _decode_steps(t, mode, n):
+    """The engine's spans (one per decode step) made it into the trace: n steps in every repetition."""
+    assert "Result.spans" in t["metadata"]["spans_source"]
+    tid = next(e["tid"] for e in t["traceEvents"] if e["ph"] == "M" and e.get("args", {}).get("name") == mode)
+    xs = [e for e in t["traceEvents"] if e["ph"] == "X" and e["tid"] == tid]
+    for rep in [e for e in xs if e["cat"] == "rep"]:
+        steps = [e["args"]["step"] for e in xs
+                 if e["name"] == "decode" and rep["ts"] <= e["ts"] <= rep["ts"] + rep["dur"]]
+        assert steps == list(range(n)), steps
+
+
 def test_trace_has_one_track_per_mode_and_nested_stage_spans(tiny_run):
     stages = _check_trace(tiny_run["trace"], ["baseline", "naive", "loop", "adaptive", "hf_generate"], 3)
     assert {"preprocess", "vision", "pass1", "reasoner+reencode", "pass2", "decode"} <= stages["loop"]
+    _decode_steps(tiny_run["trace"], "loop", 3 - 1)  # the first token comes from pass 2's logits
     assert stages["hf_generate"] == {"generate"}
 
 
@@ -332,4 +344,5 @@ def test_bench_on_the_onnx_backend(tmp_path, capsys):
     assert r["modes"]["loop"]["latency_vs_baseline"] > 0
     stages = _check_trace(json.loads(tr.read_text()), ["baseline", "loop", "adaptive"], 2)
     assert {"vision", "pass1", "pass2", "decode"} <= stages["loop"]
+    _decode_steps(json.loads(tr.read_text()), "loop", 3 - 1)
     assert main(["bench", "--backend", "onnx", "--artifact", str(tmp_path / "missing")]) == 2
