@@ -106,6 +106,8 @@ def test_contention_verdict():
     assert noise.assess(_reading(), dict(other_cores=1.2, other_share=0.6), _reading(), narrow)["contended"]
     wide = noise.assess(_reading(), None, _reading(), {"loop/baseline": dict(rel_halfwidth=0.14, n=10)})
     assert wide["contended"] and "+-14 %" in wide["warning"]
+    short = noise.assess(_reading(), None, _reading(), {"loop/baseline": dict(rel_halfwidth=0.0, n=2)})
+    assert not short["contended"] and not short["trustworthy"] and short["warning"].startswith("WARNING: too short")
 
 
 def test_noise_readers_on_this_machine():
@@ -146,6 +148,7 @@ def test_bench_report_schema_ratios_and_plot(tiny_run):
     r, table = tiny_run["report"], tiny_run["table"]
     lines = table.splitlines()
     assert lines[0].startswith("WARNING: contended") == r["noise"]["contended"]
+    assert lines[0].startswith("WARNING") == (not r["noise"]["trustworthy"])
     assert any(ln.startswith("| mode |") for ln in lines)
     assert all(f"| {m} |" in table for m in ("baseline", "naive", "loop"))
     assert r["schema_version"] == 2 and r["fingerprint"]["id"] and r["fingerprint"]["cpus"] >= 1
@@ -280,6 +283,10 @@ def test_compare_refuses_or_flags_other_machines(tiny_run, tmp_path, capsys):
     old = copy.deepcopy(a)
     del old["fingerprint"], old["schema_version"]  # a first-version report: machine unknown, refused too
     assert main(["bench", "--compare", _write(tmp_path, "old.json", old), pa]) == 2
+    fa, fb = (dict(schema_version=2, kind="flops", fingerprint=f, modes={"loop": {"tflops_per_sample": 12.96}})
+              for f in (a["fingerprint"], b["fingerprint"]))
+    assert main(["bench", "--compare", _write(tmp_path, "fa.json", fa), _write(tmp_path, "fb.json", fb)]) == 0
+    assert "tflops_per_sample: 12.96 -> 12.96" in capsys.readouterr().out  # counts compare across machines
 
 
 def test_bad_bench_arguments_are_one_line_errors(tmp_path, capsys):

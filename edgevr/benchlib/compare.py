@@ -48,11 +48,13 @@ def _row(name: str, xa, xb, threshold: float | None) -> dict:
 
 def compare(a: dict, b: dict, threshold_pct: float = 5.0, allow_cross_machine: bool = False) -> dict:
     m = machines(a, b)
-    if not m["same"] and not allow_cross_machine:
+    flops_only = a.get("kind") == b.get("kind") == "flops"  # counts, not timings: any machine gives the same
+    if not m["same"] and not allow_cross_machine and not flops_only:
         raise EdgevrError("refusing to compare runs from different machines ("
                           + "; ".join(m["differences"]) + "): pass --allow-cross-machine to compare anyway")
     thr = threshold_pct / 100
-    out = dict(machine=m, cross_machine=not m["same"], threshold_pct=threshold_pct, modes={}, ratios={})
+    out = dict(machine=m, cross_machine=not m["same"] and not flops_only, threshold_pct=threshold_pct, modes={},
+               ratios={})
     for mode in [k for k in a["modes"] if k in b["modes"]]:
         ma, mb = a["modes"][mode], b["modes"][mode]
         entry = dict(stages={})

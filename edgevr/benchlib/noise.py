@@ -144,8 +144,7 @@ def assess(before: dict, during: dict | None, after: dict, ratios: dict, target:
     for k, hw in wide.items():
         reasons.append(f"{k} 95 % interval is +-{100 * hw:.0f} % (target +-{100 * target:.0f} %)")
     few = [k for k, r in ratios.items() if r.get("n", 0) < 3]
-    if few:
-        reasons.append(f"fewer than 3 rounds for {', '.join(few)}: no interval")
+    short = [f"fewer than 3 rounds for {', '.join(few)}: no interval"] if few else []
     notes = []
     fb, fa = before.get("cpu_mhz"), after.get("cpu_mhz")
     if fb and fa and min(fb + fa) < 0.9 * max(fb + fa):
@@ -158,5 +157,8 @@ def assess(before: dict, during: dict | None, after: dict, ratios: dict, target:
                      f"--threads {cpus - 1} may time the code rather than the contention")
     warning = None
     if reasons:
-        warning = ("WARNING: contended run, the ratios below are not trustworthy: " + "; ".join(reasons))
-    return dict(contended=bool(reasons), reasons=reasons, notes=notes, warning=warning)
+        warning = "WARNING: contended run, the ratios below are not trustworthy: " + "; ".join(reasons + short)
+    elif short:
+        warning = "WARNING: too short a run, the ratios below are not trustworthy: " + "; ".join(short)
+    return dict(contended=bool(reasons), trustworthy=not (reasons or short), reasons=reasons + short, notes=notes,
+                warning=warning)
