@@ -4,7 +4,8 @@ from __future__ import annotations
 
 import json
 
-from edgevr.benchlib.common import MODES, STAGES, BenchConfig
+from edgevr.benchlib.common import STAGES, BenchConfig
+from edgevr.constants import BACKENDS, DTYPES, MODES
 from edgevr.errors import EdgevrError
 
 
@@ -96,11 +97,12 @@ def plot(report: dict, path: str) -> None:
 
 
 def _size(s: str) -> tuple:
+    from edgevr.cliargs import parse_size
+
     try:
-        w, h = s.lower().split("x")
-        return int(w), int(h)
-    except ValueError:
-        raise EdgevrError(f"--image-size {s!r}: expected WxH, e.g. 640x360") from None
+        return parse_size(s)
+    except EdgevrError as e:
+        raise EdgevrError(f"--image-size: {e}") from None
 
 
 def _reps(s: str):
@@ -125,7 +127,7 @@ def add_parser(sub) -> None:
     p.add_argument("--reasoner", default="random:0")
     p.add_argument("--image-size", default="640x360")
     p.add_argument("--batch-size", type=int, default=1)
-    p.add_argument("--dtype", default="fp32", choices=["fp32", "bf16"])
+    p.add_argument("--dtype", default="fp32", choices=DTYPES)
     p.add_argument("--device", default="cpu", choices=["cpu", "cuda"])
     p.add_argument("--warmup", type=int, default=1, help="warm-up calls per mode before the rounds")
     p.add_argument("--reps", default="auto",
@@ -144,7 +146,7 @@ def add_parser(sub) -> None:
                    help="the mode every ratio is taken against (default: baseline when run, else the first mode)")
     p.add_argument("--max-new-tokens", type=int, default=8)
     p.add_argument("--tau", type=float, default=0.5)
-    p.add_argument("--backend", default="torch", choices=["torch", "onnx"])
+    p.add_argument("--backend", default="torch", choices=BACKENDS)
     p.add_argument("--artifact", default=None)
     p.add_argument("--memory", default="auto", choices=["auto", "subprocess", "inprocess", "off"],
                    help="peak memory per mode: auto = a fresh process per mode on CPU, allocator peak reset per "

@@ -4,10 +4,11 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 
+from edgevr.constants import MODES  # noqa: F401  (re-exported: the modes belong to the sequence contract)
+
 SCHEMA_VERSION = 2
 STAGES = ["preprocess", "layout", "vision", "pass1", "pass1_no_lora", "reasoner+reencode", "pass2", "decode",
           "generate"]
-MODES = ("baseline", "naive", "loop", "adaptive")
 PROMPT = "Which person wants the robot's attention, and how are they asking for it?"
 
 # The paper's Table 3 (Qwen2.5-VL-7B on an RTX 3090): plain model vs the loop.
