@@ -120,7 +120,7 @@ class Engine:
 
         bb = load_backbone(model, dtype=dtype, seed=seed, quant=quant, device=device)
         spec = None if ablation == "duplicate_image" else reasoner
-        r = resolve_reasoner(spec, bb, no_mlp=ablation == "no_mlp")
+        r = resolve_reasoner(spec, bb, no_mlp=ablation == "no_mlp", order=order)
         return cls(bb, r.to(bb.device) if r is not None else None, order, ablation, frame_cache=frame_cache)
 
     def answer(self, image, prompt: str, mode: str = "loop", tau: float = 0.9, max_new_tokens: int = 32,

@@ -83,6 +83,9 @@ class Backbone:
         from peft import LoraConfig, PeftModel, get_peft_model
 
         if path is not None:
+            from edgevr.presets import check_adapter_dir
+
+            check_adapter_dir(path)  # safetensors only, a sane adapter_config.json, never the hub
             self.peft_model = PeftModel.from_pretrained(self.model, path, is_trainable=False)
         else:
             cfg = LoraConfig(r=rank, lora_alpha=alpha, lora_dropout=dropout, target_modules=LORA_TARGETS)

@@ -109,7 +109,7 @@ def score_dir(cfg: TrainConfig, reasoner_dir: str, val: str, mcq: int) -> dict:
     from edgevr.reasoner import resolve_reasoner
 
     bb = load_backbone(cfg.model, dtype=cfg.dtype, seed=cfg.model_seed)
-    reasoner = resolve_reasoner(reasoner_dir, bb)
+    reasoner = resolve_reasoner(reasoner_dir, bb, order=cfg.order)
     device = next(bb.model.parameters()).device
     reasoner.to(device)
     ex = Examples(bb, read_train(val, image_root=cfg.image_root, skip_bad=cfg.skip_bad).records, cfg, device)
