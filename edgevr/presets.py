@@ -128,27 +128,48 @@ def _reinit_random(model, seed: int) -> None:
     with torch.no_grad():
         for name, p in model.named_parameters():
             if name.endswith("mm_input_projection_weight"):
-                p.copy_(torch.randn(p.shape, generator=g) * p.shape[0] ** -0.5)
+                p.copy_((torch.randn(p.shape, generator=g) * p.shape[0] ** -0.5).to(p.device, p.dtype))
 
 
-def load_preset(name: str, seed: int = 0, dtype: str = "fp32"):
-    """(model, tokenizer, image_processor, kind) for a tiny/small preset, with seeded random weights."""
+def load_preset(name: str, seed: int = 0, dtype: str = "fp32", device: str = "cpu"):
+    """(model, tokenizer, image_processor, kind) for a tiny/small preset, with seeded random weights. A shape-only
+    preset (the public shapes) is materialised only on an accelerator (device != "cpu"): its seeded random weights
+    are initialised directly there, in `dtype`, never allocated on the host (speed checks without a download)."""
     import torch
 
     p = PRESETS[name]
-    if p.shape_only:
+    if p.shape_only and str(device).split(":")[0] == "cpu":
         raise EdgevrError(f"preset {name!r} is shape-only (FLOP/memory accounting); run it with --flops-only, "
-                          f"or pass --model /path/to/checkpoint for real weights")
+                          f"with --device cuda (seeded random weights made on the GPU), or pass --model "
+                          f"/path/to/checkpoint for real weights")
     tok = build_tokenizer(p.kind)
     cfg = build_config(p, tok)
     cfg._attn_implementation = "sdpa"
     torch.manual_seed(seed)
-    model = _model_class(p.kind)(cfg)
+    if str(device).split(":")[0] != "cpu":
+        if str(device).startswith("cuda"):
+            torch.cuda.manual_seed_all(seed)
+        model = materialize(cfg, p.kind, device, dtype)
+    else:
+        model = _model_class(p.kind)(cfg)
     _reinit_random(model, seed)
     model.generation_config.eos_token_id = cfg.get_text_config().eos_token_id
     model.generation_config.pad_token_id = cfg.get_text_config().pad_token_id
     model = model.to(torch_dtype(dtype)).eval()
     return model, tok, build_image_processor(p.kind, p.image), p.kind
+
+
+def materialize(cfg, kind: str, device: str, dtype: str):
+    """The model built directly on `device` in `dtype` (transformers' own random init runs there)."""
+    import torch
+
+    prev = torch.get_default_dtype()
+    torch.set_default_dtype(torch_dtype(dtype))
+    try:
+        with torch.device(device):
+            return _model_class(kind)(cfg)
+    finally:
+        torch.set_default_dtype(prev)
 
 
 def shape_only_model(name: str):

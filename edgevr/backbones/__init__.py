@@ -20,7 +20,9 @@ def load_backbone(model: str, dtype: str = "fp32", seed: int = 0, quant: str = "
     from edgevr.errors import EdgevrError
 
     if model in presets.PRESETS:
-        m, tok, ip, kind = presets.load_preset(model, seed=seed, dtype=dtype)
+        if device == "cuda" and not torch.cuda.is_available():
+            raise EdgevrError("--device cuda: no CUDA device is available to torch (is this a CPU build?)")
+        m, tok, ip, kind = presets.load_preset(model, seed=seed, dtype=dtype, device=device)
     else:
         m, tok, ip, kind = presets.load_checkpoint(model, dtype=dtype)
     if quant != "none":

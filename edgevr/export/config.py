@@ -34,6 +34,10 @@ class ExportConfig:
     int4_sym: bool = True
     hqq: bool = False
     int8_method: str = "nbits"  # nbits (8-bit MatMulNBits, weight-only) | dynamic (quantize_dynamic QInt8)
+    # dynamic int8: the weights' integer type. s8 (QInt8) runs u8 x s8 products, which saturate in int16 on x86 CPUs
+    # without VNNI (AVX2: vpmaddubsw); u8 (QUInt8) takes MLAS's u8 x u8 kernel, which does not.
+    int8_weight_type: str = "s8"
+    int8_reduce_range: bool = False  # dynamic int8: 7-bit weights (ORT's other remedy for the non-VNNI saturation)
     vision_quant: str = "none"  # none | int8
     accuracy_level: int | None = None  # MatMulNBits compute precision (None: ORT default, fp32 on CPU)
     opset: int = 17

@@ -7,7 +7,10 @@ from pathlib import Path
 
 import numpy as np
 
+from edgevr.errors import EdgevrError
 from edgevr.export.config import ExportConfig
+
+INT8_WEIGHT_TYPES = ("s8", "u8")
 
 
 def quantize_graph(path: Path, bits: int, cfg: ExportConfig) -> None:
@@ -24,8 +27,16 @@ def quantize_graph(path: Path, bits: int, cfg: ExportConfig) -> None:
         from onnxruntime.quantization import QuantType, quantize_dynamic
 
         tmp = path.with_name(path.stem + ".q.onnx")
-        quantize_dynamic(str(path), str(tmp), weight_type=QuantType.QInt8, op_types_to_quantize=["MatMul"],
-                         per_channel=True, use_external_data_format=large)
+        if cfg.int8_weight_type not in INT8_WEIGHT_TYPES:
+            raise EdgevrError(f"unknown int8 weight type {cfg.int8_weight_type!r}; use "
+                              f"{' or '.join(INT8_WEIGHT_TYPES)}")
+        wtype = QuantType.QUInt8 if cfg.int8_weight_type == "u8" else QuantType.QInt8
+        logging.disable(logging.INFO)  # quantize_dynamic logs every tensor on the root logger
+        try:
+            quantize_dynamic(str(path), str(tmp), weight_type=wtype, op_types_to_quantize=["MatMul"],
+                             per_channel=True, reduce_range=cfg.int8_reduce_range, use_external_data_format=large)
+        finally:
+            logging.disable(logging.NOTSET)
         tmp.replace(path)
         return
     from onnxruntime.quantization.matmul_nbits_quantizer import (DefaultWeightOnlyQuantConfig,

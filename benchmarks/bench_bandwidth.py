@@ -1,0 +1,239 @@
+"""Memory bandwidth (a STREAM-like triad) and decode ms/token against the bandwidth floor (bytes read per token /
+bandwidth) for the torch and ORT backends.
+
+    python benchmarks/bench_bandwidth.py [--model small-qwen2.5-vl] [--size 640x360] [--steps 16] [--reps 3]
+                                         [--mib 256] [--backends torch,onnx] [--onnx-artifact DIR] [--tag cpu]
+    python benchmarks/bench_bandwidth.py --stream-only           # the triad alone, no model
+
+Triad: a = b + s*c over three float64 arrays of --mib MiB each, numpy on 1 thread and on all threads (each
+thread a contiguous slice, processed in L2-sized blocks so the temporary s*c never leaves cache: 3 streams, as in
+STREAM), and torch (one fused kernel, its own threads). Bandwidth counts 24 bytes per element (no
+write-allocate), best of --reps, as STREAM reports. A read-only sum over the same arrays is reported too, since
+decoding mostly reads.
+
+Decode: the fast loop on one frame, then --steps teacher-forced decode steps (fixed tokens, so EOS cannot cut it
+short); ms/token = the driver's "decode" stage / steps (the per-step host argmax is outside it and tiny). Bytes per
+token = the LLM weights every step reads (all decoder weights and lm_head; one embedding row) + the KV cache it
+attends over (its mean length over the steps). floor = bytes / triad bandwidth (all threads). Each backend is
+timed interleaved (torch, onnx, torch, onnx, ...). Writes bandwidth_<tag>.json into --out.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import statistics
+import sys
+import tempfile
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+os.environ.setdefault("HF_HUB_OFFLINE", "1")
+
+PROMPT = "Is it safe for the robot to pass between the two people on the left?"
+BLOCK = 1 << 15  # float64 elements per block (256 KiB): the temporary stays in L2
+
+
+def _triad_slice(a, b, c, s, lo, hi, tmp):
+    for i in range(lo, hi, BLOCK):
+        j = min(i + BLOCK, hi)
+        t = tmp[: j - i]
+        np.multiply(c[i:j], s, out=t)
+        np.add(b[i:j], t, out=a[i:j])
+
+
+def _sum_slice(a, lo, hi, out, k):
+    out[k] = float(a[lo:hi].sum())
+
+
+def _parallel(fn, n, threads, *args):
+    if threads == 1:
+        fn(*args, 0, n, *([] if fn is _sum_slice else [np.empty(BLOCK)]))
+        return
+    bounds = np.linspace(0, n, threads + 1).astype(int)
+    ts = []
+    for k in range(threads):
+        extra = (np.empty(threads), k) if fn is _sum_slice else (np.empty(BLOCK),)
+        ts.append(threading.Thread(target=fn, args=(*args, bounds[k], bounds[k + 1], *extra)))
+    for t in ts:
+        t.start()
+    for t in ts:
+        t.join()
+
+
+def stream(mib: int = 256, reps: int = 5, threads: int | None = None) -> dict:
+    """GB/s of the triad and of a read-only sum: numpy 1 thread, numpy `threads` threads, torch (if importable)."""
+    threads = threads or os.cpu_count() or 1
+    n = mib * 2**20 // 8
+    a, b, c = np.zeros(n), np.full(n, 1.0), np.full(n, 2.0)
+    s = 3.0
+    out = dict(array_mib=mib, elements=n, threads=threads, reps=reps)
+
+    def best(fn):
+        fn()  # first touch / warm-up
+        ts = []
+        for _ in range(reps):
+            t = time.perf_counter()
+            fn()
+            ts.append(time.perf_counter() - t)
+        return min(ts), statistics.median(ts)
+
+    for k in sorted({1, threads}):
+        tb, tm = best(lambda k=k: _parallel(_triad_slice, n, k, a, b, c, s))
+        out[f"numpy_triad_{k}t_gbs"] = 24 * n / tb / 1e9
+        out[f"numpy_triad_{k}t_median_gbs"] = 24 * n / tm / 1e9
+        tb, _ = best(lambda k=k: _parallel(_sum_slice, n, k, a))
+        out[f"numpy_read_{k}t_gbs"] = 8 * n / tb / 1e9
+    if not np.allclose(a[:: max(n // 97, 1)], b[0] + s * c[0]):
+        raise RuntimeError("triad result is wrong")
+    try:
+        import torch
+    except ImportError:
+        return out
+    ta, tb_, tc = (torch.from_numpy(x) for x in (a, b, c))
+    t_best, _ = best(lambda: torch.add(tb_, tc, alpha=s, out=ta))
+    out["torch_triad_gbs"] = 24 * n / t_best / 1e9
+    out["torch_threads"] = torch.get_num_threads()
+    t_best, _ = best(lambda: ta.sum())
+    out["torch_read_gbs"] = 8 * n / t_best / 1e9
+    out["triad_gbs"] = max(out[f"numpy_triad_{threads}t_gbs"], out["torch_triad_gbs"])
+    return out
+
+
+def _llm_weight_bytes_torch(bb) -> int:
+    """Bytes a decode step reads: every LLM parameter except the input embedding table (one row of it), plus
+    lm_head (counted once even when tied)."""
+    lm = bb.model.model.language_model
+    emb = bb.model.get_input_embeddings().weight
+    seen, n = set(), 0
+    for p in list(lm.parameters()) + list(bb.model.lm_head.parameters()):
+        if id(p) in seen or (p is emb and p is not bb.model.lm_head.weight):
+            continue
+        seen.add(id(p))
+        n += p.numel() * p.element_size()
+    return n
+
+
+def _kv_bytes(n_layers, kv_heads, head_dim, length, itemsize=4) -> int:
+    return 2 * n_layers * kv_heads * head_dim * length * itemsize
+
+
+def decode_bench(args, bw: dict) -> dict:
+    import torch
+
+    from edgevr.backbones import load_backbone
+    from edgevr.driver import Call
+    from edgevr.export import ExportConfig, export_artifact, fixture_image
+    from edgevr.reasoner import resolve_reasoner
+    from edgevr.runtime import Engine
+
+    w, h = (int(x) for x in args.size.split("x"))
+    bb = load_backbone(args.model)
+    reasoner = resolve_reasoner("random:0", bb)
+    frame = fixture_image((w, h), seed=11)
+    eng = Engine(bb, reasoner)
+    first = eng.answer(frame, PROMPT, mode="loop", max_new_tokens=4)
+    forced = (first.tokens * (args.steps + 1))[: args.steps + 1]  # steps+1 argmaxes = steps decode calls
+    tc = bb.text_config
+    kv_heads, head_dim = tc.num_key_value_heads, getattr(tc, "head_dim", None) or tc.hidden_size // tc.num_attention_heads
+    runners, info = {}, {}
+    if "torch" in args.backends:
+        runners["torch"] = lambda: eng.driver.answer_batch([frame], [PROMPT], Call("loop", force_tokens=forced))[0]
+        info["torch"] = dict(weight_bytes=_llm_weight_bytes_torch(bb), threads=torch.get_num_threads())
+    tmp = None
+    if "onnx" in args.backends:
+        from edgevr.deploy import DeployEngine
+        from edgevr.export.quantize import weight_bytes
+
+        art = args.onnx_artifact
+        if art is None:
+            tmp = tempfile.TemporaryDirectory()
+            art = Path(tmp.name) / "fp32"
+            export_artifact(ExportConfig(model=args.model, out=str(art)), bb=bb, reasoner=reasoner, progress=False)
+        dep = DeployEngine(art, device="cpu")
+        wb = weight_bytes(Path(art) / "decoder.onnx")["total"]
+        runners["onnx"] = lambda: dep.driver.answer_batch([frame], [PROMPT], Call("loop", force_tokens=forced))[0]
+        info["onnx"] = dict(weight_bytes=wb, artifact=str(args.onnx_artifact or "fp32 export of --model"))
+    runs = {k: [] for k in runners}
+    for fn in runners.values():
+        fn()
+    for _ in range(args.reps):
+        for k, fn in runners.items():
+            runs[k].append(fn().timings_ms["decode"] / args.steps)
+    # sequence length: pass 1 + pass 2 suffix, then one more key per step
+    from edgevr.driver import layout
+
+    im = bb.preprocess(frame)
+    seq = layout(eng.backend, [im], [eng.driver.plan(im, PROMPT, baseline=False)], pass2=True)
+    L0 = seq.ids.shape[1]
+    mean_len = L0 + (args.steps + 1) / 2
+    kv = _kv_bytes(tc.num_hidden_layers, kv_heads, head_dim, mean_len)
+    gbs = bw["triad_gbs"]
+    out = dict(prefix_tokens=L0, steps=args.steps, mean_kv_len=mean_len, kv_bytes_per_token=kv)
+    for k, ms in runs.items():
+        bytes_tok = info[k]["weight_bytes"] + kv
+        floor_ms = bytes_tok / (gbs * 1e9) * 1e3
+        med = statistics.median(ms)
+        out[k] = dict(**info[k], bytes_per_token=bytes_tok, ms_per_token=med, ms_per_token_runs=ms,
+                      floor_ms=floor_ms, x_floor=med / floor_ms,
+                      effective_gbs=bytes_tok / (med / 1e3) / 1e9)
+    if tmp is not None:
+        tmp.cleanup()
+    return out
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--model", default="small-qwen2.5-vl")
+    ap.add_argument("--size", default="640x360")
+    ap.add_argument("--steps", type=int, default=16)
+    ap.add_argument("--reps", type=int, default=3)
+    ap.add_argument("--mib", type=int, default=256, help="MiB per triad array (3 arrays)")
+    ap.add_argument("--backends", default="torch,onnx")
+    ap.add_argument("--onnx-artifact", default=None, help="an artifact to time (default: a fresh fp32 export)")
+    ap.add_argument("--stream-only", action="store_true")
+    ap.add_argument("--tag", default="cpu")
+    ap.add_argument("--out", default=str(Path(__file__).parent / "results"))
+    args = ap.parse_args(argv)
+    args.backends = args.backends.split(",")
+    from edgevr.hw import cpu_info
+
+    info = cpu_info()
+    report = dict(machine=dict(cpu=info["model"], flags=info["flags"], cpu_count=os.cpu_count()),
+                  load_average=os.getloadavg(),
+                  command="python benchmarks/bench_bandwidth.py " + " ".join(argv if argv is not None else sys.argv[1:]))
+    report["stream"] = bw = stream(args.mib, reps=args.reps + 2)
+    if not args.stream_only:
+        report["model"], report["frame"] = args.model, args.size
+        report["decode"] = decode_bench(args, bw)
+    report["load_average_after"] = os.getloadavg()
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    (out / f"bandwidth_{args.tag}.json").write_text(json.dumps(report, indent=2) + "\n")
+    print(summary(report))
+    return 0
+
+
+def summary(r: dict) -> str:
+    s = r["stream"]
+    lines = [f"{r['machine']['cpu']} ({r['machine']['cpu_count']} CPUs), load {r['load_average'][0]:.1f} -> "
+             f"{r['load_average_after'][0]:.1f}",
+             "triad GB/s: " + ", ".join(f"{k[:-4]} {v:.1f}" for k, v in s.items() if k.endswith("_gbs"))]
+    d = r.get("decode")
+    if d:
+        for k in ("torch", "onnx"):
+            if k in d:
+                v = d[k]
+                lines.append(f"{k}: {v['ms_per_token']:.2f} ms/token, floor {v['floor_ms']:.2f} ms "
+                             f"({v['bytes_per_token'] / 2**20:.1f} MiB/token), {v['x_floor']:.2f}x the floor, "
+                             f"{v['effective_gbs']:.1f} GB/s effective")
+    return "\n".join(lines)
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
