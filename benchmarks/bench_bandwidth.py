@@ -52,14 +52,14 @@ def _sum_slice(a, lo, hi, out, k):
 
 
 def _parallel(fn, n, threads, *args):
-    if threads == 1:
-        fn(*args, 0, n, *([] if fn is _sum_slice else [np.empty(BLOCK)]))
-        return
+    """fn over `threads` contiguous slices of [0, n), each on its own thread (numpy releases the GIL)."""
     bounds = np.linspace(0, n, threads + 1).astype(int)
-    ts = []
-    for k in range(threads):
-        extra = (np.empty(threads), k) if fn is _sum_slice else (np.empty(BLOCK),)
-        ts.append(threading.Thread(target=fn, args=(*args, bounds[k], bounds[k + 1], *extra)))
+    sums = np.empty(threads)
+    extra = (lambda k: (sums, k)) if fn is _sum_slice else (lambda k: (np.empty(BLOCK),))
+    if threads == 1:
+        fn(*args, 0, n, *extra(0))
+        return
+    ts = [threading.Thread(target=fn, args=(*args, bounds[k], bounds[k + 1], *extra(k))) for k in range(threads)]
     for t in ts:
         t.start()
     for t in ts:

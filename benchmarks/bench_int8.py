@@ -31,15 +31,16 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 os.environ.setdefault("HF_HUB_OFFLINE", "1")
 
-VARIANTS = {
-    "fp32": dict(quant="none"),
-    "nbits-acc0": dict(quant="int8", int8_method="nbits", accuracy_level=0),
-    "nbits-acc4": dict(quant="int8", int8_method="nbits", accuracy_level=4),
-    "dynamic": dict(quant="int8", int8_method="dynamic"),
-    "dynamic-u8": dict(quant="int8", int8_method="dynamic", int8_weight_type="u8"),
-    "dynamic-rr": dict(quant="int8", int8_method="dynamic", int8_reduce_range=True),
+VARIANTS = {  # every field explicit: ExportConfig's int8 defaults are the pick of this benchmark
+    "fp32": dict(quant="none", vision_quant="none"),
+    "nbits-acc0": dict(quant="int8", int8_method="nbits", accuracy_level=0, vision_quant="none"),
+    "nbits-acc4": dict(quant="int8", int8_method="nbits", accuracy_level=4, vision_quant="none"),
+    "dynamic": dict(quant="int8", int8_method="dynamic", int8_weight_type="s8", vision_quant="none"),
+    "dynamic-u8": dict(quant="int8", int8_method="dynamic", int8_weight_type="u8", vision_quant="none"),
+    "dynamic-rr": dict(quant="int8", int8_method="dynamic", int8_weight_type="s8", int8_reduce_range=True,
+                       vision_quant="none"),
     "nbits-acc4+vision": dict(quant="int8", int8_method="nbits", accuracy_level=4, vision_quant="int8"),
-    "dynamic+vision": dict(quant="int8", int8_method="dynamic", vision_quant="int8"),
+    "dynamic+vision": dict(quant="int8", int8_method="dynamic", int8_weight_type="s8", vision_quant="int8"),
     "dynamic-u8+vision": dict(quant="int8", int8_method="dynamic", int8_weight_type="u8", vision_quant="int8"),
 }
 DEFAULT_VARIANTS = ",".join(VARIANTS)

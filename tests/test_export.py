@@ -67,7 +67,9 @@ def test_quantised_artifacts_run_within_their_thresholds(name, quant):
     assert rep["max_rel_dlogits"] > 1e-5  # really quantised
     # every decoder MatMul with a weight (7 per layer + lm_head) is MatMulNBits; none left as MatMul/Gemm
     assert b["decoder"]["quantized_ops"] == 2 * 7 + 1 and b["decoder"]["unquantized_matmuls"] == 0
-    assert b["vision"]["quantized_ops"] == 0  # the vision encoder stays fp32 unless --vision-quant int8
+    # the vision encoder: int8 with the default int8 export (--vision-quant auto, the fastest measured on CPU),
+    # fp32 with int4 unless --vision-quant int8
+    assert (b["vision"]["quantized_ops"] > 0) == (quant == "int8")
     ratio = b["quantized_ratio_vs_fp16"]
     assert ratio <= (0.33 if quant == "int4" else 0.6)
     res = DeployEngine(art).answer(random_image(1), PROMPT, max_new_tokens=4)

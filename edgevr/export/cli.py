@@ -22,9 +22,13 @@ def add_parser(sub) -> None:
     g.add_argument("--int4-sym", dest="int4_sym", action="store_true", default=True, help="symmetric blocks")
     g.add_argument("--int4-asym", dest="int4_sym", action="store_false", help="asymmetric blocks (zero points)")
     p.add_argument("--hqq", action="store_true", help="int4 with HQQ (half-quadratic) instead of round-to-nearest")
-    p.add_argument("--int8-method", default="nbits", choices=["nbits", "dynamic"],
-                   help="int8: 8-bit MatMulNBits (weight-only) or quantize_dynamic QInt8")
-    p.add_argument("--vision-quant", default="none", choices=["none", "int8"])
+    p.add_argument("--int8-method", default=None, choices=["nbits", "dynamic"],
+                   help="int8: 8-bit MatMulNBits (weight-only) or quantize_dynamic (default: dynamic, the fastest "
+                        "measured on CPU)")
+    p.add_argument("--int8-weight-type", default=None, choices=["s8", "u8"],
+                   help="dynamic int8 weights: u8 (default; no saturation on CPUs without VNNI) or s8")
+    p.add_argument("--vision-quant", default="auto", choices=["auto", "none", "int8"],
+                   help="vision tower weights (auto: int8 with --quant int8, else none)")
     p.add_argument("--accuracy-level", type=int, default=None, choices=[0, 1, 2, 3, 4],
                    help="MatMulNBits compute type (4 = int8 activations on CPU: faster, less exact)")
     p.add_argument("--opset", type=int, default=17)
@@ -41,6 +45,7 @@ def add_parser(sub) -> None:
 def cmd_export(args) -> int:
     cfg = ExportConfig(model=args.model, reasoner=args.reasoner, out=args.out, quant=args.quant,
                        int4_block=args.int4_block, int4_sym=args.int4_sym, hqq=args.hqq, int8_method=args.int8_method,
+                       int8_weight_type=args.int8_weight_type,
                        vision_quant=args.vision_quant, accuracy_level=args.accuracy_level, opset=args.opset,
                        exporter=args.exporter, order=args.order, ablation=args.ablation, seed=args.seed,
                        max_dlogits=args.max_dlogits, max_rel_dlogits=args.max_rel_dlogits,

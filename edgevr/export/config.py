@@ -17,6 +17,10 @@ GATES = {
     "int4": dict(max_dlogits=math.inf, max_rel_dlogits=0.4, min_agreement=0.0, max_image_rel=1e-4),
 }
 VISION_INT8_IMAGE_REL = 0.05
+# The default int8 export for CPU targets, from `python benchmarks/bench_int8.py` (benchmarks/results/int8_cpu.md,
+# AMD EPYC, AVX2/FMA, no VNNI): quantize_dynamic with QUInt8 weights on the LLM and the vision tower was the fastest
+# variant whose fixture token agreement stayed 1.0 (QInt8 weights saturate without VNNI: agreement 0.75).
+CPU_INT8_DEFAULT = dict(int8_method="dynamic", int8_weight_type="u8", vision_quant="int8", accuracy_level=4)
 FIXTURES = [((120, 90), "What is in front of the robot?"), ((90, 140), "Is it safe to walk to the left?")]
 
 
@@ -33,13 +37,15 @@ class ExportConfig:
     int4_block: int = 32
     int4_sym: bool = True
     hqq: bool = False
-    int8_method: str = "nbits"  # nbits (8-bit MatMulNBits, weight-only) | dynamic (quantize_dynamic QInt8)
+    # int8: nbits (8-bit MatMulNBits, weight-only) | dynamic (quantize_dynamic: int8 weights and activations);
+    # None: CPU_INT8_DEFAULT, the fastest measured path at full token agreement (benchmarks/results/int8_cpu.md)
+    int8_method: str | None = None
     # dynamic int8: the weights' integer type. s8 (QInt8) runs u8 x s8 products, which saturate in int16 on x86 CPUs
-    # without VNNI (AVX2: vpmaddubsw); u8 (QUInt8) takes MLAS's u8 x u8 kernel, which does not.
-    int8_weight_type: str = "s8"
+    # without VNNI (AVX2: vpmaddubsw); u8 (QUInt8) takes MLAS's u8 x u8 kernel, which does not. None: the default.
+    int8_weight_type: str | None = None
     int8_reduce_range: bool = False  # dynamic int8: 7-bit weights (ORT's other remedy for the non-VNNI saturation)
-    vision_quant: str = "none"  # none | int8
-    accuracy_level: int | None = None  # MatMulNBits compute precision (None: ORT default, fp32 on CPU)
+    vision_quant: str = "auto"  # none | int8 | auto (int8 with --quant int8, as measured fastest; else none)
+    accuracy_level: int | None = None  # MatMulNBits compute precision (None: ORT default; 8-bit nbits: 4, measured)
     opset: int = 17
     exporter: str = "torchscript"
     order: str = "image_first"
@@ -51,6 +57,22 @@ class ExportConfig:
     max_image_rel: float | None = None
     fixture_tokens: int = 8
     force: bool = False
+
+    def __post_init__(self):
+        d = CPU_INT8_DEFAULT
+        if self.int8_method is None:
+            self.int8_method = d["int8_method"]
+        if self.int8_weight_type is None:
+            self.int8_weight_type = d["int8_weight_type"] if self.int8_method == "dynamic" else "s8"
+        if self.vision_quant == "auto":
+            self.vision_quant = d["vision_quant"] if self.quant == "int8" else "none"
+
+    def int8_accuracy_level(self) -> int | None:
+        """MatMulNBits accuracy_level for this export: the explicit one, else 4 for 8-bit nbits (int8 dot products:
+        measured 6x faster decoding than level 0 on an AVX2 CPU at the same token agreement), else ORT's default."""
+        if self.accuracy_level is not None or self.quant != "int8":
+            return self.accuracy_level
+        return CPU_INT8_DEFAULT["accuracy_level"]
 
     def gate(self) -> dict:
         g = dict(GATES[self.quant])

@@ -43,13 +43,14 @@ def quantize_graph(path: Path, bits: int, cfg: ExportConfig) -> None:
                                                                  HQQWeightOnlyQuantConfig, MatMulNBitsQuantizer)
 
     block = cfg.int4_block
+    level = cfg.int8_accuracy_level() if bits == 8 else cfg.accuracy_level
     if cfg.hqq and bits == 4:
         algo = HQQWeightOnlyQuantConfig(block_size=block, bits=bits)
     else:
         algo = DefaultWeightOnlyQuantConfig(block_size=block, is_symmetric=cfg.int4_sym, bits=bits,
-                                            accuracy_level=cfg.accuracy_level)
+                                            accuracy_level=level)
     q = MatMulNBitsQuantizer(onnx.load(str(path)), bits=bits, block_size=block, is_symmetric=cfg.int4_sym,
-                             accuracy_level=cfg.accuracy_level, algo_config=algo, op_types_to_quantize=("MatMul",))
+                             accuracy_level=level, algo_config=algo, op_types_to_quantize=("MatMul",))
     import warnings
 
     with warnings.catch_warnings():  # HQQ converts read-only numpy weights to torch

@@ -1,0 +1,173 @@
+"""Issue 14 items 2-4: CPU feature detection and the bf16 note, the int8 export options, the bandwidth triad, the
+shape-only preset refusal on CPU, and the GPU check (bash -n and its CPU dry run)."""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from edgevr import hw
+from edgevr.errors import EdgevrError
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT / "benchmarks"))
+
+CPUINFO_AVX2 = """processor\t: 0
+model name\t: AMD EPYC 7B13
+flags\t\t: fpu sse2 avx avx2 fma f16c
+processor\t: 1
+model name\t: AMD EPYC 7B13
+flags\t\t: fpu sse2 avx avx2 fma f16c
+"""
+CPUINFO_SPR = "model name\t: Intel(R) Xeon(R) Platinum 8480+\nflags\t\t: avx2 avx512f avx512bw avx512_vnni " \
+              "avx512_bf16 amx_bf16 amx_int8 amx_tile\n"
+
+
+def test_cpu_info_and_bf16_note(tmp_path):
+    f = tmp_path / "cpuinfo"
+    f.write_text(CPUINFO_AVX2)
+    info = hw.cpu_info(f)
+    assert info["model"] == "AMD EPYC 7B13"
+    assert info["flags"] == ["avx2", "fma", "f16c"]
+    assert not hw.native_bf16(info)
+    note = hw.bf16_note("cpu", "bf16", info)
+    assert note is not None and "emulated" in note and "AMD EPYC 7B13" in note and "\n" not in note
+    assert hw.bf16_note("cpu", "fp32", info) is None
+    assert hw.bf16_note("cuda", "bf16", info) is None  # GPUs are not judged from /proc/cpuinfo
+    f.write_text(CPUINFO_SPR)
+    spr = hw.cpu_info(f)
+    assert hw.native_bf16(spr) and hw.bf16_note("cpu", "bf16", spr) is None
+    assert "amx_int8" in spr["flags"]
+    missing = hw.cpu_info(tmp_path / "nope")
+    assert missing["model"] == "unknown" and hw.bf16_note("cpu", "bf16", missing) is not None
+
+
+def test_this_machine_cpu_info_reads():
+    info = hw.cpu_info()
+    if Path("/proc/cpuinfo").exists():
+        assert info["model"] != "unknown" and info["all_flags"]
+
+
+def _linear_model(path: Path, k=64, n=48, seed=0):
+    import onnx
+    from onnx import TensorProto, helper, numpy_helper
+
+    rng = np.random.default_rng(seed)
+    w = rng.standard_normal((k, n)).astype(np.float32) * 0.1
+    g = helper.make_graph([helper.make_node("MatMul", ["x", "w"], ["y"])], "g",
+                          [helper.make_tensor_value_info("x", TensorProto.FLOAT, [1, "T", k])],
+                          [helper.make_tensor_value_info("y", TensorProto.FLOAT, [1, "T", n])],
+                          [numpy_helper.from_array(w, "w")])
+    m = helper.make_model(g, opset_imports=[helper.make_opsetid("", 17)])
+    m.ir_version = 8
+    onnx.save(m, str(path))
+    return w
+
+
+@pytest.mark.parametrize("wtype,zp_dtype", [("s8", np.int8), ("u8", np.uint8)])
+def test_dynamic_int8_weight_type(tmp_path, wtype, zp_dtype):
+    import onnx
+    import onnxruntime as ort
+    from onnx import numpy_helper
+
+    from edgevr.export.config import ExportConfig
+    from edgevr.export.quantize import quantize_graph, weight_bytes
+
+    p = tmp_path / "m.onnx"
+    w = _linear_model(p)
+    quantize_graph(p, 8, ExportConfig(quant="int8", int8_method="dynamic", int8_weight_type=wtype))
+    m = onnx.load(str(p))
+    ops = {n.op_type for n in m.graph.node}
+    assert "MatMul" not in ops and ops & {"DynamicQuantizeMatMul", "MatMulInteger"}
+    wq = [numpy_helper.to_array(t) for t in m.graph.initializer if t.dims == [64, 48]]
+    assert len(wq) == 1 and wq[0].dtype == zp_dtype  # the weights are stored in the requested integer type
+    b = weight_bytes(p)
+    assert b["quantized_ops"] == 1 and b["unquantized_matmuls"] == 0
+    x = np.random.default_rng(1).standard_normal((1, 5, 64)).astype(np.float32)
+    y = ort.InferenceSession(str(p), providers=["CPUExecutionProvider"]).run(None, {"x": x})[0]
+    ref = x @ w
+    assert np.linalg.norm(y - ref) / np.linalg.norm(ref) < 0.05
+
+
+def test_unknown_int8_weight_type_is_refused(tmp_path):
+    from edgevr.export.config import ExportConfig
+    from edgevr.export.quantize import quantize_graph
+
+    p = tmp_path / "m.onnx"
+    _linear_model(p)
+    with pytest.raises(EdgevrError, match="int8 weight type"):
+        quantize_graph(p, 8, ExportConfig(quant="int8", int8_method="dynamic", int8_weight_type="s4"))
+
+
+def test_default_int8_export_is_the_measured_cpu_choice():
+    """The default int8 export follows benchmarks/results/int8_cpu.json's pick (fastest at agreement >= 0.95,
+    else the documented fallback)."""
+    from edgevr.export.config import CPU_INT8_DEFAULT, ExportConfig
+
+    cfg = ExportConfig(quant="int8")
+    assert (cfg.int8_method, cfg.int8_weight_type) == (CPU_INT8_DEFAULT["int8_method"],
+                                                      CPU_INT8_DEFAULT["int8_weight_type"])
+    assert cfg.int8_accuracy_level() == CPU_INT8_DEFAULT["accuracy_level"]
+    assert ExportConfig(quant="int4").int8_accuracy_level() is None  # int4 keeps ORT's default
+    assert ExportConfig(quant="int8", accuracy_level=0).int8_accuracy_level() == 0
+
+
+def test_stream_triad_small():
+    from bench_bandwidth import stream
+
+    r = stream(mib=8, reps=1, threads=2)
+    for k in ("numpy_triad_1t_gbs", "numpy_triad_2t_gbs", "numpy_read_1t_gbs", "triad_gbs"):
+        assert r[k] > 0
+
+
+def test_shape_only_preset_stays_shape_only_on_cpu():
+    from edgevr.presets import load_preset
+
+    with pytest.raises(EdgevrError, match="shape-only"):
+        load_preset("qwen2.5-vl-7b", device="cpu")
+
+
+def test_materialize_builds_on_the_requested_device_and_dtype():
+    import torch
+
+    from edgevr.presets import PRESETS, build_config, build_tokenizer, materialize
+
+    p = PRESETS["tiny-qwen2.5-vl"]
+    cfg = build_config(p, build_tokenizer(p.kind))
+    before = torch.get_default_dtype()
+    m = materialize(cfg, p.kind, "cpu", "bf16")
+    assert {q.dtype for q in m.parameters()} == {torch.bfloat16}
+    assert torch.get_default_dtype() == before  # restored
+
+
+def test_gpu_check_script_parses():
+    subprocess.run(["bash", "-n", str(ROOT / "benchmarks" / "gpu_check.sh")], check=True)
+    subprocess.run(["bash", "-n", str(ROOT / "benchmarks" / "fetch_gpu_wheels.sh")], check=True)
+
+
+def test_gpu_check_dry_run(tmp_path):
+    """Every step of the GPU check at toy size on the CPU: one merged JSON with each step's record."""
+    env = dict(os.environ, EDGEVR_GPU_CHECK_DRY="1", OUT=str(tmp_path), PYTHON=sys.executable)
+    r = subprocess.run(["bash", str(ROOT / "benchmarks" / "gpu_check.sh")], env=env, capture_output=True, text=True,
+                       timeout=600)
+    out = json.loads((tmp_path / "gpu_check_dry.json").read_text())
+    assert out["dry_run"] is True and out["gpu"] == "none (dry run on CPU)"
+    assert set(out["steps"]) == {"env", "build", "kernels", "bench", "graphs"}
+    assert r.returncode == 0, (r.stderr[-3000:], {k: v.get("error") or (v.get("result") or {}).get("tail")
+                                                  for k, v in out["steps"].items()})
+    bench = out["steps"]["bench"]["result"]
+    assert set(bench["modes"]) == {"baseline", "naive", "loop"}
+    assert bench["table3"]["paper"]["baseline_samples_per_s"] == 4.24
+    assert bench["modes"]["loop"]["samples_per_s"] > 0
+    graphs = out["steps"]["graphs"]["result"]
+    assert graphs["static_equals_dynamic"] is True  # the static-cache decode gives the dynamic cache's tokens
+    assert graphs["graph_step_logits_finite"] is True and graphs["cuda_graph"].startswith("skipped")
+    assert out["steps"]["kernels"]["result"]["parity_ok"] is True
+    env_step = out["steps"]["env"]["result"]
+    assert "transformers" in env_step["modules"] and isinstance(env_step["missing"], list)
