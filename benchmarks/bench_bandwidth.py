@@ -143,7 +143,11 @@ def decode_bench(args, bw: dict) -> dict:
     kv_heads, head_dim = tc.num_key_value_heads, getattr(tc, "head_dim", None) or tc.hidden_size // tc.num_attention_heads
     runners, info = {}, {}
     if "torch" in args.backends:
-        runners["torch"] = lambda: eng.driver.answer_batch([frame], [PROMPT], Call("loop", force_tokens=forced))[0]
+        def torch_run():
+            with torch.no_grad():  # as Engine.answer_batch runs the driver
+                return eng.driver.answer_batch([frame], [PROMPT], Call("loop", force_tokens=forced))[0]
+
+        runners["torch"] = torch_run
         info["torch"] = dict(weight_bytes=_llm_weight_bytes_torch(bb), threads=torch.get_num_threads())
     tmp = None
     if "onnx" in args.backends:
