@@ -24,7 +24,8 @@ COMMANDS = {"bench": "edgevr.bench", "train": "edgevr.train.cli", "sweep": "edge
 def add_run_parser(sub) -> None:
     p = sub.add_parser("run", help="answer one question about one image")
     add_model_args(p)
-    p.add_argument("--image", required=True)
+    p.add_argument("--image", required=True, action="append",
+                   help="an image file; repeat it for several images in one prompt (their order is kept)")
     p.add_argument("--prompt", required=True)
     p.add_argument("--mode", default="loop", choices=["baseline", "naive", "loop", "adaptive"])
     p.add_argument("--tau", type=float, default=0.9, help="adaptive: answer from pass 1 when p(first token) >= tau")
@@ -38,7 +39,8 @@ def add_run_parser(sub) -> None:
 def cmd_run(args) -> int:
     from edgevr.datasets import load_image
 
-    image = load_image(args.image)
+    images = [load_image(path) for path in args.image]
+    image = images[0] if len(images) == 1 else images
     if not args.prompt.strip():
         raise EdgevrError("the prompt is empty")
     if args.backend == "onnx":
@@ -58,7 +60,8 @@ def cmd_run(args) -> int:
         model, reasoner = args.model, args.reasoner
     if args.json:
         print(json.dumps(dict(answer=res.answer, tokens=res.tokens, mode=res.mode, model=model, reasoner=reasoner,
-                              order=args.order, ablation=args.ablation, skipped_pass2=res.skipped_pass2,
+                              order=args.order, ablation=args.ablation, images=len(images),
+                              skipped_pass2=res.skipped_pass2,
                               first_token_prob=res.first_token_prob,
                               timings_ms={k: round(v, 3) for k, v in res.timings_ms.items()})))
     else:

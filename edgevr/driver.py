@@ -85,19 +85,23 @@ def pad_left(rows: list[list[int]], pad: int) -> tuple[np.ndarray, np.ndarray]:
     return ids, mask
 
 
-def layout(be: Backend, imgs: list, plans: list[Plan], pass2: bool) -> Seq:
-    """pass 1 alone, or pass 1 + the pass-2 suffix (prefix reuse), or pass 2 alone (no_original)."""
+def layout(be: Backend, imgs: list[list], plans: list[Plan], pass2: bool) -> Seq:
+    """pass 1 alone, or pass 1 + the pass-2 suffix (prefix reuse), or pass 2 alone (no_original).
+    imgs[b] are sample b's k images, in the order of their spans."""
     ids1, m1 = pad_left([p.pass1_ids for p in plans], be.pad_id)
-    spans = [[im] for im in imgs]
-    if not pass2:
-        ids, mask = ids1, m1
-    elif plans[0].prefix_reuse:
+    spans = [list(row) for row in imgs]
+    if pass2 and plans[0].prefix_reuse:
         ids_s, m_s = pad_left([p.suffix_ids for p in plans], be.pad_id)
         ids, mask = np.concatenate([ids1, ids_s], 1), np.concatenate([m1, m_s], 1)
-        spans = [[im] * len(p.pass2_images) for im, p in zip(imgs, plans)]
+        spans = [list(row) * 2 for row in imgs]
     else:
         ids, mask = ids1, m1
     return Seq(ids, mask, be.positions(ids, mask, [im for row in spans for im in row]), ids1.shape[1])
+
+
+def as_frames(images) -> list[list]:
+    """Each sample's images as a list: one image, or a sequence of k."""
+    return [list(x) if isinstance(x, (list, tuple)) else [x] for x in images]
 
 
 class Driver:
@@ -108,55 +112,64 @@ class Driver:
                  frame_cache: FrameCache | None = None):
         self.be, self.order, self.ablation, self.frame_cache = backend, order, ablation, frame_cache
 
-    def plan(self, img, prompt: str, baseline: bool) -> Plan:
+    def plan(self, imgs, prompt: str, baseline: bool) -> Plan:
         abl = None if self.ablation == "no_mlp" else self.ablation  # no_mlp is a property of the reasoner
-        return build_plan(self.be.text, prompt, img, order=self.order, ablation=abl, baseline=baseline)
+        return build_plan(self.be.text, prompt, imgs, order=self.order, ablation=abl, baseline=baseline)
 
     def answer_batch(self, images, prompts, call: Call) -> list[Result]:
+        """images[b]: sample b's image, or its k images (every sample of a batch has the same k)."""
         if call.mode not in FAST_MODES:
             raise EdgevrError(f"unknown mode {call.mode!r}; use one of {', '.join(FAST_MODES)}")
         if len(images) != len(prompts) or not images:
-            raise EdgevrError(f"{len(images)} images for {len(prompts)} prompts")
-        if call.mode == "adaptive" and len(images) > 1:  # each sample takes its own branch
-            return [self.answer_batch([im], [p], call)[0] for im, p in zip(images, prompts)]
+            raise EdgevrError(f"{len(images)} samples of images for {len(prompts)} prompts")
+        frames = as_frames(images)
+        if any(not f for f in frames):
+            raise EdgevrError("a prompt needs at least one image")
+        if call.mode == "adaptive" and len(frames) > 1:  # each sample takes its own branch
+            return [self.answer_batch([f], [p], call)[0] for f, p in zip(frames, prompts)]
         sw = Stopwatch(self.be.sync)
         with sw("preprocess"):
-            digests = [image_digest(im) for im in images] if self.frame_cache is not None else None
-            imgs = [self._preprocess(im, digests, b) for b, im in enumerate(images)]
+            digests = [[image_digest(im) for im in f] for f in frames] if self.frame_cache is not None else None
+            imgs = [[self._preprocess(im, digests and digests[b][i]) for i, im in enumerate(f)]
+                    for b, f in enumerate(frames)]
             plans = [self.plan(im, p, baseline=call.mode == "baseline") for im, p in zip(imgs, prompts)]
-        if len({tuple(p.pass2_images) for p in plans}) > 1:
-            raise EdgevrError("all samples of a batch must use the same sequence layout")
+        if len({tuple(p.pass2_images) for p in plans}) > 1 or len({len(f) for f in frames}) > 1:
+            raise EdgevrError("all samples of a batch must use the same sequence layout (and number of images)")
         if call.mode != "baseline" and plans[0].needs_reasoner and not self.be.has_reasoner():
             raise EdgevrError("this mode needs a reasoner: pass --reasoner DIR or random:SEED")
         return self._run(imgs, plans, digests, call, sw)
 
     # --- stages ------------------------------------------------------------------------------------------------
-    def _preprocess(self, image, digests, b):
-        if digests is None:
+    def _preprocess(self, image, digest):
+        if digest is None:
             return self.be.preprocess(image)
-        return self.frame_cache.get_or_make(("pixels", digests[b]), lambda: self.be.preprocess(image))
+        return self.frame_cache.get_or_make(("pixels", digest), lambda: self.be.preprocess(image))
 
-    def _encode(self, imgs, digests) -> tuple[list, bool]:
-        """The originals, encoded once (per frame, with the frame cache)."""
-        if digests is None:
-            return self.be.encode(imgs), False
-        fc = self.frame_cache
-        got = [fc.get(("vision", d)) for d in digests]
-        todo = [b for b, g in enumerate(got) if g is None]
+    def _encode(self, imgs: list[list], digests) -> tuple[list[list], bool]:
+        """The originals, encoded once, in one encoder call (per frame, with the frame cache)."""
+        flat = [im for row in imgs for im in row]
+        keys = None if digests is None else [("vision", d) for row in digests for d in row]
+        got = [None] * len(flat) if keys is None else [self.frame_cache.get(k) for k in keys]
+        todo = [j for j, g in enumerate(got) if g is None]
         if todo:
-            for b, h in zip(todo, self.be.encode([imgs[b] for b in todo])):
-                got[b] = h
-                fc.put(("vision", digests[b]), h)
-        return got, not todo
+            for j, h in zip(todo, self.be.encode([flat[j] for j in todo])):
+                got[j] = h
+                if keys is not None:
+                    self.frame_cache.put(keys[j], h)
+        out, j = [], 0
+        for row in imgs:
+            out.append(got[j:j + len(row)])
+            j += len(row)
+        return out, keys is not None and not todo
 
     def _prefix_key(self, plans, digests, seq: Seq):
-        """The question-independent prefix of pass 1: in image_first order, everything up to the end of the
+        """The question-independent prefix of pass 1: in image_first order, everything up to the end of the last
         image span (the LLM states there depend only on the tokens before them). None where nothing may be
         reused: batches, LoRA (pass 1's adapter K/V are not pass 2's), prompt_first."""
         if digests is None or len(plans) != 1 or self.be.has_lora or self.order != "image_first":
             return None, 0
-        k = index.span_end(seq.ids[0, :seq.L1], self.be.image_token_id, 0)
-        return ("prefix", digests[0], tuple(int(t) for t in seq.ids[0, :k])), k
+        k = index.span_end(seq.ids[0, :seq.L1], self.be.image_token_id, len(digests[0]) - 1)
+        return ("prefix", tuple(digests[0]), tuple(int(t) for t in seq.ids[0, :k])), k
 
     def _run(self, imgs, plans, digests, call: Call, sw: Stopwatch) -> list[Result]:
         be, B = self.be, len(plans)
@@ -168,8 +181,8 @@ class Driver:
         key, k = self._prefix_key(plans, digests, seq)
         entry = self.frame_cache.get(key) if key is not None else None
         hit = hit or entry is not None
-        logits, cache, z, entry = self._pass1(seq, h_v, pass2_possible and plans[0].needs_reasoner, key, k, entry,
-                                              sw)
+        need_z = pass2_possible and plans[0].needs_reasoner
+        logits, cache, z, entry = self._pass1(seq, h_v, need_z, key, k, entry, sw)
         _, probs = be.host(logits)
         run_pass2 = pass2_possible and call.mode in ("loop", "adaptive")
         if call.mode == "adaptive" and all(p > call.tau for p in probs):
@@ -177,12 +190,12 @@ class Driver:
         with be.lora(False):  # pass 2 and decoding are the plain model's
             if run_pass2:
                 with sw("reasoner+reencode"):
-                    second = be.cat([self._second(imgs[b], h_v[b], z[b] if z else None, plans[b], entry, key)
-                                     for b in range(B)])
+                    second = be.cat([e for b in range(B) for e in
+                                     self._second(imgs[b], h_v[b], z[b] if z else None, plans[b], entry, key)])
                 with sw("pass2"):
                     if plans[0].prefix_reuse:
                         _, logits, cache = be.prefill(seq, seq.L1, seq.ids.shape[1], second, cache)
-                    else:  # no_original: the re-encoded image replaces the original, nothing to reuse
+                    else:  # no_original: the re-encoded images replace the originals, nothing to reuse
                         _, logits, cache = be.prefill(seq, 0, seq.ids.shape[1], second, be.new_cache())
             else:
                 seq = seq.head(seq.L1)
@@ -192,26 +205,29 @@ class Driver:
                        logits=[be.row_logits(x, b) for x in kept[:len(tokens[b])]] if call.keep_logits else None)
                 for b in range(B)]
 
-    def _pass1(self, seq: Seq, h_v: list, need_z: bool, key, k: int, entry, sw: Stopwatch):
-        """Pass-1 prefill -> (last logits, the plain model's cache, z per sample or None, frame-cache entry)."""
-        be, B, L1, h_all = self.be, seq.ids.shape[0], seq.L1, self.be.cat(h_v)
+    def _pass1(self, seq: Seq, h_v: list[list], need_z: bool, key, k: int, entry, sw: Stopwatch):
+        """Pass-1 prefill -> (last logits, the plain model's cache, z[b][i] per sample and image or None,
+        frame-cache entry)."""
+        be, B, L1 = self.be, seq.ids.shape[0], seq.L1
+        h_all = be.cat([h for row in h_v for h in row])
+        n_img = len(h_v[0])
         z = None
         if be.has_lora:
             if need_z:  # pass 1 with the adapters only yields z: its K/V are not pass 2's
                 with sw("pass1"), be.lora(True):
                     hidden1, _, _ = be.prefill(seq, 0, L1, h_all, None)
-                z = [self._z(hidden1, seq, b, 0) for b in range(B)]
+                z = [self._z(hidden1, seq, b, 0, n_img) for b in range(B)]
             with sw("pass1_no_lora"), be.lora(False):
                 _, logits, cache = be.prefill(seq, 0, L1, h_all, be.new_cache())
         elif key is None:
             with sw("pass1"):
                 hidden1, logits, cache = be.prefill(seq, 0, L1, h_all, be.new_cache())
-            z = [self._z(hidden1, seq, b, 0) for b in range(B)] if need_z else None
+            z = [self._z(hidden1, seq, b, 0, n_img) for b in range(B)] if need_z else None
         else:  # two chunks, split where the frame cache takes over: a hit and a miss compute the same thing
             with sw("pass1"):
                 if entry is None:
                     hidden_k, _, cache = be.prefill(seq, 0, k, h_all, be.new_cache())
-                    entry = {"z": self._z(hidden_k, seq, 0, 0), "cache": be.fork(cache), "reencoded": None}
+                    entry = {"z": self._z(hidden_k, seq, 0, 0, n_img), "cache": be.fork(cache), "reencoded": None}
                     self.frame_cache.put(key, entry)
                 else:
                     cache = be.fork(entry["cache"])
@@ -219,22 +235,25 @@ class Driver:
             z = [entry["z"]]
         return logits, cache, z, entry
 
-    def _z(self, hidden, seq: Seq, b: int, start: int):
-        """Final-layer states at row b's first image span; hidden holds columns start: of seq."""
-        rows = index.span_rows(seq.ids[b, :seq.L1], self.be.image_token_id, 0) - start
-        return self.be.rows(hidden, b, rows)
+    def _z(self, hidden, seq: Seq, b: int, start: int, n_img: int) -> list:
+        """Final-layer states at each of row b's first n_img image spans; hidden holds columns start: of seq."""
+        ids = seq.ids[b, :seq.L1]
+        return [self.be.rows(hidden, b, index.span_rows(ids, self.be.image_token_id, i) - start)
+                for i in range(n_img)]
 
-    def _second(self, img, h_v, z, plan: Plan, entry, key):
-        """What fills pass 2's second image span: the original again, or the re-encoded image."""
-        if plan.pass2_images[-1] == ORIGINAL:
-            return h_v
-        assert plan.pass2_images[-1] == REENCODED
+    def _second(self, imgs, h_v, z, plan: Plan, entry, key) -> list:
+        """What fills pass 2's k new image spans (no_original: its only k): the originals again, or each image
+        re-encoded with the hint from its own z_i."""
+        kinds = plan.pass2_images[-len(imgs):]
+        if kinds[0] == ORIGINAL:
+            return list(h_v)
+        assert all(x == REENCODED for x in kinds)
         if entry is not None:
             if entry["reencoded"] is None:
-                entry["reencoded"] = self.be.reencode(img, z)
+                entry["reencoded"] = [self.be.reencode(im, zi) for im, zi in zip(imgs, z)]
                 self.frame_cache.add_bytes(key, sizeof(entry["reencoded"]))
             return entry["reencoded"]
-        return self.be.reencode(img, z)
+        return [self.be.reencode(im, zi) for im, zi in zip(imgs, z)]
 
     def _greedy(self, logits, cache, seq: Seq, call: Call, sw: Stopwatch):
         be, B = self.be, seq.ids.shape[0]

@@ -18,34 +18,46 @@ def image_states(bb, hidden: torch.Tensor, ids, image_index: int = 0) -> torch.T
     return hidden[torch.from_numpy(rows).to(hidden.device)]
 
 
-def hint_fn(bb, reasoner, z: torch.Tensor, image, n_before: int = 0, stats: dict | None = None):
-    """The patch-embedding transform that adds r(z) to one image's patches; patches of images before it
-    in the same encoder call (n_before of them) pass through. `stats` gets the mean hint/patch norms."""
-    pt, ps = (t.to(z.device) for t in bb.patch_map(image))
+def hint_fn(bb, reasoner, hints: list, stats: dict | None = None):
+    """The patch-embedding transform of one encoder call that adds r(z) to the patches of each hinted image:
+    hints = [(image, z, n_before)], n_before the patches of the images before it in the call; every other
+    patch passes through. `stats` gets the first hint's mean hint/patch norms."""
+    todo = sorted(((im, z, n0, *(t.to(z.device) for t in bb.patch_map(im))) for im, z, n0 in hints),
+                  key=lambda h: h[2])
 
     def fn(pe: torch.Tensor) -> torch.Tensor:
-        mine = pe[n_before:n_before + image.n_patches]
-        if stats is None:
-            hinted = reasoner.add_hint(z, mine, pt, ps)
-        else:
-            h = reasoner.hint(z, pt, ps)
-            stats["hint_norm"] = float(h.detach().norm(dim=-1).mean())
-            stats["patch_norm"] = float(mine.detach().float().norm(dim=-1).mean())
-            hinted = (mine.float() + h).to(mine.dtype)
-        return torch.cat([pe[:n_before], hinted, pe[n_before + image.n_patches:]])
+        parts, at = [], 0
+        for j, (im, z, n0, pt, ps) in enumerate(todo):
+            mine = pe[n0:n0 + im.n_patches]
+            if stats is None or j:
+                hinted = reasoner.add_hint(z, mine, pt, ps)
+            else:
+                h = reasoner.hint(z, pt, ps)
+                stats["hint_norm"] = float(h.detach().norm(dim=-1).mean())
+                stats["patch_norm"] = float(mine.detach().float().norm(dim=-1).mean())
+                hinted = (mine.float() + h).to(mine.dtype)
+            parts += [pe[at:n0], hinted]
+            at = n0 + im.n_patches
+        return torch.cat(parts + [pe[at:]])
 
     return fn
 
 
 def reencode(bb, reasoner, image, z: torch.Tensor, stats: dict | None = None) -> torch.Tensor:
     """H_v' = f_VE(x_v + r(z)): the image re-encoded with the hint at its patch embeddings."""
-    with bb.hinted(hint_fn(bb, reasoner, z, image, stats=stats)):
+    with bb.hinted(hint_fn(bb, reasoner, [(image, z, 0)], stats=stats)):
         return bb.encode([image])
 
 
-def prepare(bb, image, prompt: str, order: str, ablation: str | None, baseline: bool):
-    img = bb.preprocess(image)
-    return img, build_plan(bb, prompt, img, order=order, ablation=ablation, baseline=baseline)
+def frames(images) -> list:
+    return list(images) if isinstance(images, (list, tuple)) else [images]
+
+
+def prepare(bb, images, prompt: str, order: str, ablation: str | None, baseline: bool):
+    """(preprocessed image(s), plan) for one image or a list of k."""
+    imgs = [bb.preprocess(im) for im in frames(images)]
+    plan = build_plan(bb, prompt, imgs, order=order, ablation=ablation, baseline=baseline)
+    return (imgs if isinstance(images, (list, tuple)) else imgs[0]), plan
 
 
 def _generate(bb, ids: torch.Tensor, images, max_new_tokens: int):
@@ -55,32 +67,40 @@ def _generate(bb, ids: torch.Tensor, images, max_new_tokens: int):
     return out.sequences[0, ids.shape[1]:].tolist(), [x[0].float() for x in out.logits]
 
 
+def pass2_images(plan: Plan, images: list) -> list[tuple]:
+    """(image i, kind) filling each of pass 2's image spans, in order."""
+    k = len(images)
+    return [(images[j % k], j % k, kind) for j, kind in enumerate(plan.pass2_images)]
+
+
 @torch.no_grad()
-def run_naive(bb, reasoner, image, plan: Plan, max_new_tokens: int = 16) -> Result:
-    """The oracle: pass 1 is a full forward of the transformers model; pass 2 re-runs everything (both
-    images through the encoder, the whole sequence through the LLM) with transformers' own generate."""
+def run_naive(bb, reasoner, images, plan: Plan, max_new_tokens: int = 16) -> Result:
+    """The oracle: pass 1 is a full forward of the transformers model; pass 2 re-runs everything (all 2k
+    images through the encoder in one call, the whole sequence through the LLM) with transformers' own
+    generate. images: one preprocessed image or the k of the plan."""
+    images = frames(images)
     sw = Stopwatch()
     ids1 = torch.tensor([plan.pass1_ids])
     if plan.pass2_ids is None:
         with sw("generate"), bb.lora(False):  # the plain model
-            tokens, logits = _generate(bb, ids1, [image], max_new_tokens)
+            tokens, logits = _generate(bb, ids1, images, max_new_tokens)
         return Result(tokens, bb.decode(tokens), "baseline", sw.ms, logits=logits)
     z = None
     if plan.needs_reasoner:
         if reasoner is None:
             raise EdgevrError("this mode needs a reasoner: pass --reasoner DIR or random:SEED")
         with sw("pass1"), bb.lora(True):
-            out = bb.model(**bb.hf_inputs(ids1, [image]), output_hidden_states=True, return_dict=True)
-            z = image_states(bb, out.hidden_states[-1][0], ids1[0])
+            out = bb.model(**bb.hf_inputs(ids1, images), output_hidden_states=True, return_dict=True)
+            z = [image_states(bb, out.hidden_states[-1][0], ids1[0], i) for i in range(len(images))]
     ids2 = torch.tensor([plan.pass2_ids])
-    images = [image] * len(plan.pass2_images)
-    n_before = image.n_patches * plan.pass2_images.index(REENCODED) if REENCODED in plan.pass2_images else 0
-    with sw("pass2"), bb.lora(False):
-        if z is None:
-            tokens, logits = _generate(bb, ids2, images, max_new_tokens)
-        else:
-            with bb.hinted(hint_fn(bb, reasoner, z, image, n_before)):
-                tokens, logits = _generate(bb, ids2, images, max_new_tokens)
+    spans = pass2_images(plan, images)
+    hints, n_before = [], 0
+    for im, i, kind in spans:
+        if kind == REENCODED:
+            hints.append((im, z[i], n_before))
+        n_before += im.n_patches
+    with sw("pass2"), bb.lora(False), bb.hinted(hint_fn(bb, reasoner, hints) if hints else None):
+        tokens, logits = _generate(bb, ids2, [im for im, _, _ in spans], max_new_tokens)
     return Result(tokens, bb.decode(tokens), "naive", sw.ms, logits=logits)
 
 
@@ -100,35 +120,40 @@ def forward_full(bb, ids: torch.Tensor, mask: torch.Tensor, grids, image_embeds)
 
 
 def two_pass_loss(bb, reasoner, images, plans: list[Plan], answers: list[list[int]], reduction: str = "mean"):
-    """Training forward of the loop (Algorithm 1): pass 1 with LoRA on, re-encode with the hint through the
-    frozen encoder, pass 2 with LoRA off over prompt + images + answer; cross-entropy on answer tokens only.
-    Returns (loss, stats): stats has n_tokens (answer tokens) and the first sample's mean hint and
-    patch-embedding norms. reduction="sum" gives the summed token loss (for exact gradient accumulation)."""
+    """Training forward of the loop (Algorithm 1): pass 1 with LoRA on, re-encode each image with its hint
+    through the frozen encoder, pass 2 with LoRA off over prompt + images + answer; cross-entropy on answer
+    tokens only. images[b]: sample b's preprocessed image, or its k. Returns (loss, stats): stats has n_tokens
+    (answer tokens) and the first image's mean hint and patch-embedding norms. reduction="sum" gives the summed
+    token loss (for exact gradient accumulation)."""
     pad = bb.tokenizer.pad_token_id or 0
+    rows = [frames(x) for x in images]
+    flat = [im for row in rows for im in row]
     with torch.no_grad():
-        h_v = bb.encode(images)
-    per_image = torch.split(h_v, [im.n_tokens for im in images])
+        h_v = bb.encode(flat)
+    split = list(torch.split(h_v, [im.n_tokens for im in flat]))
+    per_image = [[split.pop(0) for _ in row] for row in rows]
     stats = {}
-    second = list(per_image)
+    second = [list(p) for p in per_image]
     if plans[0].needs_reasoner:
         ids1, m1 = _pad_right([p.pass1_ids for p in plans], pad)
         with bb.lora(True):
-            hidden1 = forward_full(bb, ids1, m1, images, h_v)
-        z = [image_states(bb, hidden1[b], ids1[b]) for b in range(len(plans))]
+            hidden1 = forward_full(bb, ids1, m1, flat, h_v)
         with bb.lora(False):
-            for b, im in enumerate(images):
-                if plans[b].pass2_images[-1] == REENCODED:
-                    second[b] = reencode(bb, reasoner, im, z[b], stats=stats if b == 0 else None)
-    rows = [p.pass2_ids + a for p, a in zip(plans, answers)]
-    ids2, m2 = _pad_right(rows, pad)
+            for b, row in enumerate(rows):
+                for i, im in enumerate(row):
+                    if plans[b].pass2_images[-1] == REENCODED:
+                        z = image_states(bb, hidden1[b], ids1[b], i)
+                        second[b][i] = reencode(bb, reasoner, im, z, stats=stats if b == i == 0 else None)
+    seqs = [p.pass2_ids + a for p, a in zip(plans, answers)]
+    ids2, m2 = _pad_right(seqs, pad)
     labels = torch.full_like(ids2, -100)
     for b, (p, a) in enumerate(zip(plans, answers)):
         labels[b, len(p.pass2_ids):len(p.pass2_ids) + len(a)] = torch.tensor(a)
     parts = {ORIGINAL: per_image, REENCODED: second}
-    embeds = torch.cat([parts[k][b] for b, p in enumerate(plans) for k in p.pass2_images])
-    grids = [im for b, im in enumerate(images) for _ in plans[b].pass2_images]
+    spans = [(b, im, i, kind) for b, p in enumerate(plans) for im, i, kind in pass2_images(p, rows[b])]
+    embeds = torch.cat([parts[kind][b][i] for b, _, i, kind in spans])
     with bb.lora(False):
-        hidden2 = forward_full(bb, ids2, m2, grids, embeds)
+        hidden2 = forward_full(bb, ids2, m2, [im for _, im, _, _ in spans], embeds)
     logits = bb.logits(hidden2[:, :-1]).float()
     loss = torch.nn.functional.cross_entropy(logits.reshape(-1, logits.shape[-1]), labels[:, 1:].reshape(-1),
                                              ignore_index=-100, reduction=reduction)

@@ -1,11 +1,12 @@
-"""The one definition of the two-pass token sequence.
+"""The one definition of the two-pass token sequence, for k >= 1 images per prompt.
 
-pass 1 = the plain model's prompt: the chat template over [image, question] (image_first) or
-         [question, image] (prompt_first), ending with the generation prompt.
-pass 2 = pass 1 + [second image span] + ANSWER_CUE, token for token, so pass 1's KV cache is an exact
-         prefix of pass 2. The second span is filled with the re-encoded image (or, for `duplicate_image`,
-         the original again). `no_original` is the one layout that breaks the prefix: pass 2 is pass 1's
-         tokens with the re-encoded image in the only image span.
+pass 1 = the plain model's prompt: the chat template over [image_1 .. image_k, question] (image_first) or
+         [question, image_1 .. image_k] (prompt_first), ending with the generation prompt.
+pass 2 = pass 1 + [k more image spans] + ANSWER_CUE, token for token, so pass 1's KV cache is an exact prefix of
+         pass 2. The k new spans hold the re-encoded images, in order (or, for `duplicate_image`, the k originals
+         again). `no_original` is the one layout that breaks the prefix: pass 2 is pass 1's tokens with the k
+         re-encoded images in its k image spans.
+Each image i is re-encoded with the hint from z_i, the LLM's last-layer states at pass 1's span i.
 """
 
 from __future__ import annotations
@@ -25,7 +26,7 @@ ORIGINAL, REENCODED = "original", "reencoded"
 class Plan:
     pass1_ids: list[int]
     pass2_ids: list[int] | None  # None for the baseline (one pass)
-    pass2_images: list[str]  # what fills each image span of pass 2, in order
+    pass2_images: list[str]  # what fills each image span of pass 2, in order (k or 2k entries)
     needs_reasoner: bool
     prefix_reuse: bool  # pass2_ids[:len(pass1_ids)] == pass1_ids and pass 1's images are unchanged
 
@@ -45,29 +46,35 @@ def expand_images(text: str, placeholder: str, image_span, images) -> str:
     return out
 
 
-def build_plan(bb, prompt: str, image, order: str = "image_first", ablation: str | None = None,
+def build_plan(bb, prompt: str, images, order: str = "image_first", ablation: str | None = None,
                baseline: bool = False) -> Plan:
     """`bb` is the text side of a model: chat_prompt, placeholder, image_span, encode_text and max_positions
-    (the torch Backbone, or the deploy runtime's tokenizer-only Text). `image` needs only `.n_tokens`."""
+    (the torch Backbone, or the deploy runtime's tokenizer-only Text). `images`: one image or a list of k, each
+    needing only `.n_tokens`."""
+    images = list(images) if isinstance(images, (list, tuple)) else [images]
+    if not images:
+        raise EdgevrError("a prompt needs at least one image")
     if not prompt or not prompt.strip():
         raise EdgevrError("the prompt is empty")
     if order not in ORDERS:
         raise EdgevrError(f"unknown order {order!r}; use one of {', '.join(ORDERS)}")
     if ablation is not None and ablation not in ABLATIONS:
         raise EdgevrError(f"unknown ablation {ablation!r}; use one of {', '.join(ABLATIONS)}")
-    content = [{"type": "image"}, {"type": "text", "text": prompt}]
-    if order == "prompt_first":
-        content.reverse()
-    pass1 = bb.encode_text(expand_images(bb.chat_prompt(content), bb.placeholder, bb.image_span, [image]))
+    content = [{"type": "image"} for _ in images]
+    text = {"type": "text", "text": prompt}
+    content = content + [text] if order == "image_first" else [text] + content
+    pass1 = bb.encode_text(expand_images(bb.chat_prompt(content), bb.placeholder, bb.image_span, images))
+    suffix = bb.encode_text("".join(bb.image_span(im.n_tokens) for im in images) + ANSWER_CUE)
     limit = bb.max_positions
-    if limit is not None and 2 * len(pass1) > limit:
-        raise EdgevrError(f"the prompt is too long: {len(pass1)} tokens with the image, the model's context "
-                          f"is {limit} and the loop needs room for a second image")
+    if limit is not None and len(pass1) + len(suffix) > limit:
+        what = "the image" if len(images) == 1 else f"{len(images)} images"
+        raise EdgevrError(f"the prompt is too long: {len(pass1)} tokens with {what}, the model's context is "
+                          f"{limit} and the loop needs room for {len(suffix)} more (the re-encoded images)")
     if baseline:
         return Plan(pass1, None, [], needs_reasoner=False, prefix_reuse=True)
+    k = len(images)
     if ablation == "no_original":
-        return Plan(pass1, list(pass1), [REENCODED], needs_reasoner=True, prefix_reuse=False)
-    suffix = bb.encode_text(bb.image_span(image.n_tokens) + ANSWER_CUE)
+        return Plan(pass1, list(pass1), [REENCODED] * k, needs_reasoner=True, prefix_reuse=False)
     second = ORIGINAL if ablation == "duplicate_image" else REENCODED
-    return Plan(pass1, pass1 + suffix, [ORIGINAL, second], needs_reasoner=second == REENCODED,
+    return Plan(pass1, pass1 + suffix, [ORIGINAL] * k + [second] * k, needs_reasoner=second == REENCODED,
                 prefix_reuse=True)

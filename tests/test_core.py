@@ -91,7 +91,7 @@ def test_pass2_starts_with_pass1_ids_and_positions(name, order):
     ids1, ids2 = np.array([plan.pass1_ids]), np.array([plan.pass2_ids])
     pos1, pos2 = bb.positions(ids1, np.ones_like(ids1), [img]), bb.positions(ids2, np.ones_like(ids2), [img, img])
     assert np.array_equal(pos2[..., :ids1.shape[1]], pos1)
-    assert np.array_equal(layout(Engine(bb).backend, [img], [plan], pass2=True).positions, pos2)
+    assert np.array_equal(layout(Engine(bb).backend, [[img]], [plan], pass2=True).positions, pos2)
     # pass 1 is exactly the plain model's prompt
     base = prepare(bb, random_image(4), "Which person wants help?", order, None, True)[1]
     assert base.pass1_ids == plan.pass1_ids and base.pass2_ids is None

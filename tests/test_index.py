@@ -89,7 +89,8 @@ def test_pass2_positions_start_with_pass1s(name, order):
     bb = tiny_backbone(name)
     be = TorchBackend(bb)
     imgs, plans = _plans(bb, [(120, 90), (90, 60)], order)
-    one, two = layout(be, imgs, plans, pass2=False), layout(be, imgs, plans, pass2=True)
+    rows = [[im] for im in imgs]
+    one, two = layout(be, rows, plans, pass2=False), layout(be, rows, plans, pass2=True)
     assert np.array_equal(two.ids[:, :two.L1], one.ids) and np.array_equal(two.positions[..., :two.L1], one.positions)
 
 

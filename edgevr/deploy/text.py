@@ -63,6 +63,8 @@ class Text:
     def placeholder(self) -> str:
         return self.seq["placeholder"]
 
-    def plan(self, prompt: str, n_tokens: int, order: str = "image_first", ablation: str | None = None,
+    def plan(self, prompt: str, n_tokens, order: str = "image_first", ablation: str | None = None,
              baseline: bool = False) -> Plan:
-        return build_plan(self, prompt, SimpleNamespace(n_tokens=n_tokens), order, ablation, baseline)
+        """n_tokens: one image's token count, or a list of k."""
+        counts = n_tokens if isinstance(n_tokens, (list, tuple)) else [n_tokens]
+        return build_plan(self, prompt, [SimpleNamespace(n_tokens=n) for n in counts], order, ablation, baseline)

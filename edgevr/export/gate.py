@@ -57,9 +57,9 @@ def validate(bb, reasoner, root: Path, cfg: ExportConfig, fixtures=FIXTURES) -> 
             e_rel = _rel(ob.encode([px])[0], h_ref[0].numpy())
             r_rel = 0.0
             if reasoner is not None:
-                seq = layout(tb, [im], [eng.driver.plan(im, prompt, baseline=True)], pass2=False)
+                seq = layout(tb, [[im]], [eng.driver.plan([im], prompt, baseline=True)], pass2=False)
                 hidden, _, _ = tb.prefill(seq, 0, seq.L1, tb.cat(h_ref), None)
-                z = eng.driver._z(hidden, seq, 0, 0)
+                z = eng.driver._z(hidden, seq, 0, 0, 1)[0]
                 r_rel = _rel(ob.reencode(px, z.numpy()), tb.reencode(im, z).numpy())
         rep["cases"].append(dict(size=list(size), torch_tokens=ref.tokens, onnx_tokens=free.tokens,
                                  max_dlogits=_worst(*dl), max_rel_dlogits=_worst(*rl), agreement=agree,
