@@ -127,6 +127,7 @@ def add_parser(sub) -> None:
     p.add_argument("--reasoner", default="random:0")
     p.add_argument("--image-size", default="640x360")
     p.add_argument("--batch-size", type=int, default=1)
+    p.add_argument("--images", type=int, default=1, help="images per prompt (frames of one scene, in order)")
     p.add_argument("--dtype", default="fp32", choices=DTYPES)
     p.add_argument("--device", default="cpu", choices=["cpu", "cuda"])
     p.add_argument("--warmup", type=int, default=1, help="warm-up calls per mode before the rounds")
@@ -197,7 +198,10 @@ def cmd_bench(args) -> int:
     reference = args.reference or ("baseline" if "baseline" in modes else modes[0])
     if args.warmup < 0 or args.min_rounds < 1 or args.max_rounds < args.min_rounds or args.max_seconds <= 0:
         raise EdgevrError("--warmup >= 0, 1 <= --min-rounds <= --max-rounds and --max-seconds > 0, please")
+    if args.images < 1 or args.batch_size < 1:
+        raise EdgevrError("--images and --batch-size must be >= 1")
     cfg = BenchConfig(model=args.model, modes=modes, reasoner=args.reasoner, image_size=_size(args.image_size),
+                      images=args.images,
                       batch_size=args.batch_size, dtype=args.dtype, device=args.device, warmup=args.warmup,
                       reps=_reps(args.reps), min_rounds=args.min_rounds, max_rounds=args.max_rounds,
                       target=args.target / 100, max_seconds=args.max_seconds, reference=reference,

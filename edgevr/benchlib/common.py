@@ -42,6 +42,7 @@ class BenchConfig:
     threads: int = 0  # torch / onnxruntime intra-op threads (0: the library's default)
     flops: bool = True
     hf_generate: bool = True
+    images: int = 1  # images per prompt
 
 
 def frames(n: int, size: tuple, seed: int = 0):
@@ -49,3 +50,9 @@ def frames(n: int, size: tuple, seed: int = 0):
     from edgevr.synth import generate
 
     return [s.image for s in generate(n, seed=seed, size=size)]
+
+
+def samples(batch: int, images: int, size: tuple, seed: int = 0) -> list:
+    """batch samples: a frame each, or (images > 1) a list of that many frames each."""
+    f = frames(batch * images, size, seed)
+    return f if images == 1 else [f[b * images:(b + 1) * images] for b in range(batch)]

@@ -17,7 +17,7 @@ from __future__ import annotations
 import sys
 import time
 
-from edgevr.benchlib.common import PROMPT, frames
+from edgevr.benchlib.common import PROMPT, samples
 from edgevr.errors import EdgevrError
 
 _SDPA_CPU_REGISTERED = False
@@ -189,7 +189,8 @@ def _rss_mb() -> float | None:
 
 
 def count_flops_shapes(name: str, modes: list[str], image_size: tuple, max_new_tokens: int, tau: float,
-                       reasoner: str = "random:0", batch_size: int = 1, progress: bool = False) -> dict:
+                       reasoner: str = "random:0", batch_size: int = 1, progress: bool = False,
+                       images: int = 1) -> dict:
     """FLOPs per call of each mode at a preset's full shapes (see the module docstring), by mode."""
     from edgevr.reasoner import resolve_reasoner
     from edgevr.runtime import Engine
@@ -205,7 +206,7 @@ def count_flops_shapes(name: str, modes: list[str], image_size: tuple, max_new_t
                        layers=sum(len(lst) for lst in _module_lists(bb.model)))
     say(f"built {name} with its layers on the meta device ({real_param_bytes(bb.model) / 2**20:.0f} MB of real "
         f"weights besides the reasoner)")
-    imgs, out = frames(batch_size, image_size), {}
+    imgs, out = samples(batch_size, images, image_size), {}
     for i, m in enumerate(modes, 1):
         out[m] = count_flops(eng, imgs, [PROMPT] * batch_size, m, tau, max_new_tokens)
         say(f"[{i}/{len(modes)}] {m}: {out[m] / 1e12 / batch_size:.3f} TFLOPs/sample")
@@ -234,7 +235,7 @@ def flops_report(cfg, command: str) -> dict:
         r = VisualReasoner(ReasonerConfig(kind, tc.hidden_size, vc.hidden_size, ADAPTERS[kind].slots))
     t = time.perf_counter()
     flops = count_flops_shapes(cfg.model, cfg.modes, cfg.image_size, cfg.max_new_tokens, cfg.tau, cfg.reasoner,
-                               batch_size=cfg.batch_size, progress=True)
+                               batch_size=cfg.batch_size, progress=True, images=cfg.images)
     from dataclasses import asdict
 
     report = dict(schema_version=SCHEMA_VERSION, kind="flops", model=cfg.model, command=command,

@@ -8,7 +8,7 @@ from dataclasses import asdict
 
 from edgevr.benchlib import measure, memory, noise
 from edgevr.benchlib import trace as tracing
-from edgevr.benchlib.common import PAPER_TABLE3, PROMPT, SCHEMA_VERSION, frames
+from edgevr.benchlib.common import PAPER_TABLE3, PROMPT, SCHEMA_VERSION, samples
 from edgevr.benchlib.env import fingerprint, machine_info, software
 from edgevr.errors import EdgevrError
 
@@ -26,7 +26,7 @@ def hf_generate(eng, images, prompts, mode=None, tau=None, max_new_tokens=8):
 
 def make_runners(cfg, modes: list[str]):
     """{mode: zero-argument call} for the configured backend, and (engine, params)."""
-    images = frames(cfg.batch_size, cfg.image_size)
+    images = samples(cfg.batch_size, cfg.images, cfg.image_size)
     prompts = [PROMPT] * cfg.batch_size
     kw = dict(tau=cfg.tau, max_new_tokens=cfg.max_new_tokens)
     if cfg.backend == "onnx":
