@@ -242,8 +242,31 @@ def test_mementos_without_judge_reports_overlap_only(tmp_path):
     assert 0.0 < s["mean_overlap"] < 1.0
 
 
+def test_mementos_frames_multi_feeds_each_items_frames_as_one_k_image_prompt(cli, tmp_path):
+    from edgevr.datasets import load_image
+    from edgevr.eval.mementos import MULTI_PROMPT, subsample
+    from edgevr.runtime import Engine
+
+    out = tmp_path / "r"
+    assert cli(MEMENTOS + ["--frames", "multi", "--max-frames", "3", "--max-new-tokens", "4", "--out", str(out)]) == 0
+    recs = records(out)
+    assert len(recs) == 2
+    eng = Engine.load("tiny-qwen2.5-vl")
+    for rec in recs:
+        paths = subsample(rec["images"], 3)
+        assert len(paths) == min(3, len(rec["images"])) and rec["prompt"] == MULTI_PROMPT.format(n=len(paths))
+        assert rec["raw"] == eng.answer([load_image(p) for p in paths], rec["prompt"], max_new_tokens=4).answer
+
+
+def test_subsample_keeps_first_and_last_evenly():
+    from edgevr.eval.mementos import subsample
+
+    assert subsample(list(range(10)), 4) == [0, 3, 6, 9] and subsample([1, 2], 5) == [1, 2]
+    assert subsample(list(range(7)), 1) == [6] and subsample(list(range(7)), None) == list(range(7))
+
+
 def test_unsupported_choices_are_clear_errors(cli, tmp_path, capsys):
-    assert cli(MEMENTOS + ["--frames", "multi", "--out", str(tmp_path / "a")]) == 2
+    assert cli(MEMENTOS + ["--max-frames", "2", "--out", str(tmp_path / "a")]) == 2
     assert "--frames multi" in capsys.readouterr().err
     assert cli(MEMENTOS + ["--judge-model", "tiny-gemma3", "--judge-url", "http://x", "--out", str(tmp_path)]) == 2
     assert "one judge" in capsys.readouterr().err

@@ -28,7 +28,10 @@ class EvalConfig(ModelArgs):  # model, reasoner, order, ablation, dtype, quant, 
     skip_bad: bool = field(default=False, metadata=arg("skip and count bad rows instead of stopping"))
     max_new_tokens: int = 32
     # mementos
-    frames: str = field(default="grid", metadata=arg("mementos: how frames are shown", choices=("grid", "multi")))
+    frames: str = field(default="grid", metadata=arg(
+        "mementos: the frames composed into one grid image, or given as one k-image prompt", choices=("grid", "multi")))
+    max_frames: int | None = field(default=None, metadata=arg(
+        "mementos --frames multi: at most N frames per item, subsampled evenly (first and last kept)"))
     judge_model: str | None = field(default=None, metadata=arg("mementos: a preset or checkpoint run as the judge"))
     judge_url: str | None = field(default=None, metadata=arg(
         "mementos: an OpenAI-compatible server (API key from $EDGEVR_JUDGE_API_KEY)"))

@@ -18,6 +18,16 @@ from edgevr.judge import OVERLAP_METRIC, HttpJudge, LocalJudge, build_judge_prom
 
 PROMPT = ("These are {n} frames from a robot's camera, in order from left to right and top to bottom. "
           "Describe what happens in the sequence.")
+MULTI_PROMPT = "These are {n} frames from a robot's camera, in order. Describe what happens in the sequence."
+
+
+def subsample(items: list, n: int | None) -> list:
+    """At most n of items, evenly spaced, the first and the last kept."""
+    if n is None or len(items) <= n:
+        return list(items)
+    if n == 1:
+        return [items[-1]]
+    return [items[round(i * (len(items) - 1) / (n - 1))] for i in range(n)]
 
 
 def compose_grid(frames, gap: int = 4):
@@ -57,8 +67,8 @@ class Mementos:
     size = (320, 240)
 
     def check(self, cfg: EvalConfig) -> None:
-        if cfg.frames == "multi":
-            raise EdgevrError("--frames multi: the runtime takes one image per prompt today; use --frames grid")
+        if cfg.max_frames is not None and (cfg.frames != "multi" or cfg.max_frames < 1):
+            raise EdgevrError("--max-frames N (N >= 1) goes with --frames multi")
         if cfg.judge_model and cfg.judge_url:
             raise EdgevrError("pass one judge: --judge-model or --judge-url")
 
@@ -77,9 +87,15 @@ class Mementos:
 
     def run(self, ctx: Context, item: Item) -> dict:
         r = item.data
-        grid = compose_grid([sample_image(p, r.source_line) for p in r.image_paths])
-        prompt = PROMPT.format(n=len(r.image_paths))
-        res, ms = timed_answer(ctx, grid, prompt)
+        if ctx.cfg.frames == "multi":
+            if len(r.image_paths) < 2:
+                raise EdgevrError(f"line {r.source_line}: --frames multi needs a sequence, this row has one frame")
+            paths = subsample(r.image_paths, ctx.cfg.max_frames)
+            image, prompt = [sample_image(p, r.source_line) for p in paths], MULTI_PROMPT.format(n=len(paths))
+        else:
+            image = compose_grid([sample_image(p, r.source_line) for p in r.image_paths])
+            prompt = PROMPT.format(n=len(r.image_paths))
+        res, ms = timed_answer(ctx, image, prompt)
         rec = {"id": item.id, "source": r.source_line, "images": [str(p) for p in r.image_paths], "prompt": prompt,
                "raw": res.answer, "label": r.description, "overlap": overlap_score(res.answer, r.description),
                "judge_reply": None, "judge_score": None, **result_fields(res, ms)}
