@@ -33,10 +33,15 @@ from edgevr.synth import format_mcq
 
 @dataclass
 class TrainRecord:
-    image_path: Path
+    image_path: Path  # the first (or only) image
     prompt: str
     answer: str
     source_line: str  # "path:line"
+    frames: list | None = None  # a row's `images: [...]`: all k images of one prompt, in order
+
+    @property
+    def image_paths(self) -> list[Path]:
+        return list(self.frames) if self.frames else [self.image_path]
 
 
 @dataclass
@@ -139,6 +144,19 @@ def _image(root: Path, value) -> Path:
     return p
 
 
+def _images(root: Path, row: dict) -> tuple[Path, list | None]:
+    """A row's `image` (one path) or `images` (a list of k paths, one prompt): (first, all or None)."""
+    value = row.get("images")
+    if value is None:
+        return _image(root, row.get("image")), None
+    if "image" in row:
+        raise BadRow("give 'image' or 'images', not both")
+    if not isinstance(value, list) or not value:
+        raise BadRow("'images' must be a non-empty list of paths")
+    paths = [_image(root, v) for v in value]
+    return paths[0], (paths if len(paths) > 1 else None)
+
+
 def _options(row: dict, n: int | None = 4) -> tuple[list[str], int]:
     options = row.get("options")
     if not isinstance(options, list) or not all(isinstance(o, str) and o.strip() for o in options):
@@ -171,13 +189,15 @@ def read_train(path, image_root=None, skip_bad: bool = False) -> Loaded:
         if fmt == "intentions":
             options, answer = _options(row, n=None)
             question = _text(row, "question")
-            return TrainRecord(_image(path.parent, row.get("image")), format_mcq(question, options),
-                               f"{chr(65 + answer)}) {options[answer]}", where)
+            first, frames = _images(path.parent, row)
+            return TrainRecord(first, format_mcq(question, options), f"{chr(65 + answer)}) {options[answer]}", where,
+                               frames)
         question = _text(row, "question")
+        first, frames = _images(root, row)
         if fmt == "visual_cot":
             target = _text(row, "full_answer", required=False) or _text(row, "answer")
-            return TrainRecord(_image(root, row.get("image")), question, target, where)
-        return TrainRecord(_image(root, row.get("image")), question, _text(row, "answer"), where)
+            return TrainRecord(first, question, target, where, frames)
+        return TrainRecord(first, question, _text(row, "answer"), where, frames)
 
     return _read(path, parse, skip_bad, fmt)
 

@@ -1,6 +1,7 @@
 """The trainer (edgevr train / sweep / merge) on the tiny Qwen preset and 112x84 frames."""
 
 import json
+import math
 import os
 import re
 import signal
@@ -284,3 +285,18 @@ def test_sweep_script_runs_on_the_tiny_preset(data, tmp_path):
     res = json.loads((tmp_path / "sweep" / "sweep.json").read_text())
     assert len(res["runs"]) == 2 and res["runs"][0]["lr"] == pytest.approx(1e-5)
     assert (tmp_path / "sweep" / "merged" / "lora").is_dir()  # sweep.json trains stage 2
+
+
+def test_rows_with_several_images_train_over_k_spans(data, tmp_path):
+    rows = [{"images": [f"images/{i}.png", f"images/{i + 1}.png"], "question": "who moved?", "answer": ANSWERS[i]}
+            for i in range(0, 6, 2)]
+    (data / "multi.jsonl").write_text("".join(json.dumps(r) + "\n" for r in rows))
+    loaded = read_train(data / "multi.jsonl")
+    assert [len(r.image_paths) for r in loaded] == [2, 2, 2]
+    train(cfg(data, tmp_path, data=str(data / "multi.jsonl"), steps=12, seed=1))
+    seq = losses(tmp_path)
+    assert len(seq) == 12 and all(math.isfinite(x) for x in seq) and seq[-1] < seq[0]
+    bad = data / "both.jsonl"
+    bad.write_text(json.dumps(dict(rows[0], image="images/0.png")) + "\n")
+    with pytest.raises(EdgevrError, match="'image' or 'images'"):
+        read_train(bad)

@@ -29,8 +29,10 @@ def resolve_data(cfg: TrainConfig, d: Dist) -> tuple[list[str], str | None]:
 
 
 def baseline_plan(plan: Plan) -> Plan:
-    """The plain model as a Plan two_pass_loss understands: 'pass 2' is pass 1 with the original image."""
-    return Plan(plan.pass1_ids, list(plan.pass1_ids), [ORIGINAL], needs_reasoner=False, prefix_reuse=True)
+    """The plain model as a Plan two_pass_loss understands: 'pass 2' is pass 1 with the original image(s)."""
+    k = len(plan.pass2_images) // 2 if plan.prefix_reuse else len(plan.pass2_images)
+    return Plan(plan.pass1_ids, list(plan.pass1_ids), [ORIGINAL] * max(k, 1), needs_reasoner=False,
+                prefix_reuse=True)
 
 
 class Examples:
@@ -54,12 +56,16 @@ class Examples:
             from edgevr.datasets import load_image, resize_to_height
 
             r = self.records[i]
-            img = load_image(r.image_path)
-            if self.cfg.image_height:
-                img = resize_to_height(img, self.cfg.image_height)
-            x = self.bb.preprocess(img)
-            x.tensors = {k: v.to(self.device) for k, v in x.tensors.items()}
-            plan = build_plan(self.bb, r.prompt, x, order=self.cfg.order)
+            xs = []
+            for path in r.image_paths:
+                img = load_image(path)
+                if self.cfg.image_height:
+                    img = resize_to_height(img, self.cfg.image_height)
+                x = self.bb.preprocess(img)
+                x.tensors = {k: v.to(self.device) for k, v in x.tensors.items()}
+                xs.append(x)
+            x = xs[0] if len(xs) == 1 else xs
+            plan = build_plan(self.bb, r.prompt, xs, order=self.cfg.order)
             if len(self._cache) >= self.cache_size:
                 self._cache.pop(next(iter(self._cache)))
             self._cache[i] = (x, plan)
