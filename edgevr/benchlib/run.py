@@ -68,7 +68,14 @@ def run_bench(cfg, command: str = "", trace_path: str | None = None, progress: b
 
 
 def _run_bench(cfg, command: str, trace_path: str | None, progress: bool) -> dict:
+    import sys
+
+    from edgevr.hw import bf16_note
+
     t_start = time.perf_counter()
+    note = bf16_note(cfg.device, cfg.dtype) if cfg.backend == "torch" else None
+    if note:
+        print(f"edgevr bench: {note}", file=sys.stderr)
     modes = list(cfg.modes)
     if cfg.backend == "torch" and cfg.hf_generate and "baseline" in modes:
         modes.append("hf_generate")  # transformers' generate on the same plain prompt, interleaved too
@@ -105,7 +112,8 @@ def _run_bench(cfg, command: str, trace_path: str | None, progress: bool) -> dic
                                    stopped_by=run["stopped_by"], seconds=run["seconds"], order=modes,
                                    reference=cfg.reference if cfg.reference in modes else modes[0],
                                    interval="95 % percentile bootstrap over rounds of the median per-round ratio"),
-                  noise=dict(verdict, before=before, during=during, after=after), ratios=ratios, modes={})
+                  noise=dict(verdict, before=before, during=during, after=after), ratios=ratios, modes={},
+                  notes=[note] if note else [])
     for m in modes:
         s = measure.mode_summary(run["reps"][m], cfg.batch_size)
         if m == "hf_generate":

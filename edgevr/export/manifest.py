@@ -63,4 +63,5 @@ def manifest(bb, reasoner, cfg: ExportConfig, sizes: dict) -> dict:
                 opset=cfg.opset if cfg.exporter == "torchscript" else max(cfg.opset, 18), exporter=cfg.exporter,
                 quantization=dict(llm=cfg.quant, vision=cfg.vision_quant, int4_block=cfg.int4_block,
                                   symmetric=cfg.int4_sym, hqq=cfg.hqq, int8_method=cfg.int8_method,
+                                  int8_weight_type=cfg.int8_weight_type,
                                   accuracy_level=cfg.accuracy_level, bytes=sizes))
