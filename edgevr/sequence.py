@@ -46,10 +46,39 @@ def expand_images(text: str, placeholder: str, image_span, images) -> str:
     return out
 
 
+_SENTINEL = "\ue000edgevr-user-text\ue001"  # private-use code points: never in a template or a user's text
+
+
+def _prompt_ids(bb, prompt: str, images: list, order: str) -> list[int]:
+    """The chat template over the images and the question, tokenized so that the user's text stays text: a
+    special token written in the question (`<|image_pad|>`, `<|im_end|>`, `<end_of_turn>`, ...) is tokenized
+    as its characters, never as a control token. The text's place in the rendered template is found with a
+    sentinel; the template's own transformation of the text (e.g. Gemma's `trim`) is kept."""
+    if _SENTINEL in prompt:
+        raise EdgevrError("the prompt contains a reserved character (U+E000)")
+
+    def render(text: str) -> str:
+        content = [{"type": "image"} for _ in images]
+        part = {"type": "text", "text": text}
+        return bb.chat_prompt(content + [part] if order == "image_first" else [part] + content)
+
+    marked, real = render(_SENTINEL), render(prompt)
+    if marked.count(_SENTINEL) != 1:
+        raise EdgevrError("the chat template does not place the question exactly once")
+    head, tail = marked.split(_SENTINEL)
+    if not (real.startswith(head) and real.endswith(tail)) or len(real) < len(head) + len(tail):
+        raise EdgevrError("the chat template changes around the question; cannot tokenize it safely")
+    text = real[len(head):len(real) - len(tail)]
+    n_head = head.count(bb.placeholder)
+    head = expand_images(head, bb.placeholder, bb.image_span, images[:n_head])
+    tail = expand_images(tail, bb.placeholder, bb.image_span, images[n_head:])
+    return bb.encode_text(head) + bb.encode_user_text(text) + bb.encode_text(tail)
+
+
 def build_plan(bb, prompt: str, images, order: str = "image_first", ablation: str | None = None,
                baseline: bool = False) -> Plan:
-    """`bb` is the text side of a model: chat_prompt, placeholder, image_span, encode_text and max_positions
-    (the torch Backbone, or the deploy runtime's tokenizer-only Text). `images`: one image or a list of k, each
+    """`bb` is the text side of a model: chat_prompt, placeholder, image_span, encode_text, encode_user_text
+    (special tokens as plain text) and max_positions (the torch Backbone, or the deploy runtime's Text). `images`: one image or a list of k, each
     needing only `.n_tokens`."""
     images = list(images) if isinstance(images, (list, tuple)) else [images]
     if not images:
@@ -60,10 +89,7 @@ def build_plan(bb, prompt: str, images, order: str = "image_first", ablation: st
         raise EdgevrError(f"unknown order {order!r}; use one of {', '.join(ORDERS)}")
     if ablation is not None and ablation not in ABLATIONS:
         raise EdgevrError(f"unknown ablation {ablation!r}; use one of {', '.join(ABLATIONS)}")
-    content = [{"type": "image"} for _ in images]
-    text = {"type": "text", "text": prompt}
-    content = content + [text] if order == "image_first" else [text] + content
-    pass1 = bb.encode_text(expand_images(bb.chat_prompt(content), bb.placeholder, bb.image_span, images))
+    pass1 = _prompt_ids(bb, prompt, images, order)
     suffix = bb.encode_text("".join(bb.image_span(im.n_tokens) for im in images) + ANSWER_CUE)
     limit = bb.max_positions
     if limit is not None and len(pass1) + len(suffix) > limit:

@@ -34,11 +34,16 @@ class Text:
 
     def __init__(self, tokenizer_json: str, template: str, seq: dict):
         self.tok = Tokenizer.from_str(tokenizer_json)
+        self.user_tok = Tokenizer.from_str(tokenizer_json)
+        self.user_tok.encode_special_tokens = True  # a user's text: special tokens stay characters
         self.template = compile_template(template)
         self.seq = seq
 
     def encode(self, text: str) -> list[int]:
         return self.tok.encode(text, add_special_tokens=False).ids
+
+    def encode_user_text(self, text: str) -> list[int]:
+        return self.user_tok.encode(text, add_special_tokens=False).ids
 
     def decode(self, ids: list[int]) -> str:
         return self.tok.decode(ids, skip_special_tokens=True).strip()

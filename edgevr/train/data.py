@@ -41,7 +41,7 @@ class Examples:
     def __init__(self, bb, records, cfg: TrainConfig, device=torch.device("cpu"), cache: int = 4096):
         self.bb, self.records, self.cfg, self.device, self.cache_size = bb, records, cfg, device, cache
         eos = bb.tokenizer.eos_token_id
-        self.answers = [bb.encode_text(r.answer)[:cfg.max_answer_tokens] + ([eos] if eos is not None else [])
+        self.answers = [bb.encode_user_text(r.answer)[:cfg.max_answer_tokens] + ([eos] if eos is not None else [])
                         for r in records]
         self._cache: dict[int, tuple] = {}
 
