@@ -125,8 +125,8 @@ def main() -> None:
     out = dict(command="python " + " ".join(sys.argv), model=args.model, size=args.size, mode=args.mode,
                max_new_tokens=args.max_new_tokens, machine=dict(platform=platform.platform(),
                                                                cpus=os.cpu_count(), loadavg_start=os.getloadavg()),
-               note="2-core CPU shared with other engineers' test runs while measuring; server and clients in one "
-                    "process; latencies vary run to run")
+               note="server and clients in one process; the load averages say how busy the machine was; "
+                    "latencies vary run to run")
     t_load = time.perf_counter()
     rss0 = rss_mb()
     base = Session.load(args.model, max_batch=1, max_queue=4)
