@@ -185,7 +185,11 @@ def run(args) -> int:
             event = node.next()
             if event is None:
                 break
-            events, stop = [event, *node.drain()], False
+            try:
+                queued = node.drain()
+            except RuntimeError:  # dora: "Could not drain events. Channel is closed" once the inputs are done
+                queued = None
+            events, stop = [event, *(queued or [])], queued is None
             for ev in events:  # everything that queued while we were answering: only the newest frame survives
                 if ev["type"] == "INPUT":
                     fn.on_input(ev["id"], ev["value"], ev.get("metadata") or {})

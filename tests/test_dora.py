@@ -87,10 +87,7 @@ def test_dora_run_the_example_dataflow(tmp_path):
     assert r.returncode == 0, out[:3000] + "\n...\n" + out[-1500:]
     rows = [json.loads(x) for x in (tmp_path / "answers.jsonl").read_text().splitlines()]
     assert rows and rows[-1]["image_id"] == "frame_004.png"  # the newest frame is always answered
-    # every frame was answered or dropped (the node's own accounting is exact: test_only_the_newest_frame_is_answered);
-    # one CI run under load accounted for 4 of 5 frames end to end (cause not found; a frame lost before the node
-    # received it is the suspicion), so one frame of slack here
-    assert len(imgs) - 1 <= len(rows) + rows[-1]["dropped_frames"] <= len(imgs)
+    assert len(rows) + rows[-1]["dropped_frames"] == len(imgs)  # every other frame was answered or dropped
     eng = Engine.load("tiny-qwen2.5-vl")
     for row in rows:
         i = int(row["image_id"][6:9])
