@@ -137,8 +137,9 @@ class ModelArgs:
     """The model and the loop's layout. Keyword-only, so a config inheriting it keeps its own positional fields."""
 
     model: str = field(default="tiny-qwen2.5-vl", metadata=arg("a preset name or a local checkpoint directory"))
-    reasoner: str = field(default="random:0", metadata=arg(
-        "a trained reasoner directory, random:SEED (seeded, non-zero hint), init, or none"))
+    reasoner: str = field(default="auto", metadata=arg(
+        "a trained reasoner directory, random:SEED (seeded, non-zero hint), init, none, or auto (random:0 for a "
+        "random preset; a checkpoint needs an explicit choice)"))
     order: str = field(default="image_first", metadata=arg(choices=ORDERS))
     ablation: str | None = field(default=None, metadata=arg(choices=ABLATIONS))
     dtype: str = field(default="fp32", metadata=arg(choices=DTYPES))

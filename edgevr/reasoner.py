@@ -228,7 +228,8 @@ MAX_SEED = (1 << 64) - 1  # torch.Generator.manual_seed's range
 
 def resolve_reasoner(spec: str | None, bb, no_mlp: bool | None = None,
                      order: str | None = None) -> VisualReasoner | None:
-    """'random:SEED', 'init' (untrained), a directory, or None. A directory's lora/ adapter, if any, is checked
+    """'auto' (random:0 for a preset, an error for a checkpoint), 'random:SEED', 'init' (untrained), a directory,
+    or None. A directory's lora/ adapter, if any, is checked
     (presets.check_adapter_dir) and loaded into bb (bb.add_lora), so the engine runs pass 1 with it and pass 2
     without.
     no_mlp: whether the no_mlp ablation is on (None: don't check). A directory's reasoner must agree: one
@@ -237,6 +238,13 @@ def resolve_reasoner(spec: str | None, bb, no_mlp: bool | None = None,
     Everything is checked before bb is changed."""
     from edgevr.sequence import ORDERS
 
+    if spec == "auto":  # the default: a seeded random reasoner for a random preset, never for real weights
+        from edgevr.presets import PRESETS
+
+        if bb.name not in PRESETS:
+            raise EdgevrError(f"model {bb.name} is a checkpoint: pass --reasoner DIR (a trained reasoner), or say "
+                              f"--reasoner random:SEED, init or none explicitly")
+        spec = "random:0"
     if order is not None and order not in ORDERS:
         raise EdgevrError(f"unknown order {order!r}; use one of {', '.join(ORDERS)}")
     if spec is None or spec == "none":

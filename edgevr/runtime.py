@@ -113,7 +113,7 @@ class Engine:
         return self.driver.frame_cache
 
     @classmethod
-    def load(cls, model: str, reasoner: str | None = "random:0", dtype: str = "fp32", order="image_first",
+    def load(cls, model: str, reasoner: str | None = "auto", dtype: str = "fp32", order="image_first",
              ablation=None, quant: str = "none", seed: int = 0, device: str = "cpu",
              frame_cache: FrameCache | None = None) -> "Engine":
         from edgevr.backbones import load_backbone

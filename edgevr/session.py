@@ -220,7 +220,7 @@ class Session:
         self.ready = True
 
     @classmethod
-    def load(cls, model: str = "tiny-qwen2.5-vl", reasoner: str | None = "random:0", backend: str = "torch",
+    def load(cls, model: str = "tiny-qwen2.5-vl", reasoner: str | None = "auto", backend: str = "torch",
              artifact: str | None = None, dtype: str = "fp32", order: str = "image_first", ablation: str | None = None,
              quant: str = "none", seed: int = 0, device: str = "cpu", cache_mb: float = 0, max_batch: int = 1,
              batch_wait_ms: float = 5.0, max_queue: int = 64, warmup: bool = True, threads: int = 0) -> "Session":

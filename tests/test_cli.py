@@ -108,7 +108,7 @@ def test_real_checkpoint_dir_round_trip(capsys, tmp_path, frame):
     model, tok, _, _ = load_preset("tiny-qwen2.5-vl")
     model.save_pretrained(tmp_path / "ck")
     tok.save_pretrained(tmp_path / "ck")
-    args = ["--image", str(frame), "--prompt", "Q?", "--max-new-tokens", "3", "--json"]
+    args = ["--image", str(frame), "--prompt", "Q?", "--max-new-tokens", "3", "--json", "--reasoner", "random:0"]
     code, out, err = run(capsys, "--model", str(tmp_path / "ck"), *args)
     assert code == 0, err
     code2, out2, _ = run(capsys, "--model", "tiny-qwen2.5-vl", *args)

@@ -291,8 +291,14 @@ def test_a_bad_checkpoint_dir_is_refused(capsys, tmp_path, checkpoint, frame, br
 
 def test_the_intact_checkpoint_loads(capsys, checkpoint, frame):
     code, _, err = cli(capsys, "run", "--model", str(checkpoint), "--image", str(frame), "--prompt", "Q?",
-                       "--max-new-tokens", "2", "--json")
+                       "--max-new-tokens", "2", "--json", "--reasoner", "random:0")
     assert code == 0 and err == "", err  # no load report, no progress bars
+
+
+def test_a_checkpoint_never_runs_with_an_implicit_random_reasoner(capsys, checkpoint, frame):
+    code, _, err = cli(capsys, "run", "--model", str(checkpoint), "--image", str(frame), "--prompt", "Q?",
+                       "--max-new-tokens", "2")
+    assert code == 2 and "is a checkpoint: pass --reasoner DIR" in err and len(err.strip().splitlines()) == 1
 
 
 # --- reasoners and LoRA adapters -----------------------------------------------------------------------------------

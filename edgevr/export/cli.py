@@ -10,7 +10,7 @@ from edgevr.export.config import EXPORTERS, QUANTS, ExportConfig
 def add_parser(sub) -> None:
     p = sub.add_parser("export", help="write an ONNX artifact for the torch-free deploy runtime")
     p.add_argument("--model", default="tiny-qwen2.5-vl", help="a preset name or a local checkpoint directory")
-    p.add_argument("--reasoner", default="random:0", help="a trained reasoner directory or random:SEED")
+    p.add_argument("--reasoner", default="auto", help="a trained reasoner directory, random:SEED, or auto (random:0 for a random preset only)")
     p.add_argument("--order", default="image_first", choices=["image_first", "prompt_first"])
     p.add_argument("--ablation", default=None, choices=["duplicate_image", "no_original", "no_mlp"])
     p.add_argument("--seed", type=int, default=0, help="weight seed of a preset")

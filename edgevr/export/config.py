@@ -31,7 +31,7 @@ class GateFailed(EdgevrError):
 @dataclass
 class ExportConfig:
     model: str = "tiny-qwen2.5-vl"
-    reasoner: str | None = "random:0"
+    reasoner: str | None = "auto"
     out: str = "artifact"
     quant: str = "none"  # none | int8 | int4 (LLM weights)
     int4_block: int = 32
