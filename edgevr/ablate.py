@@ -21,7 +21,7 @@ def run_ablation(cfg: EvalConfig, rows: list[Row] = ROWS, no_mlp_reasoner: str |
     if cfg.backend != "torch":
         raise EdgevrError("ablate runs on the torch backend (an ONNX artifact has one layout built in)")
     no_mlp_reasoner = no_mlp_reasoner or cfg.reasoner
-    if any(r.ablation == "no_mlp" for r in rows) and not no_mlp_reasoner.startswith(("random:", "init")):
+    if any(r.ablation == "no_mlp" for r in rows) and not no_mlp_reasoner.startswith(("random:", "init", "auto")):
         raise EdgevrError("the no-MLP row needs a reasoner trained without the gated MLP: pass --no-mlp-reasoner "
                           "DIR, or leave the row out with --rows")
     out = Path(cfg.out or f"runs/ablate/{cfg.task}-{Path(cfg.model).name}")
@@ -70,6 +70,6 @@ def add_parser(subparsers) -> None:
     p.add_argument("--rows", default=None, help="comma-separated subset of: " + ", ".join(r.key for r in ROWS))
     p.add_argument("--no-mlp-reasoner", default=None,
                    help="reasoner of the no-MLP row, trained without the gated MLP "
-                        "(default: --reasoner if random:/init)")
+                        "(default: --reasoner if random:, init or auto)")
     p.add_argument("--out", default=None, help="directory of the row runs and the table")
     p.set_defaults(func=cmd_ablate, mode="loop", json=None)
