@@ -19,7 +19,7 @@ from edgevr import index
 from edgevr.errors import EdgevrError
 from edgevr.framecache import FrameCache, image_digest, sizeof
 from edgevr.result import Result, Stopwatch
-from edgevr.sequence import MODES, ORIGINAL, REENCODED, Plan, build_plan  # noqa: F401
+from edgevr.sequence import MODES, ORIGINAL, REENCODED, Plan, build_plan, frames  # noqa: F401
 
 FAST_MODES = ("baseline", "loop", "adaptive")
 
@@ -101,7 +101,7 @@ def layout(be: Backend, imgs: list[list], plans: list[Plan], pass2: bool) -> Seq
 
 def as_frames(images) -> list[list]:
     """Each sample's images as a list: one image, or a sequence of k."""
-    return [list(x) if isinstance(x, (list, tuple)) else [x] for x in images]
+    return [frames(x) for x in images]
 
 
 class Driver:

@@ -9,7 +9,7 @@ import torch
 from edgevr import index
 from edgevr.errors import EdgevrError
 from edgevr.result import Result, Stopwatch  # noqa: F401  (Result is re-exported)
-from edgevr.sequence import MODES, ORIGINAL, REENCODED, Plan, build_plan  # noqa: F401
+from edgevr.sequence import MODES, ORIGINAL, REENCODED, Plan, build_plan, frames  # noqa: F401
 
 
 def image_states(bb, hidden: torch.Tensor, ids, image_index: int = 0) -> torch.Tensor:
@@ -47,10 +47,6 @@ def reencode(bb, reasoner, image, z: torch.Tensor, stats: dict | None = None) ->
     """H_v' = f_VE(x_v + r(z)): the image re-encoded with the hint at its patch embeddings."""
     with bb.hinted(hint_fn(bb, reasoner, [(image, z, 0)], stats=stats)):
         return bb.encode([image])
-
-
-def frames(images) -> list:
-    return list(images) if isinstance(images, (list, tuple)) else [images]
 
 
 def prepare(bb, images, prompt: str, order: str, ablation: str | None, baseline: bool):

@@ -35,6 +35,11 @@ class Plan:
         return self.pass2_ids[len(self.pass1_ids):]
 
 
+def frames(images) -> list:
+    """One sample's images as a list: a single image, or a sequence of k."""
+    return list(images) if isinstance(images, (list, tuple)) else [images]
+
+
 def expand_images(text: str, placeholder: str, image_span, images) -> str:
     """Replace each image placeholder of a rendered chat template by the image's full token span."""
     parts = text.split(placeholder)
@@ -80,7 +85,7 @@ def build_plan(bb, prompt: str, images, order: str = "image_first", ablation: st
     """`bb` is the text side of a model: chat_prompt, placeholder, image_span, encode_text, encode_user_text
     (special tokens as plain text) and max_positions (the torch Backbone, or the deploy runtime's Text). `images`: one image or a list of k, each
     needing only `.n_tokens`."""
-    images = list(images) if isinstance(images, (list, tuple)) else [images]
+    images = frames(images)
     if not images:
         raise EdgevrError("a prompt needs at least one image")
     if not prompt or not prompt.strip():
