@@ -7,7 +7,7 @@ import json
 from dataclasses import replace
 from pathlib import Path
 
-from edgevr.cliargs import from_args
+from edgevr.cliargs import from_args, out_dir
 from edgevr.errors import EdgevrError
 from edgevr.eval import EvalConfig, check_config, run_eval, torch_engine
 from edgevr.eval.cli import add_data_args
@@ -71,5 +71,5 @@ def add_parser(subparsers) -> None:
     p.add_argument("--no-mlp-reasoner", default=None,
                    help="reasoner of the no-MLP row, trained without the gated MLP "
                         "(default: --reasoner if random:, init or auto)")
-    p.add_argument("--out", default=None, help="directory of the row runs and the table")
+    p.add_argument("--out", default=None, type=out_dir, help="directory of the row runs and the table")
     p.set_defaults(func=cmd_ablate, mode="loop", json=None)

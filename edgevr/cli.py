@@ -10,7 +10,7 @@ import os
 import sys
 import warnings
 
-from edgevr.cliargs import add_model_args
+from edgevr.cliargs import TOKENS, UNIT, Parser, add_model_args
 from edgevr.errors import EdgevrError
 
 # Sub-command -> the module that adds it with add_parser(subparsers). Only the chosen command's module is
@@ -28,8 +28,8 @@ def add_run_parser(sub) -> None:
                    help="an image file; repeat it for several images in one prompt (their order is kept)")
     p.add_argument("--prompt", required=True)
     p.add_argument("--mode", default="loop", choices=["baseline", "naive", "loop", "adaptive"])
-    p.add_argument("--tau", type=float, default=0.9, help="adaptive: answer from pass 1 when p(first token) >= tau")
-    p.add_argument("--max-new-tokens", type=int, default=32)
+    p.add_argument("--tau", type=UNIT, default=0.9, help="adaptive: answer from pass 1 when p(first token) >= tau")
+    p.add_argument("--max-new-tokens", type=TOKENS, default=32)
     p.add_argument("--backend", default="torch", choices=["torch", "onnx"])
     p.add_argument("--artifact", default=None, help="artifact directory for --backend onnx")
     p.add_argument("--json", action="store_true", help="print one JSON object")
@@ -70,7 +70,7 @@ def cmd_run(args) -> int:
 
 
 def build_parser(argv: list[str] | None = None) -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog="edgevr", description=__doc__)
+    parser = Parser(prog="edgevr", description=__doc__)
     sub = parser.add_subparsers(dest="command", required=True)
     add_run_parser(sub)
     chosen = next((a for a in (argv or []) if not a.startswith("-")), None)

@@ -14,6 +14,7 @@ import json
 from dataclasses import dataclass
 from pathlib import Path
 
+from edgevr.cliargs import out_dir
 from edgevr.constants import TASK_METRICS
 from edgevr.errors import EdgevrError
 
@@ -233,5 +234,5 @@ def add_parser(subparsers) -> None:
     p = subparsers.add_parser("report", help="Tables 1-3 from run directories and bench JSON")
     p.add_argument("--runs", nargs="*", default=[], help="run directories (searched recursively for summary.json)")
     p.add_argument("--bench", nargs="*", default=[], help="`edgevr bench --json` files")
-    p.add_argument("--out", required=True)
+    p.add_argument("--out", required=True, type=out_dir)
     p.set_defaults(func=cmd_report)

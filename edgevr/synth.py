@@ -24,7 +24,7 @@ from pathlib import Path
 
 from PIL import Image, ImageDraw
 
-from edgevr.cliargs import size_type
+from edgevr.cliargs import POSITIVE_INT, SEED, out_dir, size_type
 from edgevr.errors import EdgevrError
 
 BEHAVIOURS = ("wait", "interrupt", "calm_signal", "urgent_signal", "interact_while_waiting")
@@ -379,9 +379,9 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
     data = subparsers.add_parser("data", help="dataset tools")
     sub = data.add_subparsers(dest="data_command", required=True)
     synth = sub.add_parser("synth", help="write a synthetic social-scene intention dataset")
-    synth.add_argument("--out", required=True, help="output directory")
-    synth.add_argument("--n", type=int, default=1000, help="number of images (default 1000)")
-    synth.add_argument("--seed", type=int, default=0)
+    synth.add_argument("--out", required=True, type=out_dir, help="output directory")
+    synth.add_argument("--n", type=POSITIVE_INT, default=1000, help="number of images (default 1000)")
+    synth.add_argument("--seed", type=SEED, default=0)
     synth.add_argument("--size", type=size_type, default=(640, 360), help="WIDTHxHEIGHT (default 640x360)")
     synth.set_defaults(func=main_data)
     data.set_defaults(func=main_data)

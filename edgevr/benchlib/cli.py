@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 
 from edgevr.benchlib.common import STAGES, BenchConfig
+from edgevr.cliargs import NONNEG, NONNEG_INT, POSITIVE, POSITIVE_INT, TOKENS, UNIT, Range, out_file, size_text
 from edgevr.constants import BACKENDS, DTYPES, MODES
 from edgevr.errors import EdgevrError
 
@@ -105,6 +106,13 @@ def _size(s: str) -> tuple:
         raise EdgevrError(f"--image-size: {e}") from None
 
 
+def _reps_text(s: str) -> str:
+    """--reps as argparse checks it: auto or a positive round count."""
+    if s != "auto":
+        POSITIVE_INT(s)
+    return s
+
+
 def _reps(s: str):
     if s == "auto":
         return None
@@ -125,28 +133,28 @@ def add_parser(sub) -> None:
     p.add_argument("--model", default="small-qwen2.5-vl")
     p.add_argument("--modes", default="baseline,naive,loop,adaptive")
     p.add_argument("--reasoner", default="random:0")
-    p.add_argument("--image-size", default="640x360")
-    p.add_argument("--batch-size", type=int, default=1)
-    p.add_argument("--images", type=int, default=1, help="images per prompt (frames of one scene, in order)")
+    p.add_argument("--image-size", default="640x360", type=size_text)
+    p.add_argument("--batch-size", type=Range(int, 1, 1024), default=1)
+    p.add_argument("--images", type=Range(int, 1, 64), default=1, help="images per prompt (frames of one scene, in order)")
     p.add_argument("--dtype", default="fp32", choices=DTYPES)
     p.add_argument("--device", default="cpu", choices=["cpu", "cuda"])
-    p.add_argument("--warmup", type=int, default=1, help="warm-up calls per mode before the rounds")
-    p.add_argument("--reps", default="auto",
+    p.add_argument("--warmup", type=NONNEG_INT, default=1, help="warm-up calls per mode before the rounds")
+    p.add_argument("--reps", default="auto", type=_reps_text,
                    help="interleaved rounds; auto (default): until every ratio against --reference is known to "
                         "+-target (95%% interval), between --min-rounds and --max-rounds")
-    p.add_argument("--min-rounds", type=int, default=8)
-    p.add_argument("--max-rounds", type=int, default=40)
-    p.add_argument("--target", type=float, default=5.0, help="auto rounds: interval half-width goal, percent")
-    p.add_argument("--max-seconds", type=float, default=300.0,
+    p.add_argument("--min-rounds", type=POSITIVE_INT, default=8)
+    p.add_argument("--max-rounds", type=POSITIVE_INT, default=40)
+    p.add_argument("--target", type=POSITIVE, default=5.0, help="auto rounds: interval half-width goal, percent")
+    p.add_argument("--max-seconds", type=POSITIVE, default=300.0,
                    help="bound the warm-up and the rounds: no round is started that would end after this "
                         "(FLOP counting and the per-mode memory processes come after it)")
-    p.add_argument("--threads", type=int, default=0,
+    p.add_argument("--threads", type=Range(int, 0, 4096), default=0,
                    help="torch / onnxruntime intra-op threads (0: the library default); on a contended box "
                         "fewer threads than cores avoids spinning against other processes")
     p.add_argument("--reference", default=None,
                    help="the mode every ratio is taken against (default: baseline when run, else the first mode)")
-    p.add_argument("--max-new-tokens", type=int, default=8)
-    p.add_argument("--tau", type=float, default=0.5)
+    p.add_argument("--max-new-tokens", type=TOKENS, default=8)
+    p.add_argument("--tau", type=UNIT, default=0.5)
     p.add_argument("--backend", default="torch", choices=BACKENDS)
     p.add_argument("--artifact", default=None)
     p.add_argument("--memory", default="auto", choices=["auto", "subprocess", "inprocess", "off"],
@@ -154,16 +162,16 @@ def add_parser(sub) -> None:
                         "mode on CUDA; inprocess is cheap but biased by earlier modes")
     p.add_argument("--no-flops", action="store_true", help="skip the executed FLOP count")
     p.add_argument("--no-hf-generate", action="store_true", help="skip the transformers-generate reference row")
-    p.add_argument("--noise-window", type=float, default=1.0,
+    p.add_argument("--noise-window", type=NONNEG, default=1.0,
                    help="seconds of other processes' CPU share sampled before and after the run")
-    p.add_argument("--json", default=None, help="write the report (with raw repetitions) here")
-    p.add_argument("--plot", default=None, help="write a stacked latency-breakdown PNG here")
-    p.add_argument("--trace", default=None, help="write Chrome trace-event JSON here (Perfetto, chrome://tracing)")
+    p.add_argument("--json", default=None, type=out_file, help="write the report (with raw repetitions) here")
+    p.add_argument("--plot", default=None, type=out_file, help="write a stacked latency-breakdown PNG here")
+    p.add_argument("--trace", default=None, type=out_file, help="write Chrome trace-event JSON here (Perfetto, chrome://tracing)")
     p.add_argument("--flops-only", action="store_true",
                    help="count FLOPs and parameters only (works on the shape-only 7B/4B presets)")
     p.add_argument("--compare", nargs=2, metavar=("A.json", "B.json"), default=None,
                    help="compare two --json reports (B against A) instead of running")
-    p.add_argument("--fail-on-regression", type=float, default=None, metavar="PCT",
+    p.add_argument("--fail-on-regression", type=NONNEG, default=None, metavar="PCT",
                    help="with --compare: exit 1 when a mode's total is slower by more than PCT percent "
                         "(interval above 0)")
     p.add_argument("--allow-cross-machine", action="store_true",

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import argparse
 
-from edgevr.cliargs import add_fields, from_args
+from edgevr.cliargs import add_fields, from_args, out_dir, out_file
 from edgevr.eval.config import EvalConfig
 from edgevr.eval.runner import format_summary, run_eval
 
@@ -26,6 +26,6 @@ def add_parser(subparsers) -> None:
     p = subparsers.add_parser("eval", help="run a robotics task: intentions, mementos or navigation")
     add_data_args(p)
     add_fields(p, EvalConfig, only=("mode",))
-    p.add_argument("--out", default=None, help="run directory (default runs/TASK/MODEL-MODE...)")
-    p.add_argument("--json", default=None, help="also write the summary to this file")
+    p.add_argument("--out", default=None, type=out_dir, help="run directory (default runs/TASK/MODEL-MODE...)")
+    p.add_argument("--json", default=None, type=out_file, help="also write the summary to this file")
     p.set_defaults(func=cmd_eval)

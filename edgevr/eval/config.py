@@ -5,40 +5,42 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from edgevr.cliargs import ModelArgs, arg, size_type
+from edgevr.cliargs import POSITIVE_INT, SEED, TOKENS, UNIT, ModelArgs, Range, arg, size_type
 from edgevr.constants import BACKENDS, MODES, TASKS
 
 
 @dataclass
 class EvalConfig(ModelArgs):  # model, reasoner, order, ablation, dtype, quant, seed (keyword-only)
     task: str = field(metadata=arg(choices=TASKS, required=True))
-    tau: float = field(default=0.9, metadata=arg("adaptive: answer from pass 1 when p(first token) > tau"))
+    tau: float = field(default=0.9, metadata=arg("adaptive: answer from pass 1 when p(first token) > tau", type=UNIT))
     backend: str = field(default="torch", metadata=arg(choices=BACKENDS))
     artifact: str | None = field(default=None, metadata=arg("artifact directory for --backend onnx"))
     data: str = field(default="synthetic", metadata=arg(
         "a JSONL file (episodes JSONL for navigation), or synthetic"))
-    data_seed: int = field(default=0, metadata=arg("seed of the synthetic data / navigation episodes"))
+    data_seed: int = field(default=0, metadata=arg("seed of the synthetic data / navigation episodes", type=SEED))
     synthetic_n: int | None = field(default=None, metadata=arg(
         "intentions: scenes generated, the test split (10%%) is evaluated (default 1000); "
-        "mementos: sequences (default 100)"))
+        "mementos: sequences (default 100)", type=Range(int, 1, 10 ** 7)))
     size: tuple[int, int] | None = field(default=None, metadata=arg(
         "WxH of generated images: intentions 640x360, mementos frames and navigation views 320x240",
         type=size_type))
-    limit: int | None = field(default=None, metadata=arg("the first N samples only"))
-    skip_bad: bool = field(default=False, metadata=arg("skip and count bad rows instead of stopping"))
-    max_new_tokens: int = 32
+    limit: int | None = field(default=None, metadata=arg("the first N samples only", type=POSITIVE_INT))
+    skip_bad: bool = field(default=False, metadata=arg(
+        "skip and count bad rows (unparsable rows, undecodable images, extreme aspect ratios) instead of stopping"))
+    max_new_tokens: int = field(default=32, metadata=arg(type=TOKENS))
     # mementos
     frames: str = field(default="grid", metadata=arg(
         "mementos: the frames composed into one grid image, or given as one k-image prompt", choices=("grid", "multi")))
     max_frames: int | None = field(default=None, metadata=arg(
-        "mementos --frames multi: at most N frames per item, subsampled evenly (first and last kept)"))
+        "mementos --frames multi: at most N frames per item, subsampled evenly (first and last kept)",
+        type=Range(int, 1, 1024)))
     judge_model: str | None = field(default=None, metadata=arg("mementos: a preset or checkpoint run as the judge"))
     judge_url: str | None = field(default=None, metadata=arg(
         "mementos: an OpenAI-compatible server (API key from $EDGEVR_JUDGE_API_KEY)"))
     judge_name: str = field(default="default", metadata=arg("the model name sent to --judge-url"))
     # navigation
-    episodes: int = field(default=20, metadata=arg("navigation episodes"))
-    max_steps: int = field(default=30, metadata=arg("navigation steps per episode"))
+    episodes: int = field(default=20, metadata=arg("navigation episodes", type=POSITIVE_INT))
+    max_steps: int = field(default=30, metadata=arg("navigation steps per episode", type=Range(int, 1, 10 ** 6)))
     sim: str = field(default="navsim", metadata=arg(choices=("navsim", "habitat")))
     scene: str | None = field(default=None, metadata=arg("--sim habitat: the scene file"))
     goals: str | None = field(default=None, metadata=arg(

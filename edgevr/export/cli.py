@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 
+from edgevr.cliargs import POSITIVE, SEED, UNIT, Range, out_dir
 from edgevr.export.config import EXPORTERS, QUANTS, ExportConfig
 
 
@@ -13,11 +14,11 @@ def add_parser(sub) -> None:
     p.add_argument("--reasoner", default="auto", help="a trained reasoner directory, random:SEED, or auto (random:0 for a random preset only)")
     p.add_argument("--order", default="image_first", choices=["image_first", "prompt_first"])
     p.add_argument("--ablation", default=None, choices=["duplicate_image", "no_original", "no_mlp"])
-    p.add_argument("--seed", type=int, default=0, help="weight seed of a preset")
-    p.add_argument("--out", required=True, help="artifact directory to write")
+    p.add_argument("--seed", type=SEED, default=0, help="weight seed of a preset")
+    p.add_argument("--out", required=True, type=out_dir, help="artifact directory to write")
     p.add_argument("--force", action="store_true", help="replace --out if it exists")
     p.add_argument("--quant", default="none", choices=QUANTS, help="LLM weights: fp32, int8 or int4")
-    p.add_argument("--int4-block", type=int, default=32, help="MatMulNBits block size (int4 and 8-bit nbits)")
+    p.add_argument("--int4-block", type=Range(int, 16, 4096), default=32, help="MatMulNBits block size (int4 and 8-bit nbits)")
     g = p.add_mutually_exclusive_group()
     g.add_argument("--int4-sym", dest="int4_sym", action="store_true", default=True, help="symmetric blocks")
     g.add_argument("--int4-asym", dest="int4_sym", action="store_false", help="asymmetric blocks (zero points)")
@@ -31,13 +32,14 @@ def add_parser(sub) -> None:
                    help="vision tower weights (auto: int8 with --quant int8, else none)")
     p.add_argument("--accuracy-level", type=int, default=None, choices=[0, 1, 2, 3, 4],
                    help="MatMulNBits compute type (4 = int8 activations on CPU: faster, less exact)")
-    p.add_argument("--opset", type=int, default=17)
+    p.add_argument("--opset", type=Range(int, 14, 20), default=17,
+                   help="ONNX opset (the torchscript exporter goes up to 20; dynamo uses at least 18)")
     p.add_argument("--exporter", default="torchscript", choices=EXPORTERS)
-    p.add_argument("--max-dlogits", type=float, default=None, help="gate: max |dlogits| (fp32 default 1e-3)")
-    p.add_argument("--max-rel-dlogits", type=float, default=None, help="gate: max relative L2 of the logits")
-    p.add_argument("--min-agreement", type=float, default=None, help="gate: min greedy-token agreement")
-    p.add_argument("--max-image-rel", type=float, default=None, help="gate: max image-embedding relative error")
-    p.add_argument("--fixture-tokens", type=int, default=8, help="tokens decoded per validation fixture")
+    p.add_argument("--max-dlogits", type=POSITIVE, default=None, help="gate: max |dlogits| (fp32 default 1e-3)")
+    p.add_argument("--max-rel-dlogits", type=POSITIVE, default=None, help="gate: max relative L2 of the logits")
+    p.add_argument("--min-agreement", type=UNIT, default=None, help="gate: min greedy-token agreement")
+    p.add_argument("--max-image-rel", type=POSITIVE, default=None, help="gate: max image-embedding relative error")
+    p.add_argument("--fixture-tokens", type=Range(int, 1, 4096), default=8, help="tokens decoded per validation fixture")
     p.add_argument("--json", action="store_true", help="print the validation report as JSON")
     p.set_defaults(func=cmd_export)
 

@@ -17,6 +17,7 @@ import sys
 
 def add_parser(sub) -> None:
     from edgevr.cli import add_model_args
+    from edgevr.cliargs import NONNEG, POSITIVE, POSITIVE_INT, TOKENS, UNIT, Range
 
     p = sub.add_parser("serve", help="an OpenAI-compatible HTTP server (POST /v1/chat/completions)",
                        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -25,26 +26,26 @@ def add_parser(sub) -> None:
     p.add_argument("--artifact", default=None, help="artifact directory for --backend onnx")
     p.add_argument("--device", default="cpu", help="cpu or cuda (onnx: auto, cpu or cuda)")
     p.add_argument("--host", default="127.0.0.1", help="interface to bind (default 127.0.0.1: this machine only)")
-    p.add_argument("--port", type=int, default=8000, help="port (0: any free port, printed at start)")
-    p.add_argument("--max-queue", type=int, default=16,
+    p.add_argument("--port", type=Range(int, 0, 65535), default=8000, help="port (0: any free port, printed at start)")
+    p.add_argument("--max-queue", type=POSITIVE_INT, default=16,
                    help="requests that may wait for the engine; beyond it 429 with Retry-After")
-    p.add_argument("--max-batch", type=int, default=1,
+    p.add_argument("--max-batch", type=Range(int, 1, 1024), default=1,
                    help="torch: up to this many waiting requests with the same layout run as one batch")
-    p.add_argument("--batch-wait-ms", type=float, default=5.0,
+    p.add_argument("--batch-wait-ms", type=NONNEG, default=5.0,
                    help="how long the first request of a batch waits for others (with --max-batch > 1)")
-    p.add_argument("--request-timeout", type=float, default=120.0,
+    p.add_argument("--request-timeout", type=POSITIVE, default=120.0,
                    help="seconds; a request past it is stopped and answered 504 (0: no limit)")
-    p.add_argument("--max-image-bytes", type=int, default=10 * 2**20, help="larger images are answered 413")
-    p.add_argument("--max-tokens", type=int, default=1024, help="the largest max_tokens a request may ask for")
-    p.add_argument("--default-max-tokens", type=int, default=32, help="max_tokens when a request gives none")
+    p.add_argument("--max-image-bytes", type=POSITIVE_INT, default=10 * 2**20, help="larger images are answered 413")
+    p.add_argument("--max-tokens", type=TOKENS, default=1024, help="the largest max_tokens a request may ask for")
+    p.add_argument("--default-max-tokens", type=TOKENS, default=32, help="max_tokens when a request gives none")
     p.add_argument("--default-mode", default="loop", choices=["baseline", "naive", "loop", "adaptive"])
-    p.add_argument("--tau", type=float, default=0.9, help="default tau for mode adaptive")
+    p.add_argument("--tau", type=UNIT, default=0.9, help="default tau for mode adaptive")
     p.add_argument("--api-key", default=os.environ.get("EDGEVR_API_KEY"),
                    help="require 'Authorization: Bearer KEY' on /v1/* (default: $EDGEVR_API_KEY, else none)")
     p.add_argument("--image-dir", action="append", default=[],
                    help="allow local image paths under this folder (repeatable); remote URLs are never fetched")
-    p.add_argument("--cache-mb", type=float, default=0, help="frame cache size in MiB (0 disables)")
-    p.add_argument("--threads", type=int, default=0, help="engine intra-op threads (0: the library default)")
+    p.add_argument("--cache-mb", type=NONNEG, default=0, help="frame cache size in MiB (0 disables)")
+    p.add_argument("--threads", type=Range(int, 0, 4096), default=0, help="engine intra-op threads (0: the library default)")
     p.add_argument("--no-warmup", action="store_true", help="skip the warm-up answer at start")
     p.add_argument("--log-level", default="info", choices=["debug", "info", "warning", "error"])
     p.set_defaults(func=cmd_serve)

@@ -6,7 +6,7 @@ import json
 import os
 from pathlib import Path
 
-from edgevr.cliargs import add_fields, from_args, read_config
+from edgevr.cliargs import UNIT, add_fields, from_args, out_dir, read_config
 from edgevr.errors import EdgevrError
 from edgevr.train.config import SweepConfig, TrainConfig
 from edgevr.train.sweep import merge, sweep
@@ -58,6 +58,6 @@ def add_parser(subparsers) -> None:
     m = subparsers.add_parser("merge", help="linear interpolation of two reasoner directories: alpha*A + (1-alpha)*B")
     m.add_argument("a")
     m.add_argument("b")
-    m.add_argument("--alpha", type=float, default=0.5)
-    m.add_argument("--out", required=True)
+    m.add_argument("--alpha", type=UNIT, default=0.5)
+    m.add_argument("--out", required=True, type=out_dir)
     m.set_defaults(func=cmd_merge)
