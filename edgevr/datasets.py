@@ -211,6 +211,29 @@ def read_train_files(paths, image_root=None, skip_bad: bool = False) -> Loaded:
     return out
 
 
+def check_images(loaded: Loaded, skip_bad: bool = False, what: str = "data") -> Loaded:
+    """Decodes every image of every record once (load_image: unreadable, empty or truncated files, extreme aspect
+    ratios): the first bad one is a one-line EdgevrError, or with skip_bad its row is dropped and counted in
+    loaded.skipped. Returns loaded (changed in place)."""
+    keep = []
+    for r in loaded.records:
+        try:
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore")  # a downscale note comes again when the image is used
+                for p in getattr(r, "image_paths", None) or [r.image_path]:
+                    load_image(p)
+        except EdgevrError as e:
+            if not skip_bad:
+                raise EdgevrError(f"{r.source_line}: {e}") from None
+            loaded.skipped += 1
+            continue
+        keep.append(r)
+    if not keep:
+        raise EdgevrError(f"{what}: no usable rows ({loaded.skipped} bad rows skipped)")
+    loaded.records = keep
+    return loaded
+
+
 def read_intentions(path, skip_bad: bool = False) -> Loaded:
     path = Path(path)
 

@@ -124,7 +124,7 @@ def _package_imports(package: str) -> set[str]:
 def test_leaf_modules_and_no_import_circles():
     assert _edgevr_imports(ROOT / "edgevr" / "cliargs.py") <= {"edgevr.errors", "edgevr.constants"}
     assert _edgevr_imports(ROOT / "edgevr" / "constants.py") <= {"edgevr.sequence"}
-    assert _edgevr_imports(ROOT / "edgevr" / "files.py") == set()
+    assert _edgevr_imports(ROOT / "edgevr" / "files.py") <= {"edgevr.errors"}
     assert _edgevr_imports(ROOT / "edgevr" / "report.py") <= {"edgevr.errors", "edgevr.constants", "edgevr.cliargs"}
     assert not {m for m in _package_imports("eval") if m.split(".")[1] in ("ablate", "report", "cli", "train")}
     assert not {m for m in _package_imports("train") if m.split(".")[1] in ("eval", "ablate", "report", "cli")}

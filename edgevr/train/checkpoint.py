@@ -1,15 +1,19 @@
 """Checkpoints and the trained reasoner directory, safetensors + JSON only (no pickle), written atomically.
 
 OUT/checkpoints/step-N/: trainable.safetensors, optimizer.safetensors + optimizer.json, rng-rankR.safetensors +
-rng-rankR.json (torch, CUDA, numpy and python RNG of every rank), state.json (step, scheduler, config). Every
-rank writes into .tmp-step-N, rank 0 fsyncs and renames it; the last `keep` are kept. Loading one restores the
-run exactly (the data order is a function of seed and step).
+rng-rankR.json (torch, CUDA, numpy and python RNG of every rank), state.json (step, scheduler, config, the run's
+identity) and, written last, files.sha256 (the sha256 of every other file, `sha256sum` format). Every rank writes
+into .tmp-step-N, rank 0 fsyncs and renames it; the last `keep` are kept. Loading one restores the run exactly
+(the data order is a function of seed and step). --resume takes the newest checkpoint whose files match
+files.sha256 (a note on stderr for each newer one that does not) and refuses one written for another model or
+other settings (run_identity: everything but the RESUMABLE fields).
 """
 
 from __future__ import annotations
 
 import json
 import random
+import re
 import shutil
 import warnings
 from dataclasses import asdict
@@ -19,7 +23,7 @@ import numpy as np
 import torch
 
 from edgevr.errors import EdgevrError
-from edgevr.files import atomic_dir, replace_dir, write_json
+from edgevr.files import atomic_dir, replace_dir, sha256_file, write_json
 from edgevr.train.config import TrainConfig
 from edgevr.train.distributed import Dist
 from edgevr.train.model import Trainable
@@ -91,13 +95,113 @@ def _json_safe(obj):
     return None
 
 
+SUMS = "files.sha256"
+# TrainConfig fields a --resume may change; every other one (and the model's identity) must match the checkpoint.
+# batch_size and grad_accum may change as long as the global batch (with the world size) stays the same.
+RESUMABLE = {"out", "resume", "save_every", "keep", "log_every", "hint_warn", "progress", "val_data", "val_batches",
+             "mcq_eval", "skip_bad", "max_bad_steps", "batch_size", "grad_accum", "model"}
+
+
 def checkpoints(out: str) -> list[Path]:
-    """The complete checkpoints of a run directory, oldest first."""
+    """The checkpoint directories of a run (step-N, intact or not), oldest first."""
     root = Path(out) / "checkpoints"
     if not root.is_dir():
         return []
-    found = [p for p in root.iterdir() if p.is_dir() and p.name.startswith("step-") and (p / "state.json").is_file()]
+    found = [p for p in root.iterdir() if p.is_dir() and re.fullmatch(r"step-\d+", p.name)]
     return sorted(found, key=lambda p: int(p.name.split("-")[1]))
+
+
+def write_sums(d: Path) -> None:
+    """files.sha256 over every other file of the checkpoint directory d; written last."""
+    names = sorted(p.name for p in d.iterdir() if p.is_file() and p.name != SUMS)
+    (d / SUMS).write_text("".join(f"{sha256_file(d / n)}  {n}\n" for n in names))
+
+
+def checkpoint_problem(d: Path) -> str | None:
+    """What is wrong with checkpoint directory d (None when every file matches files.sha256 and state.json
+    holds a step)."""
+    try:
+        lines = (d / SUMS).read_text().splitlines()
+    except (OSError, UnicodeDecodeError):
+        return f"no readable {SUMS} (an interrupted or foreign checkpoint)"
+    sums = {}
+    for line in lines:
+        m = re.fullmatch(r"([0-9a-f]{64})  ([\w.-]+)", line)
+        if not m:
+            return f"{SUMS} is malformed"
+        sums[m[2]] = m[1]
+    for name in ("state.json", "trainable.safetensors", "optimizer.safetensors", "optimizer.json"):
+        if name not in sums:
+            return f"{SUMS} does not list {name}"
+    for name, digest in sums.items():
+        if not (d / name).is_file():
+            return f"{name} is missing"
+        if sha256_file(d / name) != digest:
+            return f"{name} does not match its sha256 (truncated or modified)"
+    try:
+        state = json.loads((d / "state.json").read_text())
+        int(state["step"])
+    except (ValueError, KeyError, TypeError):
+        return "state.json has no step"
+    return None
+
+
+def pick_checkpoint(out: str, note) -> tuple[Path, dict] | None:
+    """(newest intact checkpoint, its state.json) of the run, note(line) for each newer broken one; None when
+    the run has no checkpoint; a one-line EdgevrError when it has some and none is intact."""
+    found, broken = checkpoints(out), []
+    for d in reversed(found):
+        bad = checkpoint_problem(d)
+        if bad is None:
+            for name, why in broken:
+                note(f"checkpoint {name} is corrupt ({why}); resuming from {d.name}")
+            return d, json.loads((d / "state.json").read_text())
+        broken.append((d.name, bad))
+    if found:
+        raise EdgevrError(f"--resume: no intact checkpoint in {Path(out) / 'checkpoints'} ("
+                          f"{'; '.join(f'{name}: {why}' for name, why in broken)})")
+    return None
+
+
+def model_identity(model: str) -> dict:
+    """A preset by name; a checkpoint directory by its resolved path and the sha256 of its config.json."""
+    path = Path(model)
+    if not path.is_dir():
+        return {"preset": model}
+    config = path / "config.json"
+    return {"path": str(path.resolve()), "config_sha256": sha256_file(config) if config.is_file() else None}
+
+
+def run_identity(cfg: TrainConfig, world: int) -> dict:
+    """What a --resume must find unchanged in the checkpoint it continues."""
+    return {"model": model_identity(cfg.model), "global_batch": cfg.batch_size * cfg.grad_accum * world,
+            "config": {k: v for k, v in asdict(cfg).items() if k not in RESUMABLE}}
+
+
+def check_resumable(state: dict, cfg: TrainConfig, world: int, where: Path) -> None:
+    """EdgevrError naming every setting that differs from the run the checkpoint was written by."""
+    old, new = state.get("identity"), run_identity(cfg, world)
+    if not isinstance(old, dict):
+        raise EdgevrError(f"--resume: {where} does not record the run it belongs to; use another --out")
+    diff = []
+    if old.get("model") != new["model"]:
+        diff.append(f"model: {_show(old.get('model'))} -> {_show(new['model'])}")
+    if old.get("global_batch") != new["global_batch"]:
+        diff.append(f"global batch (batch size x grad accum x processes): {old.get('global_batch')} -> "
+                    f"{new['global_batch']}")
+    oc = old.get("config") or {}
+    diff += [f"{k}: {oc.get(k)!r} -> {v!r}" for k, v in new["config"].items() if oc.get(k) != v]
+    if diff:
+        raise EdgevrError(f"--resume: {where} was written by another run ({'; '.join(diff)}); resume with the "
+                          f"original settings or use another --out")
+
+
+def _show(model_id) -> str:
+    if not isinstance(model_id, dict):
+        return repr(model_id)
+    if "preset" in model_id:
+        return model_id["preset"]
+    return f"{model_id.get('path')} (config.json sha256 {str(model_id.get('config_sha256'))[:12]})"
 
 
 def save_checkpoint(cfg: TrainConfig, d: Dist, t: Trainable, opt, sched, step: int) -> Path:
@@ -118,7 +222,9 @@ def save_checkpoint(cfg: TrainConfig, d: Dist, t: Trainable, opt, sched, step: i
         _save_tensors(tmp / "optimizer.safetensors", ot)
         write_json(tmp / "optimizer.json", om)
         write_json(tmp / "state.json", {"step": step, "world_size": d.world,
-                                        "scheduler": _json_safe(sched.state_dict()), "config": asdict(cfg)})
+                                        "scheduler": _json_safe(sched.state_dict()), "config": asdict(cfg),
+                                        "identity": run_identity(cfg, d.world)})
+        write_sums(tmp)
         replace_dir(tmp, final, durable=True)
         for old in checkpoints(cfg.out)[:-cfg.keep] if cfg.keep > 0 else []:
             shutil.rmtree(old, ignore_errors=True)
@@ -127,14 +233,9 @@ def save_checkpoint(cfg: TrainConfig, d: Dist, t: Trainable, opt, sched, step: i
 
 
 def load_checkpoint(path: Path, cfg: TrainConfig, d: Dist, t: Trainable, opt, sched) -> int:
-    """Restores weights, optimizer, scheduler and this rank's RNG; returns the step to continue from."""
+    """Restores weights, optimizer, scheduler and this rank's RNG from a checkpoint pick_checkpoint chose and
+    check_resumable accepted; returns the step to continue from."""
     state = json.loads((path / "state.json").read_text())
-    old = state["config"]
-    old_gbs = old["batch_size"] * old["grad_accum"] * state["world_size"]
-    if old_gbs != cfg.batch_size * cfg.grad_accum * d.world or old["stage"] != cfg.stage:
-        raise EdgevrError(f"{path}: the checkpoint was written with stage {old['stage']} and global batch "
-                          f"{old_gbs}; this run has stage {cfg.stage} and global batch "
-                          f"{cfg.batch_size * cfg.grad_accum * d.world}")
     weights = _load_tensors(path / "trainable.safetensors")
     named = t.named()
     if set(weights) != set(named):

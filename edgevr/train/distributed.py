@@ -66,3 +66,12 @@ def rank_divergence(params: list[torch.Tensor], d: Dist) -> float:
     diff = (flat - ref).abs().max().reshape(1)
     torch.distributed.all_reduce(diff, op=torch.distributed.ReduceOp.MAX)
     return float(diff)
+
+
+def all_ranks(flag: bool, d: Dist) -> bool:
+    """True when `flag` is true on every rank."""
+    if d.world == 1:
+        return flag
+    t = torch.tensor([1.0 if flag else 0.0], device=d.device)
+    torch.distributed.all_reduce(t, op=torch.distributed.ReduceOp.MIN)
+    return bool(t.item())

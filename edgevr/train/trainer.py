@@ -4,27 +4,32 @@ Per optimizer step: a deterministic global batch of batch_size * grad_accum * wo
 ranks; each micro-batch goes through edgevr.loop.two_pass_loss (the one definition of the loop) with
 reduction="sum" and is divided by the answer-token count of the whole global batch, so any split of the same
 global batch (micro-batches, ranks) gives the same gradient. The run writes OUT/metrics.jsonl,
-OUT/checkpoints/ (edgevr.train.checkpoint), OUT/reasoner/ and OUT/summary.json; --resume continues from the
-newest checkpoint exactly.
+OUT/checkpoints/ (edgevr.train.checkpoint), OUT/reasoner/ and OUT/summary.json (written last: a run with one
+is finished, and --resume on it changes nothing); --resume continues from the newest intact checkpoint exactly.
+The run holds OUT/.lock throughout. Every row and image of the training and validation data is checked before
+step 1. A step whose loss or gradient is not finite is skipped (a note on stderr); --max-bad-steps of them in a
+row stop the run with an error, and a reasoner with non-finite weights or validation loss is never saved.
 """
 
 from __future__ import annotations
 
+import json
 import math
 import sys
 import time
+from contextlib import nullcontext
 from dataclasses import asdict
 from pathlib import Path
 
 import torch
 
 from edgevr.errors import EdgevrError
-from edgevr.files import write_json
-from edgevr.train.checkpoint import checkpoints, load_checkpoint, save_checkpoint, save_reasoner_dir
+from edgevr.files import lock_dir, write_json
+from edgevr.train.checkpoint import check_resumable, load_checkpoint, pick_checkpoint, save_checkpoint, save_reasoner_dir
 from edgevr.train.config import TrainConfig
 from edgevr.train.data import Examples, global_batch, resolve_data, shard
-from edgevr.train.distributed import Dist, all_reduce_grads, rank_divergence, setup_dist
-from edgevr.train.metrics import append_metrics, eval_loss, mcq_accuracy, truncate_metrics
+from edgevr.train.distributed import Dist, all_ranks, all_reduce_grads, rank_divergence, setup_dist
+from edgevr.train.metrics import append_metrics, eval_loss, mcq_accuracy, read_metrics, truncate_metrics
 from edgevr.train.model import Trainable, autocast, build_model
 
 
@@ -59,24 +64,67 @@ def _mean(xs: list[float]) -> float:
     return sum(xs) / len(xs) if xs else 0.0
 
 
-def train_model(cfg: TrainConfig) -> tuple[dict, Trainable]:
-    """train(), also returning the trained model (backbone, reasoner, LoRA) in memory."""
-    from tqdm import tqdm
-    from transformers import get_cosine_schedule_with_warmup
+def _note(text: str) -> None:
+    print(f"edgevr train: {text}", file=sys.stderr)
 
-    from edgevr.datasets import read_train_files
 
+def _finished(out: Path) -> dict | None:
+    """The summary of a finished run (OUT/summary.json, written last), or None."""
+    try:
+        summary = json.loads((out / "summary.json").read_text())
+    except (OSError, ValueError):
+        return None
+    return summary if isinstance(summary, dict) and "steps" in summary else None
+
+
+def load_data(cfg: TrainConfig, d: Dist):
+    """(training records Loaded, validation records or None, validation path): every row parsed and every image
+    decoded once, before step 1 (--skip-bad drops and counts the bad ones)."""
+    from edgevr.datasets import check_images, read_train_files
+
+    paths, val_path = resolve_data(cfg, d)
+    loaded = check_images(read_train_files(paths, image_root=cfg.image_root, skip_bad=cfg.skip_bad), cfg.skip_bad,
+                          "--data")
+    val = None
+    if val_path:
+        if not Path(val_path).is_file():
+            raise EdgevrError(f"--val-data {val_path}: file not found")
+        val = check_images(read_train_files([val_path], image_root=cfg.image_root, skip_bad=cfg.skip_bad),
+                           cfg.skip_bad, "--val-data")
+    return loaded, val, val_path
+
+
+def train_model(cfg: TrainConfig) -> tuple[dict, Trainable | None]:
+    """train(), also returning the trained model (backbone, reasoner, LoRA) in memory (None for a finished run
+    that --resume left alone)."""
     d = setup_dist()
     if d.device.type == "cuda":
         torch.set_default_device(d.device)
-    out = Path(cfg.out)
+    with lock_dir(cfg.out) if d.main else nullcontext():
+        d.barrier()
+        return _train(cfg, d, Path(cfg.out))
+
+
+def _train(cfg: TrainConfig, d: Dist, out: Path) -> tuple[dict, Trainable | None]:
+    from tqdm import tqdm
+    from transformers import get_cosine_schedule_with_warmup
+
+    done = _finished(out) if cfg.resume else None
+    if done is not None:
+        if d.main:
+            _note(f"--resume: {out} is already finished ({done['steps']} steps, summary.json); nothing to do")
+        return done, None
+    picked = pick_checkpoint(cfg.out, _note if d.main else (lambda _: None)) if cfg.resume else None
+    if picked:
+        check_resumable(picked[1], cfg, d.world, picked[0])
+    elif cfg.resume and d.main:
+        _note(f"--resume: no checkpoint in {out / 'checkpoints'}, starting fresh")
     if d.main:
-        out.mkdir(parents=True, exist_ok=True)
-    d.barrier()
-    paths, val_path = resolve_data(cfg, d)
-    loaded = read_train_files(paths, image_root=cfg.image_root, skip_bad=cfg.skip_bad)
-    if loaded.skipped and d.main:
-        print(f"edgevr train: skipped {loaded.skipped} bad rows", file=sys.stderr)
+        (out / "summary.json").unlink(missing_ok=True)  # the run is not finished until it writes a new one
+    loaded, val, val_path = load_data(cfg, d)
+    skipped = loaded.skipped + (val.skipped if val else 0)
+    if skipped and d.main:
+        _note(f"skipped {skipped} bad rows (--skip-bad)")
     t = build_model(cfg, d)
     ex = Examples(t.bb, loaded.records, cfg, d.device)
     gbs = cfg.batch_size * cfg.grad_accum * d.world
@@ -86,12 +134,9 @@ def train_model(cfg: TrainConfig) -> tuple[dict, Trainable]:
     opt = torch.optim.AdamW(params, lr=cfg.lr, weight_decay=cfg.weight_decay)
     sched = get_cosine_schedule_with_warmup(opt, warmup, steps)
     start = 0
-    ckpts = checkpoints(cfg.out)
-    if cfg.resume and ckpts:
-        start = load_checkpoint(ckpts[-1], cfg, d, t, opt, sched)
+    if picked:
+        start = load_checkpoint(picked[0], cfg, d, t, opt, sched)
     else:
-        if cfg.resume and d.main:
-            print(f"edgevr train: --resume: no checkpoint in {out / 'checkpoints'}, starting fresh", file=sys.stderr)
         torch.manual_seed(cfg.seed + 1000 * (d.rank + 1))  # dropout streams: per rank, fixed by the seed
     metrics = out / "metrics.jsonl"
     if d.main:
@@ -103,7 +148,8 @@ def train_model(cfg: TrainConfig) -> tuple[dict, Trainable]:
 
     bar = tqdm(total=steps, initial=start, desc=f"train stage {cfg.stage}", disable=not (d.main and cfg.progress),
                dynamic_ncols=True)
-    warned, last, t0 = False, {}, time.time()
+    last = (read_metrics(metrics) or [{}])[-1] if start and d.main and metrics.is_file() else {}
+    warned, t0, bad_run, bad_steps = False, time.time(), 0, 0
     for step in range(start, steps):
         batch = global_batch(step, len(ex), gbs, cfg.seed)
         total_tokens = sum(ex.n_tokens(i) for i in batch)
@@ -111,11 +157,28 @@ def train_model(cfg: TrainConfig) -> tuple[dict, Trainable]:
         loss_sum = all_reduce_grads(params, loss_sum, d)
         grad_norm = float(torch.nn.utils.clip_grad_norm_(params, cfg.max_grad_norm))
         lr = sched.get_last_lr()[0]
-        opt.step()
-        sched.step()
-        opt.zero_grad(set_to_none=True)
         loss_val = float(loss_sum) / total_tokens
         h, pn = _mean(hint), _mean(patch)
+        # an overflowing hint (a diverged reasoner whose layer norms still give a finite loss) counts too; every
+        # rank skips the same steps
+        finite = all_ranks(math.isfinite(loss_val) and math.isfinite(grad_norm) and math.isfinite(h), d)
+        if finite:
+            opt.step()
+        sched.step()
+        opt.zero_grad(set_to_none=True)
+        if not finite:
+            bad_run, bad_steps = bad_run + 1, bad_steps + 1
+            what = ", ".join(f"{name} {v}" for name, v in (("loss", loss_val), ("gradient norm", grad_norm),
+                                                           ("hint norm", h)) if not math.isfinite(v)) or "another rank"
+            if bad_run >= cfg.max_bad_steps:
+                raise EdgevrError(f"step {step + 1}: not finite for {bad_run} steps in a row ({what}); stopping, "
+                                  f"nothing saved (lower --lr, check the data, or raise --max-bad-steps)")
+            if d.main:
+                tqdm.write(f"edgevr train: warning: step {step + 1}: not finite ({what}); step skipped ({bad_run} in "
+                           f"a row, --max-bad-steps {cfg.max_bad_steps})", file=sys.stderr)
+            bar.update(1)
+            continue
+        bad_run = 0
         ratio = h / pn if pn else 0.0
         last = dict(step=step + 1, loss=loss_val, lr=lr, hint_ratio=ratio, hint_norm=h, patch_norm=pn,
                     grad_norm=grad_norm, tokens=total_tokens, samples=(step + 1) * gbs,
@@ -132,12 +195,21 @@ def train_model(cfg: TrainConfig) -> tuple[dict, Trainable]:
         if cfg.save_every and (step + 1) % cfg.save_every == 0 and step + 1 < steps:
             save_checkpoint(cfg, d, t, opt, sched, step + 1)
     bar.close()
+    if bad_run:
+        raise EdgevrError(f"the run ended on {bad_run} skipped non-finite step(s): the weights it would save give "
+                          f"them; nothing saved (lower --lr or check the data)")
+    bad = [k for k, p in t.named().items() if not torch.isfinite(p).all()]
+    if bad:
+        raise EdgevrError(f"the trained weights hold NaN or infinite values ({bad[0]}); nothing saved (lower --lr)")
     if steps > start:
         save_checkpoint(cfg, d, t, opt, sched, steps)
-    summary = dict(out=str(out), steps=steps, final=last, skipped_rows=loaded.skipped, world_size=d.world,
-                   global_batch=gbs, rank_max_abs_diff=rank_divergence(t.params(), d))
+    summary = dict(out=str(out), steps=steps, final=last, skipped_rows=skipped, skipped_steps=bad_steps,
+                   world_size=d.world, global_batch=gbs, rank_max_abs_diff=rank_divergence(t.params(), d))
     if d.main:
-        summary.update(validate(cfg, t, val_path, d, amp))
+        summary.update(validate(cfg, t, val, val_path, d, amp))
+        bad = [k for k in ("val_loss", "val_mcq_acc") if k in summary and not math.isfinite(summary[k])]
+        if bad:
+            raise EdgevrError(f"{bad[0]} is {summary[bad[0]]}; the reasoner is not saved (lower --lr)")
         info = dict(model=cfg.model, model_seed=cfg.model_seed, stage=cfg.stage, config=asdict(cfg),
                     **{k: v for k, v in summary.items() if k != "final"})
         save_reasoner_dir(t, out / "reasoner", info)
@@ -146,14 +218,11 @@ def train_model(cfg: TrainConfig) -> tuple[dict, Trainable]:
     return summary, t
 
 
-def validate(cfg: TrainConfig, t: Trainable, val_path: str | None, d: Dist, amp) -> dict:
-    """val_loss (and val_mcq_acc with --mcq-eval) on the validation file, when there is one."""
-    from edgevr.datasets import read_train_files
-
-    if not (val_path and Path(val_path).is_file()):
+def validate(cfg: TrainConfig, t: Trainable, val, val_path: str | None, d: Dist, amp) -> dict:
+    """val_loss (and val_mcq_acc with --mcq-eval) on the validation records (load_data), when there are some."""
+    if val is None:
         return {}
-    vex = Examples(t.bb, read_train_files([val_path], image_root=cfg.image_root, skip_bad=cfg.skip_bad).records,
-                   cfg, d.device)
+    vex = Examples(t.bb, val.records, cfg, d.device)
     res = {"val_loss": eval_loss(t.bb, t.reasoner, vex, cfg.batch_size, max_batches=cfg.val_batches, amp=amp)}
     if cfg.mcq_eval:
         res["val_mcq_acc"] = mcq_accuracy(t.bb, t.reasoner, val_path, cfg.mcq_eval, cfg.image_height,
