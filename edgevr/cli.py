@@ -54,8 +54,11 @@ def cmd_run(args) -> int:
     else:
         from edgevr.runtime import Engine
 
+        from edgevr.eval.engines import check_new_tokens
+
         eng = Engine.load(args.model, reasoner=args.reasoner, dtype=args.dtype, order=args.order,
                           ablation=args.ablation, quant=args.quant, seed=args.seed)
+        check_new_tokens(eng, args.max_new_tokens)
         res = eng.answer(image, args.prompt, mode=args.mode, tau=args.tau, max_new_tokens=args.max_new_tokens)
         model, reasoner = args.model, args.reasoner
     if args.json:

@@ -32,7 +32,22 @@ def adopt_artifact_layout(cfg: EvalConfig) -> None:
     cfg.order, cfg.ablation = order, ablation
 
 
+def check_new_tokens(engine, n: int) -> None:
+    """A one-line EdgevrError when n new tokens cannot fit the engine's context (the torch Engine or the
+    deploy runtime's DeployEngine); the prompt's own length is checked when its plan is built."""
+    text = getattr(getattr(engine, "backend", None), "text", None) or getattr(engine, "text", None)
+    limit = getattr(text, "max_positions", None)
+    if isinstance(limit, int) and n >= limit:
+        raise EdgevrError(f"--max-new-tokens {n} does not fit the model's context of {limit} positions")
+
+
 def load_engine(cfg: EvalConfig):
+    engine = _load_engine(cfg)
+    check_new_tokens(engine, cfg.max_new_tokens)
+    return engine
+
+
+def _load_engine(cfg: EvalConfig):
     if cfg.backend == "onnx":
         try:
             from edgevr.deploy import DeployEngine

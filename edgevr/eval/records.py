@@ -1,5 +1,6 @@
-"""A run directory's records.jsonl (one object per sample, appended and flushed one by one) and config.json
-(the settings, checked by --resume)."""
+"""A run directory's records.jsonl (one object per sample, appended and flushed one by one, each with the "key"
+of its item: a digest of the item's content, so --resume reuses a record only for the very same item wherever it
+now sits in the data) and config.json (the settings, checked by --resume)."""
 
 from __future__ import annotations
 
@@ -11,28 +12,36 @@ from edgevr.errors import EdgevrError
 from edgevr.eval.config import RESUMABLE, EvalConfig
 
 
-def read_records(path: Path) -> dict[str, dict]:
-    """id -> record; a torn last line (an interrupted write) is dropped and the file rewritten without it."""
+def read_records(path: Path) -> tuple[dict[str, dict], int]:
+    """(key -> record, lines that are not a keyed record: a torn last line of an interrupted write, or a record
+    of an older edgevr without a key)."""
     if not path.is_file():
-        return {}
-    done, torn = {}, False
+        return {}, 0
+    done, other = {}, 0
     for line in path.read_text(encoding="utf-8").splitlines():
         if not line.strip():
             continue
         try:
             rec = json.loads(line)
-            done[rec["id"]] = rec
+            done[str(rec["key"])] = rec
         except (ValueError, KeyError, TypeError):
-            torn = True
-    if torn:
-        tmp = path.with_suffix(".tmp")
-        tmp.write_text("".join(json.dumps(r) + "\n" for r in done.values()), encoding="utf-8")
-        tmp.replace(path)
-    return done
+            other += 1
+    return done, other
+
+
+def _line(rec: dict) -> str:
+    return json.dumps(rec, ensure_ascii=False) + "\n"
+
+
+def write_records(path: Path, records: list[dict]) -> None:
+    """Replaces records.jsonl with `records` (atomically)."""
+    tmp = path.with_suffix(".tmp")
+    tmp.write_text("".join(_line(r) for r in records), encoding="utf-8")
+    tmp.replace(path)
 
 
 def append_record(fh, rec: dict) -> None:
-    fh.write(json.dumps(rec, ensure_ascii=False) + "\n")
+    fh.write(_line(rec))
     fh.flush()
 
 

@@ -1,5 +1,6 @@
 """Runs (or continues) one evaluation: items from the task, one record per item into records.jsonl, the
-summary over this run's records into summary.json."""
+summary over this run's records into summary.json. The run holds OUT/.lock throughout; --resume reuses the
+records whose item content (task.content_key) is still in the data, runs the rest, and drops the stale ones."""
 
 from __future__ import annotations
 
@@ -12,8 +13,9 @@ from edgevr.errors import EdgevrError
 from edgevr.eval import intentions, mementos, navigation
 from edgevr.eval.config import EvalConfig, default_out
 from edgevr.eval.engines import adopt_artifact_layout, load_engine
-from edgevr.eval.records import append_record, check_resume, read_records, write_config
-from edgevr.eval.task import BadSample, Context, Task
+from edgevr.eval.records import append_record, check_resume, read_records, write_config, write_records
+from edgevr.eval.task import BadSample, Context, Item, Task, item_keys
+from edgevr.files import lock_dir
 
 REGISTRY: dict[str, Task] = {t.name: t for t in (intentions.TASK, mementos.TASK, navigation.TASK)}  # = TASKS
 
@@ -49,24 +51,45 @@ def _make_out(cfg: EvalConfig) -> Path:
 def run_eval(cfg: EvalConfig, resume: bool = False, engine=None, judge=None, json_path=None,
              progress: bool = True) -> dict:
     """Runs (or continues) one evaluation and returns its summary. engine/judge replace the loaded ones."""
-    from tqdm import tqdm
-
     check_config(cfg)
     task = REGISTRY[cfg.task]
     if cfg.backend == "onnx":
         adopt_artifact_layout(cfg)
     out = _make_out(cfg)
+    with lock_dir(out):
+        return _run(cfg, task, out, resume, engine, judge, json_path, progress)
+
+
+def _reuse(rec_path: Path, items: list[Item], keys: list[str]) -> dict[str, dict]:
+    """--resume: the records of items still in the data (their ids updated to where the item sits now), written
+    back in item order; one line on stderr says what was reused, what runs and what was dropped."""
+    old, other = read_records(rec_path)
+    done = {k: dict(old[k], id=it.id) for it, k in zip(items, keys) if k in old}
+    moved = sum(done[k]["id"] != old[k].get("id") for k in done)
+    stale = len(old) - len(done) + other
+    write_records(rec_path, list(done.values()))
+    print(f"edgevr eval: --resume: {len(done)} records reused ({moved} moved in the data), {len(items) - len(done)} "
+          f"items to run, {stale} stale records dropped (changed, removed or torn)", file=sys.stderr)
+    return done
+
+
+def _run(cfg: EvalConfig, task: Task, out: Path, resume: bool, engine, judge, json_path, progress: bool) -> dict:
+    from tqdm import tqdm
+
     if resume:
         check_resume(out, cfg)
     items, skipped = task.items(cfg, out)
     if cfg.limit is not None:
         items = items[:cfg.limit]
+    keys = item_keys(items)
     rec_path = out / "records.jsonl"
-    done = read_records(rec_path) if resume else {}
-    if not resume:
+    if resume:
+        done = _reuse(rec_path, items, keys)
+    else:
+        done = {}
         rec_path.write_text("")
     write_config(out, cfg)
-    todo = [it for it in items if it.id not in done]
+    todo = [(it, k) for it, k in zip(items, keys) if k not in done]
     if todo:
         ctx = Context(cfg, engine if engine is not None else load_engine(cfg))
         task.setup(ctx, judge)
@@ -74,19 +97,20 @@ def run_eval(cfg: EvalConfig, resume: bool = False, engine=None, judge=None, jso
                    file=sys.stderr)
         try:
             with open(rec_path, "a", encoding="utf-8") as fh:
-                for it in bar:
+                for it, key in bar:
                     try:
                         rec = task.run(ctx, it)
                     except BadSample as e:
                         if not cfg.skip_bad:
                             raise EdgevrError(str(e)) from None
                         rec = {"id": it.id, "bad": str(e)}
+                    rec["key"] = key
                     append_record(fh, rec)
-                    done[it.id] = rec
+                    done[key] = rec
         except KeyboardInterrupt:
             print(f"edgevr: {len(done)} records kept in {rec_path}; --resume continues", file=sys.stderr)
             raise
-    summary = summarize(cfg, [done[it.id] for it in items if it.id in done])
+    summary = summarize(cfg, [done[k] for k in keys if k in done])
     summary["skipped"] = skipped + summary.pop("bad")
     summary.update(model=cfg.model if cfg.backend == "torch" else cfg.artifact, backend=cfg.backend,
                    reasoner=(cfg.reasoner if cfg.backend == "torch" else "artifact") if cfg.uses_reasoner else None,

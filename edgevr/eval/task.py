@@ -2,13 +2,16 @@
 
 from __future__ import annotations
 
+import hashlib
+import json
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, fields, is_dataclass
 from pathlib import Path
 from typing import Protocol
 
 from edgevr.errors import EdgevrError
 from edgevr.eval.config import EvalConfig
+from edgevr.files import sha256_file
 
 
 @dataclass
@@ -50,6 +53,39 @@ class Task(Protocol):
 
     def describe(self, s: dict) -> str:
         """What the one-line summary shows besides n and the headline metric."""
+
+
+POSITIONAL = {"source_line", "id"}  # where an item sits in its file, not what it is
+
+
+def _content(v):
+    if isinstance(v, Path):  # an image: its bytes
+        return {"sha256": sha256_file(v)} if v.is_file() else {"missing": str(v)}
+    if is_dataclass(v):
+        return {f.name: _content(getattr(v, f.name)) for f in fields(v) if f.name not in POSITIONAL}
+    if isinstance(v, (list, tuple)):
+        return [_content(x) for x in v]
+    if isinstance(v, dict):
+        return {str(k): _content(x) for k, x in v.items()}
+    return v
+
+
+def content_key(data) -> str:
+    """A digest of an item's content: its images' bytes and every other field (prompt, options, target, goal ...),
+    not its position in the data file."""
+    text = json.dumps(_content(data), sort_keys=True, ensure_ascii=False, default=str)
+    return hashlib.sha256(text.encode()).hexdigest()[:32]
+
+
+def item_keys(items: list[Item]) -> list[str]:
+    """content_key of each item; the k-th repeat of the same content gets "#k" so every key is unique."""
+    seen: dict[str, int] = {}
+    out = []
+    for it in items:
+        k = content_key(it.data)
+        seen[k] = seen.get(k, 0) + 1
+        out.append(k if seen[k] == 1 else f"{k}#{seen[k]}")
+    return out
 
 
 def line_id(source_line: str) -> str:

@@ -7,11 +7,12 @@ import dataclasses
 import json
 import math
 import shutil
+from contextlib import nullcontext
 from dataclasses import asdict
 from pathlib import Path
 
 from edgevr.errors import EdgevrError
-from edgevr.files import atomic_dir, write_json
+from edgevr.files import atomic_dir, lock_dir, write_json
 from edgevr.train.config import SweepConfig, TrainConfig
 from edgevr.train.data import Examples, resolve_data
 from edgevr.train.distributed import setup_dist
@@ -65,16 +66,20 @@ def sweep_lrs(s: SweepConfig) -> list[float]:
 
 def sweep(cfg: TrainConfig, s: SweepConfig) -> dict:
     """One run per lr under OUT/runs/, the top s.top merged into OUT/merged; writes sweep.md/json + curves."""
+    if s.lr_min > s.lr_max:
+        raise EdgevrError(f"sweep: --lr-min {s.lr_min} is above --lr-max {s.lr_max}")
+    if s.score not in ("val_loss", "mcq"):
+        raise EdgevrError(f"sweep: --score must be val_loss or mcq, got {s.score!r}")
     d = setup_dist()
-    out = Path(cfg.out)
-    if d.main:
-        out.mkdir(parents=True, exist_ok=True)
-    d.barrier()
+    with lock_dir(cfg.out) if d.main else nullcontext():
+        d.barrier()
+        return _sweep(cfg, s, d, Path(cfg.out))
+
+
+def _sweep(cfg: TrainConfig, s: SweepConfig, d, out: Path) -> dict:
     data, val = resolve_data(cfg, d)
     if not val:
         raise EdgevrError("sweep: needs a validation set (--val-data), or --data synthetic")
-    if s.score not in ("val_loss", "mcq"):
-        raise EdgevrError(f"sweep: --score must be val_loss or mcq, got {s.score!r}")
     mcq = cfg.mcq_eval or (16 if s.score == "mcq" else 0)
     runs = []
     for i, lr in enumerate(sweep_lrs(s)):
