@@ -8,6 +8,7 @@ import json
 import sys
 from pathlib import Path
 
+from edgevr.cliargs import check_fields
 from edgevr.constants import TASK_METRICS, TASKS
 from edgevr.errors import EdgevrError
 from edgevr.eval import intentions, mementos, navigation
@@ -21,6 +22,7 @@ REGISTRY: dict[str, Task] = {t.name: t for t in (intentions.TASK, mementos.TASK,
 
 
 def check_config(cfg: EvalConfig) -> None:
+    check_fields(cfg)
     if cfg.task not in REGISTRY:
         raise EdgevrError(f"unknown task {cfg.task!r}; use one of {', '.join(TASKS)}")
     if cfg.limit is not None and cfg.limit < 1:

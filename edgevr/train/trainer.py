@@ -23,6 +23,7 @@ from pathlib import Path
 
 import torch
 
+from edgevr.cliargs import check_fields
 from edgevr.errors import EdgevrError
 from edgevr.files import lock_dir, write_json
 from edgevr.train.checkpoint import check_resumable, load_checkpoint, pick_checkpoint, save_checkpoint, save_reasoner_dir
@@ -97,6 +98,7 @@ def load_data(cfg: TrainConfig, d: Dist):
 def train_model(cfg: TrainConfig) -> tuple[dict, Trainable | None]:
     """train(), also returning the trained model (backbone, reasoner, LoRA) in memory (None for a finished run
     that --resume left alone)."""
+    check_fields(cfg)
     d = setup_dist()
     if d.device.type == "cuda":
         torch.set_default_device(d.device)
