@@ -565,3 +565,85 @@ def test_the_base_install_says_which_extra_a_command_needs(tmp_path, frame):
 def test_python_m_edgevr_bare_prints_usage():
     r = subprocess.run([sys.executable, "-m", "edgevr"], capture_output=True, text=True, cwd=ROOT, timeout=60)
     assert r.returncode == 2 and r.stderr.startswith("usage: edgevr") and "Traceback" not in r.stderr
+
+
+# --- numbers and output paths, checked before any work (issue 10) ------------------------------------------------
+RUN = ["run", "--image", "{frame}", "--prompt", "Q?"]
+EVAL = ["eval", "--task", "intentions", "--synthetic-n", "10", "--size", "32x24", "--out", "{tmp}/e"]
+TRAIN = ["train", "--data", "synthetic", "--synth-n", "10", "--out", "{tmp}/t"]
+ARG_ROWS = [
+    ("run tokens 0", RUN + ["--max-new-tokens", "0"], "argument --max-new-tokens: must be an integer in [1,"),
+    ("run tokens -1", RUN + ["--max-new-tokens", "-1"], "got -1"),
+    ("run tokens past the context", RUN + ["--max-new-tokens", "5000"], "does not fit the model's context of 4096"),
+    ("run tau 2", RUN + ["--tau", "2"], "argument --tau: must be a finite number in [0, 1], got 2.0"),
+    ("run tau nan", RUN + ["--tau", "nan"], "argument --tau: must be a finite number in [0, 1], got nan"),
+    ("run tau -inf", RUN + ["--tau=-inf"], "got -inf"),
+    ("run huge seed", RUN + ["--seed", str(2 ** 64)], "argument --seed: must be an integer in [0, 4294967295]"),
+    ("run seed text", RUN + ["--seed", "1e3"], "argument --seed: must be an integer in [0, 4294967295], got '1e3'"),
+    ("run missing flag", ["run", "--image", "{frame}"], "the following arguments are required: --prompt"),
+    ("train batch 0", TRAIN + ["--batch-size", "0"], "argument --batch-size: must be an integer in [1, 65536]"),
+    ("train accum 0", TRAIN + ["--grad-accum", "0"], "argument --grad-accum: must be an integer in [1, 65536]"),
+    ("train lr -1", TRAIN + ["--lr", "-1"], "argument --lr: must be a finite number > 0, got -1.0"),
+    ("train lr nan", TRAIN + ["--lr", "nan"], "argument --lr: must be a finite number > 0, got nan"),
+    ("train lr inf", TRAIN + ["--lr", "inf"], "got inf"),
+    ("train steps -1", TRAIN + ["--steps", "-1"], "argument --steps: must be an integer >= 0"),
+    ("train dropout 1", TRAIN + ["--reasoner-dropout", "1"], "argument --reasoner-dropout: must be a finite number"),
+    ("train stage 3", TRAIN + ["--stage", "3"], "argument --stage: invalid choice: 3"),
+    ("train max bad 0", TRAIN + ["--max-bad-steps", "0"], "argument --max-bad-steps: must be an integer"),
+    ("train huge seed", TRAIN + ["--seed", "99999999999999999999"], "argument --seed: must be an integer in [0,"),
+    ("train synth size", TRAIN + ["--synth-size", "0x0"], "expected WIDTHxHEIGHT with sides in [1, 8192]"),
+    ("train out a file", ["train", "--out", "{frame}"], "argument --out: {frame}: is a file, not a directory"),
+    ("train out under a file", ["train", "--out", "{frame}/r"], "{frame} is a file, not a directory"),
+    ("train config lr", ["train", "--config", "{tmp}/c.json", "--out", "{tmp}/t"], "--lr must be a finite number > 0"),
+    ("sweep n-lrs 0", ["sweep", "--n-lrs", "0", "--out", "{tmp}/s"], "argument --n-lrs: must be an integer in [1,"),
+    ("sweep lr-min 0", ["sweep", "--lr-min", "0", "--out", "{tmp}/s"], "argument --lr-min: must be a finite number > 0"),
+    ("sweep lr-min > lr-max", ["sweep", "--lr-min", "1", "--lr-max", "0.1", "--out", "{tmp}/s"],
+     "--lr-min 1.0 is above --lr-max 0.1"),
+    ("sweep alpha", ["sweep", "--alpha", "1.5", "--out", "{tmp}/s"], "argument --alpha: must be a finite number in"),
+    ("merge alpha", ["merge", "a", "b", "--alpha", "nan", "--out", "{tmp}/m"], "argument --alpha: must be a finite"),
+    ("eval json a dir", EVAL + ["--json", "{tmp}"], "argument --json: {tmp}: is a directory, not a file"),
+    ("eval json missing folder", EVAL + ["--json", "{tmp}/no/s.json"], "its folder {tmp}/no does not exist"),
+    ("eval out a file", EVAL + ["--out", "{frame}"], "argument --out: {frame}: is a file, not a directory"),
+    ("eval size 0x0", EVAL + ["--size", "0x0"], "argument --size: expected WIDTHxHEIGHT with sides in [1, 8192]"),
+    ("eval tau nan", EVAL + ["--tau", "nan"], "argument --tau: must be a finite number in [0, 1], got nan"),
+    ("eval tokens 0", EVAL + ["--max-new-tokens", "0"], "argument --max-new-tokens: must be an integer in [1,"),
+    # (checked once the model is loaded: the synthetic data and config.json are written by then)
+    ("eval tokens past the context", EVAL + ["--max-new-tokens", "4096"], "does not fit the model's context"),
+    ("eval limit 0", EVAL + ["--limit", "0"], "argument --limit: must be an integer >= 1, got 0"),
+    ("eval episodes 0", ["eval", "--task", "navigation", "--episodes", "0"], "argument --episodes: must be an"),
+    ("eval huge data seed", EVAL + ["--data-seed", str(2 ** 40)], "argument --data-seed: must be an integer in [0,"),
+    ("ablate out a file", ["ablate", "--task", "intentions", "--out", "{frame}"], "{frame}: is a file, not a"),
+    ("bench reps 0", ["bench", "--reps", "0"], "argument --reps: must be an integer >= 1, got 0"),
+    ("bench reps text", ["bench", "--reps", "many"], "argument --reps: must be an integer >= 1, got 'many'"),
+    ("bench json missing folder", ["bench", "--json", "{tmp}/no/b.json"], "its folder {tmp}/no does not exist"),
+    ("bench plot a dir", ["bench", "--plot", "{tmp}"], "argument --plot: {tmp}: is a directory, not a file"),
+    ("bench batch 0", ["bench", "--batch-size", "0"], "argument --batch-size: must be an integer in [1, 1024]"),
+    ("bench images 0", ["bench", "--images", "0"], "argument --images: must be an integer in [1, 64]"),
+    ("bench size", ["bench", "--image-size", "0x10"], "argument --image-size: expected WIDTHxHEIGHT"),
+    ("bench max-seconds", ["bench", "--max-seconds", "0"], "argument --max-seconds: must be a finite number > 0"),
+    ("bench tau", ["bench", "--tau", "nan"], "argument --tau: must be a finite number in [0, 1]"),
+    ("bench threads", ["bench", "--threads", "-2"], "argument --threads: must be an integer in [0, 4096]"),
+    ("export fixture tokens 0", ["export", "--out", "{tmp}/a", "--fixture-tokens", "0"],
+     "argument --fixture-tokens: must be an integer in [1, 4096], got 0"),
+    ("export opset 5", ["export", "--out", "{tmp}/a", "--opset", "5"], "argument --opset: must be an integer in [14, 20]"),
+    ("export opset 99", ["export", "--out", "{tmp}/a", "--opset", "99"], "got 99"),
+    ("export agreement", ["export", "--out", "{tmp}/a", "--min-agreement", "1.5"], "argument --min-agreement: must be"),
+    ("export out a file", ["export", "--out", "{frame}"], "argument --out: {frame}: is a file, not a directory"),
+    ("serve port", ["serve", "--port", "70000"], "argument --port: must be an integer in [0, 65535], got 70000"),
+    ("serve batch 0", ["serve", "--max-batch", "0"], "argument --max-batch: must be an integer in [1, 1024]"),
+    ("serve timeout", ["serve", "--request-timeout", "-1"], "argument --request-timeout: must be a finite number > 0"),
+    ("serve cache nan", ["serve", "--cache-mb", "nan"], "argument --cache-mb: must be a finite number >= 0, got nan"),
+    ("synth n 0", ["data", "synth", "--out", "{tmp}/d", "--n", "0"], "argument --n: must be an integer >= 1, got 0"),
+    ("synth size 0x0", ["data", "synth", "--out", "{tmp}/d", "--size", "0x0"], "expected WIDTHxHEIGHT with sides"),
+    ("synth huge seed", ["data", "synth", "--out", "{tmp}/d", "--seed", str(2 ** 33)], "argument --seed: must be"),
+    ("report out a file", ["report", "--out", "{frame}"], "argument --out: {frame}: is a file, not a directory"),
+]
+
+
+@pytest.mark.parametrize("argv, message", [r[1:] for r in ARG_ROWS], ids=[r[0] for r in ARG_ROWS])
+def test_bad_numbers_and_output_paths_are_one_line_before_any_work(capsys, tmp_path, frame, argv, message):
+    (tmp_path / "c.json").write_text(json.dumps({"lr": -1}))
+    fill = (lambda s: s.format(frame=frame, tmp=tmp_path))
+    before = tree_state(tmp_path)
+    one_line_error(*cli(capsys, *map(fill, argv))[::2], fill(message))
+    assert tree_state(tmp_path) == before or "model's context" in message
