@@ -121,8 +121,6 @@ def _train(cfg: TrainConfig, d: Dist, out: Path) -> tuple[dict, Trainable | None
         check_resumable(picked[1], cfg, d.world, picked[0])
     elif cfg.resume and d.main:
         _note(f"--resume: no checkpoint in {out / 'checkpoints'}, starting fresh")
-    if d.main:
-        (out / "summary.json").unlink(missing_ok=True)  # the run is not finished until it writes a new one
     loaded, val, val_path = load_data(cfg, d)
     skipped = loaded.skipped + (val.skipped if val else 0)
     if skipped and d.main:
@@ -142,6 +140,7 @@ def _train(cfg: TrainConfig, d: Dist, out: Path) -> tuple[dict, Trainable | None
         torch.manual_seed(cfg.seed + 1000 * (d.rank + 1))  # dropout streams: per rank, fixed by the seed
     metrics = out / "metrics.jsonl"
     if d.main:
+        (out / "summary.json").unlink(missing_ok=True)  # the run is not finished until it writes a new one
         if start:
             truncate_metrics(metrics, start)
         elif metrics.exists():
