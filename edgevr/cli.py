@@ -52,9 +52,8 @@ def cmd_run(args) -> int:
         model, reasoner = args.artifact, "artifact"
         args.order, args.ablation = manifest.get("order", args.order), manifest.get("ablation", args.ablation)
     else:
-        from edgevr.runtime import Engine
-
         from edgevr.eval.engines import check_new_tokens
+        from edgevr.runtime import Engine
 
         eng = Engine.load(args.model, reasoner=args.reasoner, dtype=args.dtype, order=args.order,
                           ablation=args.ablation, quant=args.quant, seed=args.seed)
