@@ -217,6 +217,31 @@ class NavSim:
         return Image.fromarray(render_view(self.room, self.x, self.y, self.yaw_deg, self.size, self.fov_deg))
 
 
+class History:
+    """The last k observations of an episode, oldest first. A step that leaves the pose unchanged observes the
+    same view again (not re-rendered: the view is a function of the pose)."""
+
+    def __init__(self, k: int):
+        if k < 1:
+            raise EdgevrError(f"navsim: a history holds k >= 1 views, got {k}")
+        self.k, self.views, self.moves = k, [], 0  # views: (moves before the view, image)
+
+    def observe(self, sim, moved: bool = True) -> None:
+        """The view after a step (the start view first); moved: whether the step changed the pose."""
+        self.moves += bool(moved and self.views)
+        view = self.views[-1] if self.views and not moved else (self.moves, sim.render())
+        self.views = (self.views + [view])[-self.k:]
+
+    @property
+    def frames(self) -> list:
+        return [im for _, im in self.views]
+
+    @property
+    def settled(self) -> bool:
+        """Observing the same view again leaves the window as it is, so the next input repeats this one."""
+        return len(self.views) == self.k and all(m == self.moves for m, _ in self.views)
+
+
 def _fog(perp: np.ndarray) -> np.ndarray:
     return np.clip(1.12 - 0.07 * perp, 0.45, 1.0)
 

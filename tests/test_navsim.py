@@ -142,3 +142,93 @@ def test_habitat_adapter_needs_habitat_sim(monkeypatch):
     monkeypatch.setitem(sys.modules, "habitat_sim", None)  # makes "import habitat_sim" fail
     with pytest.raises(EdgevrError, match="habitat-sim"):
         HabitatSim("scene.glb", goals={"red ball": (1.0, 2.0)})
+
+
+# --- the last K views (edgevr eval --task navigation --history K) --------------------------------------------------
+def test_history_keeps_the_last_k_views_oldest_first_and_settles_on_a_repeated_view():
+    from edgevr.navsim import History
+
+    sim = empty_room_sim(start=(3.0, 3.0, 0.0))
+    h = History(3)
+    h.observe(sim)
+    views = [sim.render().tobytes()]
+    for action in ("left", "left", "left"):
+        sim.step(action)
+        h.observe(sim, True)
+        views.append(sim.render().tobytes())
+    assert [f.tobytes() for f in h.frames] == views[-3:] and not h.settled
+    h.observe(sim, False)  # the same view again, not re-rendered; settled once all 3 slots hold it
+    assert h.frames[-1] is h.frames[-2] and not h.settled
+    h.observe(sim, False)
+    assert h.settled and len({f.tobytes() for f in h.frames}) == 1
+    with pytest.raises(EdgevrError, match="k >= 1"):
+        History(0)
+
+
+def _nav_engine(monkeypatch):
+    """The tiny Qwen engine, recording every plan the driver builds."""
+    from conftest import tiny_backbone
+
+    from edgevr.reasoner import resolve_reasoner
+    from edgevr.runtime import Engine
+
+    bb = tiny_backbone("tiny-qwen2.5-vl")
+    eng = Engine(bb, resolve_reasoner("random:0", bb))
+    plans, plan = [], eng.driver.plan
+    monkeypatch.setattr(eng.driver, "plan", lambda *a, **kw: plans.append(plan(*a, **kw)) or plans[-1])
+    return eng, plans
+
+
+def _nav_run(tmp_path, name, engine, **kw):
+    import json
+
+    from edgevr.eval import EvalConfig, run_eval
+
+    cfg = EvalConfig("navigation", episodes=1, max_steps=3, size=(32, 24), max_new_tokens=4,
+                     out=str(tmp_path / name), **kw)
+    run_eval(cfg, engine=engine, progress=False)
+    return [json.loads(line) for line in (tmp_path / name / "records.jsonl").read_text().splitlines()][0]
+
+
+def test_history_two_runs_an_episode_with_two_image_spans(tmp_path, monkeypatch):
+    from edgevr.index import image_blocks
+
+    eng, plans = _nav_engine(monkeypatch)
+    rec = _nav_run(tmp_path, "h2", eng, history=2)
+    steps = rec["steps"]
+    assert rec["history"] == 2 and steps[0]["views"] == 1 and all(s["views"] == 2 for s in steps[1:])
+    used = plans[1:]  # plans[0]: the up-front check that two views fit the context
+    assert len(used) == len(steps) >= 2  # step 0 sees one view, so the window changes whatever it does
+    bb = eng.bb
+    for p, st in zip(used, steps):
+        spans = int(image_blocks(p.pass1_ids, bb.image_token_id).max())
+        assert spans == st["views"] and int(image_blocks(p.pass2_ids, bb.image_token_id).max()) == 2 * spans
+    assert "your last 2 camera views, oldest first" in bb.tokenizer.decode(used[1].pass1_ids)
+
+
+def test_history_one_is_the_single_view_path(tmp_path, monkeypatch):
+    from edgevr.eval.navigation import PROMPT
+    from edgevr.navsim import NavSim, make_episodes
+
+    eng, plans = _nav_engine(monkeypatch)
+    rec = _nav_run(tmp_path, "h1", eng)  # the default, --history 1
+    assert rec["history"] == 1 and "views" not in rec["steps"][0]
+    sim = NavSim(size=(32, 24))
+    sim.reset(make_episodes(1, 0)[0])
+    prompt = PROMPT.format(goal=sim.episode.goal_text)
+    for st in rec["steps"]:  # replaying the actions with one image and the old prompt gives the same replies
+        assert eng.answer(sim.render(), prompt, max_new_tokens=4).answer == st["raw"]
+        if st["action"]:
+            sim.step(st["action"])
+
+
+def test_bad_history_is_one_line(tmp_path, monkeypatch):
+    from edgevr.cli import main
+
+    args = ["eval", "--task", "navigation", "--episodes", "1", "--max-steps", "1", "--size", "32x24",
+            "--out", str(tmp_path / "r")]
+    for k in ("0", "-2"):
+        assert main(args + ["--history", k]) == 2
+    eng, _ = _nav_engine(monkeypatch)
+    with pytest.raises(EdgevrError, match=r"--history 5000: the prompt is too long: .* with 5000 images"):
+        _nav_run(tmp_path, "big", eng, history=5000)

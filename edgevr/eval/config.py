@@ -39,6 +39,8 @@ class EvalConfig(ModelArgs):  # model, reasoner, order, ablation, dtype, quant, 
     # navigation
     episodes: int = field(default=20, metadata=arg("navigation episodes"))
     max_steps: int = field(default=30, metadata=arg("navigation steps per episode"))
+    history: int = field(default=1, metadata=arg(
+        "navigation: the last K camera views in the prompt as one K-image prompt, oldest first (1: the current view)"))
     sim: str = field(default="navsim", metadata=arg(choices=("navsim", "habitat")))
     scene: str | None = field(default=None, metadata=arg("--sim habitat: the scene file"))
     goals: str | None = field(default=None, metadata=arg(

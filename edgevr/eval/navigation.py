@@ -13,9 +13,26 @@ from edgevr.eval.config import EvalConfig
 from edgevr.eval.task import Context, Item, mean, timed_answer
 from edgevr.navsim import STEP_M, SUCCESS_DISTANCE, TURN_DEG
 
-PROMPT = ("You are a robot in a room. Your goal: {goal}. The image is your current camera view. Choose your "
-          f"next action: \"forward\" moves {STEP_M:g} m ahead, \"left\" and \"right\" turn {TURN_DEG:g} degrees, "
-          "\"stay\" means you have arrived. Reply with JSON only, for example {{\"action\": \"forward\"}}.")
+_ACT = (f"Choose your next action: \"forward\" moves {STEP_M:g} m ahead, \"left\" and \"right\" turn {TURN_DEG:g} "
+        "degrees, \"stay\" means you have arrived. Reply with JSON only, for example {{\"action\": \"forward\"}}.")
+PROMPT = "You are a robot in a room. Your goal: {goal}. The image is your current camera view. " + _ACT
+HISTORY_PROMPT = ("You are a robot in a room. Your goal: {goal}. The {n} images are your last {n} camera views, "
+                  "oldest first; the last one is your current view. " + _ACT)
+
+
+def prompt_for(goal_text: str, n_views: int) -> str:
+    return (PROMPT if n_views == 1 else HISTORY_PROMPT).format(goal=goal_text, n=n_views)
+
+
+def check_history_fits(ctx: Context, view, prompt: str) -> None:
+    """A K-view prompt that the model's context cannot hold for two passes fails before the episode starts."""
+    driver = getattr(ctx.engine, "driver", None)  # the torch and deploy engines (a scripted test engine has none)
+    if driver is None:
+        return
+    try:
+        driver.plan([driver.be.preprocess(view)] * ctx.cfg.history, prompt, baseline=ctx.cfg.mode == "baseline")
+    except EdgevrError as e:
+        raise EdgevrError(f"--history {ctx.cfg.history}: {e}") from None
 
 
 def read_episodes(path) -> list:
@@ -63,6 +80,8 @@ class Navigation:
     def check(self, cfg: EvalConfig) -> None:
         if cfg.episodes < 1 or cfg.max_steps < 1:
             raise EdgevrError(f"--episodes and --max-steps must be >= 1, got {cfg.episodes} and {cfg.max_steps}")
+        if cfg.history < 1:
+            raise EdgevrError(f"--history K needs K >= 1 (the views in the prompt), got {cfg.history}")
         if cfg.sim == "habitat" and not (cfg.scene and cfg.goals):
             raise EdgevrError("--sim habitat needs --scene SCENE and --goals GOALS.json ({name: [x, y]})")
 
@@ -80,26 +99,36 @@ class Navigation:
 
     def run(self, ctx: Context, item: Item) -> dict:
         """max_steps steps, or fewer: when a step leaves the pose unchanged (stay, a blocked forward, a malformed
-        reply) the next input is the same view and prompt, and greedy decoding gives the same reply for every
-        remaining step, so the episode ends there and a malformed reply counts once for each step left."""
+        reply) and the last K views are that same view, the next input is this one again, and greedy decoding
+        gives the same reply for every remaining step, so the episode ends there and a malformed reply counts
+        once for each step left. --history K: the last K views (fewer at the start) as one K-image prompt."""
+        from edgevr.navsim import History
+
         ep, sim, cfg = item.data, ctx.sim, ctx.cfg
         sim.reset(ep)
-        prompt = PROMPT.format(goal=ep.goal_text)
+        hist = History(cfg.history)
+        hist.observe(sim)
+        if cfg.history > 1:
+            check_history_fits(ctx, hist.frames[0], prompt_for(ep.goal_text, cfg.history))
         start = sim.distance_to_goal()
         steps, malformed = [], 0
         for k in range(cfg.max_steps):
-            res, ms = timed_answer(ctx, sim.render(), prompt)
+            views = hist.frames
+            res, ms = timed_answer(ctx, views if cfg.history > 1 else views[0], prompt_for(ep.goal_text, len(views)))
             action = parse_action(res.answer)
             moved = sim.step(action) if action is not None else False
             malformed += action is None
-            steps.append({"raw": res.answer, "action": action, "moved": moved, "latency_ms": round(ms, 3)})
-            if not moved:
+            steps.append({"raw": res.answer, "action": action, "moved": moved, "latency_ms": round(ms, 3)}
+                         | ({"views": len(views)} if cfg.history > 1 else {}))
+            if not moved and hist.settled:
                 if action is None:
                     malformed += cfg.max_steps - k - 1
                 break
+            hist.observe(sim, moved)
         final = sim.distance_to_goal()
         return {"id": item.id, "goal": ep.goal_name, "start": list(ep.start), "layout_seed": ep.layout_seed,
-                "prompt": prompt, "steps": steps, "steps_run": len(steps), "max_steps": cfg.max_steps,
+                "prompt": prompt_for(ep.goal_text, 1), "history": cfg.history, "steps": steps,
+                "steps_run": len(steps), "max_steps": cfg.max_steps,
                 "fixed_point": len(steps) < cfg.max_steps, "malformed": malformed, "start_distance": start,
                 "final_distance": final, "success": final <= SUCCESS_DISTANCE}
 
