@@ -148,3 +148,41 @@ def test_onnx_artifact_gives_the_torch_loops_tokens_with_two_images(name):
     ref, got = eng.answer(imgs, PROMPT, "loop", max_new_tokens=5), dep.answer(imgs, PROMPT, "loop", max_new_tokens=5)
     assert got.tokens == ref.tokens
     assert max(float(abs(g - r.numpy()).max()) for g, r in zip(got.logits, ref.logits)) <= 1e-3
+
+
+# --- synthetic sequences whose description needs the frame order (edgevr.synth_seq) -------------------------------
+def test_order_sequences_are_deterministic_and_reversing_the_frames_changes_the_reference():
+    from edgevr.synth_seq import SCRIPTS, describe, make_sequence, script_states
+
+    a, b, c = make_sequence(2, 0, (48, 36)), make_sequence(2, 0, (48, 36)), make_sequence(2, 1, (48, 36))
+    assert [f.tobytes() for f in a.frames] == [f.tobytes() for f in b.frames] and a.description == b.description
+    assert [f.tobytes() for f in a.frames] != [f.tobytes() for f in c.frames]
+    assert len({f.tobytes() for f in a.frames}) > 1  # the frames differ: the person moves
+    texts = set()
+    for script in SCRIPTS:
+        for reverse in (False, True):
+            states = script_states(script, 5, 2, reverse)
+            assert describe(states[::-1]) != describe(states)
+            assert describe(states[::-1]) == describe(script_states(script, 5, 2, not reverse))
+            texts.add(describe(states))
+    assert len(texts) == 4
+    assert describe(script_states("approach_wave", 4, 1, False)).startswith(
+        "A person walks up to the robot, then waves at the robot.")
+    assert describe(script_states("approach_wave", 4, 1, True)).startswith(
+        "A person waves at the robot, then walks away from the robot.")
+    seq = make_sequence(0, 3, (48, 36))  # the drawn frames follow the states: the person grows as it approaches
+    assert seq.states[0].dist > seq.states[-1].dist
+
+
+def test_eval_frames_multi_runs_on_the_order_sequences(tmp_path):
+    from edgevr.eval import EvalConfig, run_eval
+    from edgevr.synth_seq import make_sequence
+
+    out = tmp_path / "r"
+    cfg = EvalConfig("mementos", data="synthetic-order", synthetic_n=2, size=(48, 36), frames="multi",
+                     max_frames=3, max_new_tokens=3, out=str(out))
+    s = run_eval(cfg, progress=False)
+    recs = [json.loads(line) for line in (out / "records.jsonl").read_text().splitlines()]
+    assert s["n"] == 2 == len(recs) and s["mean_overlap"] is not None
+    for i, r in enumerate(recs):
+        assert r["label"] == make_sequence(i, 0, (48, 36)).description and r["prompt"].startswith("These are 3 frames")

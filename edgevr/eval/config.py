@@ -16,7 +16,8 @@ class EvalConfig(ModelArgs):  # model, reasoner, order, ablation, dtype, quant, 
     backend: str = field(default="torch", metadata=arg(choices=BACKENDS))
     artifact: str | None = field(default=None, metadata=arg("artifact directory for --backend onnx"))
     data: str = field(default="synthetic", metadata=arg(
-        "a JSONL file (episodes JSONL for navigation), or synthetic"))
+        "a JSONL file (episodes JSONL for navigation), or synthetic; mementos also synthetic-order "
+        "(sequences whose description needs the frame order)"))
     data_seed: int = field(default=0, metadata=arg("seed of the synthetic data / navigation episodes"))
     synthetic_n: int | None = field(default=None, metadata=arg(
         "intentions: scenes generated, the test split (10%%) is evaluated (default 1000); "

@@ -1,6 +1,10 @@
 """mementos: a sequence of frames -> an open description, scored 1-5 by a judge (`--judge-model`: a local model
 run through edgevr; `--judge-url`: an OpenAI-compatible server) and always by a deterministic text overlap
-(ROUGE-L F1, labelled as not the paper's metric). The frames are composed into one grid image."""
+(ROUGE-L F1, labelled as not the paper's metric). The frames are composed into one grid image, or with --frames
+multi given as one k-image prompt.
+
+Data: a JSONL file; `synthetic` (navsim motion programs, edgevr.eval.synthetic); `synthetic-order` (a person
+approaches then waves, waves then walks away, ...: descriptions that need the frame order, edgevr.synth_seq)."""
 
 from __future__ import annotations
 
@@ -75,10 +79,14 @@ class Mementos:
     def items(self, cfg: EvalConfig, out: Path) -> tuple[list[Item], int]:
         from edgevr.datasets import read_mementos
 
-        path = cfg.data
+        path, n = cfg.data, cfg.synthetic_n or self.synthetic_n
         if cfg.data == "synthetic":
-            path = synthetic_mementos(out / "data", cfg.synthetic_n or self.synthetic_n, cfg.data_seed,
-                                      cfg.size or self.size, cfg.limit)
+            path = synthetic_mementos(out / "data", n, cfg.data_seed, cfg.size or self.size, cfg.limit)
+        elif cfg.data == "synthetic-order":
+            from edgevr.synth_seq import write_sequences
+
+            path = write_sequences(out / "data", n if cfg.limit is None else min(n, cfg.limit), cfg.data_seed,
+                                   cfg.size or self.size)
         loaded = read_mementos(path, skip_bad=cfg.skip_bad)
         return [Item(line_id(r.source_line), r) for r in loaded], loaded.skipped
 
