@@ -565,3 +565,44 @@ def test_the_base_install_says_which_extra_a_command_needs(tmp_path, frame):
 def test_python_m_edgevr_bare_prints_usage():
     r = subprocess.run([sys.executable, "-m", "edgevr"], capture_output=True, text=True, cwd=ROOT, timeout=60)
     assert r.returncode == 2 and r.stderr.startswith("usage: edgevr") and "Traceback" not in r.stderr
+
+
+# --- several images per prompt (issue 12) --------------------------------------------------------------------------
+def test_frames_multi_on_a_row_with_one_frame_is_one_line(tmp_path, capsys, frame):
+    data = tmp_path / "m.jsonl"
+    data.write_text(json.dumps({"images": [str(frame), str(frame)], "description": "x"}) + "\n"
+                    + json.dumps({"images": [str(frame)], "description": "y"}) + "\n")
+    code, _, err = cli(capsys, "eval", "--task", "mementos", "--data", str(data), "--frames", "multi",
+                       "--max-new-tokens", "2", "--out", str(tmp_path / "r"))
+    one_line_error(code, err, f"{data}:2: --frames multi needs a sequence, this row has one frame")
+    code, out, err = cli(capsys, "eval", "--task", "mementos", "--data", str(data), "--frames", "multi",
+                         "--max-new-tokens", "2", "--skip-bad", "--out", str(tmp_path / "s"))
+    assert code == 0 and "n=1" in out and "skipped=1" in out, err  # --skip-bad counts it instead
+
+
+def test_more_images_than_two_passes_can_hold_is_one_line(tmp_path, capsys):
+    big = tmp_path / "big.png"
+    random_image(1, (640, 480)).save(big)  # 48 tokens on tiny-qwen2.5-vl: 45 images need > 4096 for two passes
+    code, _, err = cli(capsys, "run", "--model", "tiny-qwen2.5-vl", "--prompt", "Q?", *["--image", str(big)] * 45)
+    one_line_error(code, err, "the prompt is too long")
+    assert "with 45 images, the model's context is 4096" in err
+
+
+@pytest.mark.parametrize("k", ["0", "-1", "100000"])
+def test_navigation_history_that_cannot_run_is_one_line(tmp_path, capsys, k):
+    code, _, err = cli(capsys, "eval", "--task", "navigation", "--episodes", "1", "--max-steps", "1", "--size",
+                       "32x24", "--history", k, "--out", str(tmp_path / "r"))
+    one_line_error(code, err, "--history")
+    assert ("K >= 1" if int(k) < 1 else "the prompt is too long") in err
+
+
+@pytest.mark.parametrize("name", ["tiny-qwen2.5-vl", "tiny-gemma3", "tiny-llava-ov-1.5"])
+def test_mixed_image_sizes_in_one_prompt_are_taken_by_every_backbone(tmp_path, capsys, name):
+    """Documented behaviour, not a refusal: each image keeps its own grid (Qwen2.5-VL, OneVision-1.5) or is
+    resized on its own (Gemma 3), so sizes and aspect ratios may differ within a prompt."""
+    paths = [tmp_path / "wide.png", tmp_path / "tall.png"]
+    random_image(2, (200, 40)).save(paths[0])
+    random_image(3, (36, 150)).save(paths[1])
+    code, out, err = cli(capsys, "run", "--model", name, "--prompt", "Q?", "--max-new-tokens", "2", "--json",
+                         "--image", str(paths[0]), "--image", str(paths[1]))
+    assert code == 0 and json.loads(out)["images"] == 2, err

@@ -16,7 +16,7 @@ from edgevr.answers import parse_judge_score
 from edgevr.errors import EdgevrError
 from edgevr.eval.config import EvalConfig
 from edgevr.eval.synthetic import synthetic_mementos
-from edgevr.eval.task import (Context, Item, line_id, mean, per_sample_latency, result_fields, sample_image,
+from edgevr.eval.task import (BadSample, Context, Item, line_id, mean, per_sample_latency, result_fields, sample_image,
                               timed_answer)
 from edgevr.judge import OVERLAP_METRIC, HttpJudge, LocalJudge, build_judge_prompt, overlap_score
 
@@ -97,7 +97,7 @@ class Mementos:
         r = item.data
         if ctx.cfg.frames == "multi":
             if len(r.image_paths) < 2:
-                raise EdgevrError(f"line {r.source_line}: --frames multi needs a sequence, this row has one frame")
+                raise BadSample(f"{r.source_line}: --frames multi needs a sequence, this row has one frame")
             paths = subsample(r.image_paths, ctx.cfg.max_frames)
             image, prompt = [sample_image(p, r.source_line) for p in paths], MULTI_PROMPT.format(n=len(paths))
         else:
