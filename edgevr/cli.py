@@ -24,8 +24,11 @@ COMMANDS = {"bench": "edgevr.bench", "train": "edgevr.train.cli", "sweep": "edge
 def add_run_parser(sub) -> None:
     p = sub.add_parser("run", help="answer one question about one image")
     add_model_args(p)
-    p.add_argument("--image", required=True, action="append",
+    p.add_argument("--image", action="append", default=[],
                    help="an image file; repeat it for several images in one prompt (their order is kept)")
+    p.add_argument("--video", action="append", default=[],
+                   help="a frame file of one video, in order; repeat it (>= 2 frames, one size; Qwen2.5-VL only)")
+    p.add_argument("--fps", type=float, default=2.0, help="--video: the frames' sampling rate")
     p.add_argument("--prompt", required=True)
     p.add_argument("--mode", default="loop", choices=["baseline", "naive", "loop", "adaptive"])
     p.add_argument("--tau", type=float, default=0.9, help="adaptive: answer from pass 1 when p(first token) >= tau")
@@ -39,10 +42,19 @@ def add_run_parser(sub) -> None:
 def cmd_run(args) -> int:
     from edgevr.datasets import load_image
 
-    images = [load_image(path) for path in args.image]
-    image = images[0] if len(images) == 1 else images
+    if bool(args.image) == bool(args.video):
+        raise EdgevrError("pass --image FILE (repeatable) or --video FRAME (repeatable), not both" if args.image
+                          else "pass --image FILE or --video FRAME")
+    frames = [load_image(path) for path in args.image or args.video]
+    image = frames[0] if len(frames) == 1 else frames
+    if args.video:
+        from edgevr.sequence import Video
+
+        image = Video(frames, fps=args.fps)
     if not args.prompt.strip():
         raise EdgevrError("the prompt is empty")
+    if args.backend == "onnx" and args.video:
+        raise EdgevrError("--backend onnx takes no video input (the deploy runtime runs images)")
     if args.backend == "onnx":
         from edgevr.deploy import load_manifest, run_artifact
 
@@ -60,7 +72,8 @@ def cmd_run(args) -> int:
         model, reasoner = args.model, args.reasoner
     if args.json:
         print(json.dumps(dict(answer=res.answer, tokens=res.tokens, mode=res.mode, model=model, reasoner=reasoner,
-                              order=args.order, ablation=args.ablation, images=len(images),
+                              order=args.order, ablation=args.ablation, images=0 if args.video else len(frames),
+                              **({"video_frames": len(frames)} if args.video else {}),
                               skipped_pass2=res.skipped_pass2,
                               first_token_prob=res.first_token_prob,
                               timings_ms={k: round(v, 3) for k, v in res.timings_ms.items()})))

@@ -48,11 +48,15 @@ def linear_positions(mask: np.ndarray) -> np.ndarray:
     return np.maximum(np.cumsum(mask, -1) - 1, 0).astype(np.int64)
 
 
-def mrope_positions(ids: np.ndarray, mask: np.ndarray, image_token: int, grids: list, merge: int) -> np.ndarray:
+def mrope_positions(ids: np.ndarray, mask: np.ndarray, image_token: int, grids: list, merge: int,
+                    time_intervals: list | None = None) -> np.ndarray:
     """Qwen2.5-VL get_rope_index for (B, L) ids with a padding mask: (3, B, L). Text runs count up by one, an
     image run is its (t, h, w) grid offset by where it starts, the next text starts after its max; pads get 0.
-    `grids` are the (t, h, w) patch grids of all image spans of the batch, row by row, in order."""
+    `grids` are the (t, h, w) patch grids of all image spans of the batch, row by row, in order. A video span's
+    temporal index is spaced by its time interval (tokens_per_second * second_per_grid_t; 1 for an image),
+    truncated to an integer as transformers does (float32 product)."""
     out = np.zeros((3,) + ids.shape, dtype=np.int64)
+    intervals = iter(time_intervals if time_intervals is not None else [1] * len(grids))
     grids = iter(grids)
     for b in range(ids.shape[0]):
         keep = np.flatnonzero(mask[b])
@@ -69,7 +73,8 @@ def mrope_positions(ids: np.ndarray, mask: np.ndarray, image_token: int, grids: 
                 pos += j - i
             else:
                 t, h, w = (int(x) for x in next(grids))
-                tt, hh, ww = np.meshgrid(np.arange(t), np.arange(h // merge), np.arange(w // merge), indexing="ij")
+                t_pos = (np.arange(t, dtype=np.float32) * np.float32(next(intervals))).astype(np.int64)
+                tt, hh, ww = np.meshgrid(t_pos, np.arange(h // merge), np.arange(w // merge), indexing="ij")
                 block = np.stack([tt.reshape(-1), hh.reshape(-1), ww.reshape(-1)]) + pos
                 pos_row[:, i:j] = block
                 pos = int(block.max()) + 1

@@ -7,6 +7,15 @@ pass 2 = pass 1 + [k more image spans] + ANSWER_CUE, token for token, so pass 1'
          again). `no_original` is the one layout that breaks the prefix: pass 2 is pass 1's tokens with the k
          re-encoded images in its k image spans.
 Each image i is re-encoded with the hint from z_i, the LLM's last-layer states at pass 1's span i.
+
+A Video (Qwen2.5-VL only) is one entry of the k: T frames of one size in one span, merged in temporal patches
+of 2 frames (an odd T repeats the last frame), so the span's grid is (ceil(T/2), h, w) and each of its tokens
+covers a 2x2 block of patches of one temporal patch; it is re-encoded as a whole with its hint. A prompt holds
+images or one video, not both. In the loop's own ids the span's placeholders are the image token (every
+placeholder's embedding is replaced by a vision feature, so the id never reaches the LLM); the video's temporal
+positions are spaced as transformers spaces a video's (edgevr.index.mrope_positions), and the naive reference
+feeds transformers the real video inputs (`<|video_pad|>`, pixel_values_videos, video_grid_thw,
+second_per_grid_ts).
 """
 
 from __future__ import annotations
@@ -20,6 +29,23 @@ ORDERS = ("image_first", "prompt_first")
 ABLATIONS = ("duplicate_image", "no_original", "no_mlp")
 ANSWER_CUE = "\n"
 ORIGINAL, REENCODED = "original", "reencoded"
+
+
+@dataclass
+class Video:
+    """Frames (PIL images) given to the model as one video, sampled at fps frames per second."""
+
+    frames: list
+    fps: float = 2.0
+
+    def __post_init__(self):
+        if len(self.frames) < 2:
+            raise EdgevrError(f"a video needs at least 2 frames, got {len(self.frames)}")
+        if len({f.size for f in self.frames}) > 1:
+            raise EdgevrError("the frames of a video must all have one size, got "
+                              + ", ".join(sorted({f"{w}x{h}" for w, h in (f.size for f in self.frames)})))
+        if not self.fps > 0:
+            raise EdgevrError(f"a video's fps must be > 0, got {self.fps}")
 
 
 @dataclass
@@ -88,6 +114,8 @@ def build_plan(bb, prompt: str, images, order: str = "image_first", ablation: st
     images = frames(images)
     if not images:
         raise EdgevrError("a prompt needs at least one image")
+    if len(images) > 1 and any(getattr(im, "is_video", False) for im in images):
+        raise EdgevrError("a prompt holds images or one video, not both (nor two videos)")
     if not prompt or not prompt.strip():
         raise EdgevrError("the prompt is empty")
     if order not in ORDERS:

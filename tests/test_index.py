@@ -98,3 +98,30 @@ def test_next_position_is_one_past_the_largest_on_every_axis():
     pos = np.array([[[0, 1, 2, 2, 5]], [[0, 1, 3, 4, 5]], [[0, 1, 7, 2, 5]]])  # (3, 1, 5)
     assert np.array_equal(index.next_positions(pos, 0), np.full((3, 1, 1), 6))
     assert np.array_equal(index.next_positions(np.array([[0, 1, 2]]), 2), [[5]])
+
+
+@pytest.mark.parametrize("fps", [2.0, 3.0])
+def test_mrope_positions_of_a_video_equal_get_rope_index(fps):
+    """A video span (temporal positions spaced by tokens_per_second * second_per_grid_t, truncated) beside
+    images, in a left-padded batch; transformers sees the real <|video_pad|> ids and type 2."""
+    from edgevr.sequence import Video
+
+    bb = tiny_backbone("tiny-qwen2.5-vl")
+    vid = bb.preprocess(Video([random_image(i, (84, 56)) for i in range(5)], fps=fps))
+    img = bb.preprocess(random_image(7, (120, 90)))
+    plans = [build_plan(bb, "What happens?", vid), build_plan(bb, "Who waves, and where?", img)]
+    ids, mask = pad_left([p.pass2_ids for p in plans], bb.pad_id)
+    video = np.zeros_like(ids, dtype=bool)
+    video[0] = ids[0] == bb.image_token_id
+    hf_ids = np.where(video, bb.config.video_token_id, ids)
+    types = np.where(video, 2, (hf_ids == bb.image_token_id).astype(np.int64))
+    ref, _ = bb.model.model.get_rope_index(
+        torch.from_numpy(hf_ids), mm_token_type_ids=torch.from_numpy(types),
+        image_grid_thw=torch.tensor([img.grid] * 2),
+        video_grid_thw=torch.tensor([vid.grid] * 2), second_per_grid_ts=torch.tensor([vid.second_per_grid_t] * 2),
+        attention_mask=torch.from_numpy(mask))
+    got = bb.positions(ids, mask, [vid, vid, img, img])
+    assert vid.grid[0] == 3 and np.array_equal(got, ref.numpy())
+    t = got[0, 0][ids[0] == bb.image_token_id]
+    interval = bb.config.vision_config.tokens_per_second * 2 / fps  # 4 or 2.67: truncated per temporal patch
+    assert (np.unique(t[:vid.n_tokens]) - t.min()).tolist() == [int(j * interval) for j in range(3)]

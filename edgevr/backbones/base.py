@@ -132,6 +132,10 @@ class Backbone:
     def preprocess(self, image: Image.Image) -> ImageInput:
         raise NotImplementedError
 
+    def preprocess_video(self, video) -> ImageInput:
+        """An edgevr.sequence.Video as one input (Qwen2.5-VL); the other backbones take none."""
+        raise EdgevrError(f"backbone {self.kind} takes no video input (Qwen2.5-VL does)")
+
     def encode(self, images: list[ImageInput]) -> torch.Tensor:
         """Image embeddings at LLM width, all images' tokens concatenated: (sum n_tokens, d)."""
         raise NotImplementedError

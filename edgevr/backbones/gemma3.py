@@ -11,6 +11,7 @@ from torch import nn
 
 from edgevr import index
 from edgevr.backbones.base import Backbone, ImageInput
+from edgevr.sequence import Video
 
 
 GEMMA_TEMPLATE = (
@@ -90,6 +91,8 @@ class Gemma3Backbone(Backbone):
         return flat.reshape(b, h * w, d).transpose(1, 2).reshape(b, d, h, w)
 
     def preprocess(self, image):
+        if isinstance(image, Video):
+            return self.preprocess_video(image)
         t = self.image_processor(images=[image], return_tensors="pt")
         p = self.patches_side
         return ImageInput({"pixel_values": t["pixel_values"]}, self.config.mm_tokens_per_image, p * p, (1, p, p))

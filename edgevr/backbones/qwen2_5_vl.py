@@ -2,10 +2,11 @@
 
 from __future__ import annotations
 
+import torch
 from torch import nn
 
 from edgevr import index
-from edgevr.backbones.qwen_like import VISION_DYNAMIC, QwenLikeBackbone, vit_attention
+from edgevr.backbones.qwen_like import VISION_DYNAMIC, QwenLikeBackbone, VideoInput, vit_attention
 
 
 class QwenBackbone(QwenLikeBackbone):
@@ -14,8 +15,29 @@ class QwenBackbone(QwenLikeBackbone):
     mrope = True
 
     def positions(self, ids, mask, images):
-        merge = int(self.config.vision_config.spatial_merge_size)
-        return index.mrope_positions(ids, mask, self.image_token_id, [im.grid for im in images], merge)
+        vc = self.config.vision_config
+        intervals = [vc.tokens_per_second * im.second_per_grid_t if isinstance(im, VideoInput) else 1
+                     for im in images]
+        return index.mrope_positions(ids, mask, self.image_token_id, [im.grid for im in images],
+                                     int(vc.spatial_merge_size), intervals)
+
+    def preprocess_video(self, video) -> VideoInput:
+        """The frames through the image processor (each resized alike; its patches repeat the frame over the
+        temporal patch), then paired: temporal patch j holds frames 2j and 2j+1 (the last frame repeated for an
+        odd count), as transformers' video processor lays them out."""
+        ip = self.image_processor
+        tp, merge = int(ip.temporal_patch_size), int(ip.merge_size)
+        per = [self.image_processor(images=[f], return_tensors="pt") for f in video.frames]
+        _, gh, gw = (int(x) for x in per[0]["image_grid_thw"][0])
+        frames = [t["pixel_values"].reshape(gh * gw, 3, tp, -1)[:, :, 0] for t in per]  # (patches, C, ph*pw)
+        frames += frames[-1:] * (-len(frames) % tp)
+        gt = len(frames) // tp
+        # (t, tp, patches, C, p*p) -> per temporal patch, its patches (merge order) with both frames inside
+        x = torch.stack(frames).reshape(gt, tp, gh * gw, 3, -1).permute(0, 2, 3, 1, 4).reshape(gt * gh * gw, -1)
+        n_patches = gt * gh * gw
+        return VideoInput({"pixel_values": x.contiguous(), "image_grid_thw": torch.tensor([[gt, gh, gw]])},
+                          n_patches // (merge * merge), n_patches, (gt, gh, gw), frames=len(video.frames),
+                          second_per_grid_t=tp / video.fps)
 
     def vision_graph(self):
         names = ["pixel_values", "hint", "vision_pos", "window_index", "reverse_index", "window_gather",

@@ -7,8 +7,11 @@ import torch
 import torch.nn.functional as F
 from PIL import Image
 
+from dataclasses import dataclass
+
 from edgevr import index
 from edgevr.backbones.base import Backbone, ImageInput
+from edgevr.sequence import Video
 
 QWEN_TEMPLATE = (
     "{% for message in messages %}{% if loop.first and message['role'] != 'system' %}"
@@ -26,6 +29,16 @@ VISION_DYNAMIC = {"pixel_values": {0: "patches"}, "hint": {0: "patches"}, "visio
                   "window_index": {0: "tokens"}, "reverse_index": {0: "tokens"},
                   "window_gather": {0: "windows", 1: "window_len"}, "window_valid": {0: "windows", 1: "window_len"},
                   "window_scatter": {0: "patches"}, "image_embeds": {0: "tokens"}}
+
+
+@dataclass
+class VideoInput(ImageInput):
+    """A preprocessed edgevr.sequence.Video: one span, grid (ceil(T/2), h, w), patches in the video processor's
+    order (temporal patch, then 2x2 merge blocks), so token k is patches 4k..4k+3 as for an image."""
+
+    frames: int = 0
+    second_per_grid_t: float = 1.0
+    is_video = True
 
 
 class QwenLikeBackbone(Backbone):
@@ -74,6 +87,8 @@ class QwenLikeBackbone(Backbone):
         return self.model.model.visual.patch_embed
 
     def preprocess(self, image: Image.Image) -> ImageInput:
+        if isinstance(image, Video):
+            return self.preprocess_video(image)
         t = self.image_processor(images=[image], return_tensors="pt")
         grid = tuple(int(x) for x in t["image_grid_thw"][0])
         n_patches = grid[0] * grid[1] * grid[2]
@@ -93,6 +108,12 @@ class QwenLikeBackbone(Backbone):
     def hf_inputs(self, ids, images):
         pv, grid = self._cat(images)
         ids = ids.to(self.device)
+        if getattr(images[0], "is_video", False):  # the real video inputs: <|video_pad|> spans, type 2
+            video = ids == self.image_token_id
+            ids = torch.where(video, int(self.config.video_token_id), ids)
+            return dict(input_ids=ids, pixel_values_videos=pv, video_grid_thw=grid,
+                        second_per_grid_ts=torch.tensor([im.second_per_grid_t for im in images]),
+                        mm_token_type_ids=2 * video.int(), attention_mask=torch.ones_like(ids))
         return dict(input_ids=ids, pixel_values=pv, image_grid_thw=grid,
                     mm_token_type_ids=(ids == self.image_token_id).int(), attention_mask=torch.ones_like(ids))
 
