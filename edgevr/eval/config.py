@@ -16,7 +16,8 @@ class EvalConfig(ModelArgs):  # model, reasoner, order, ablation, dtype, quant, 
     backend: str = field(default="torch", metadata=arg(choices=BACKENDS))
     artifact: str | None = field(default=None, metadata=arg("artifact directory for --backend onnx"))
     data: str = field(default="synthetic", metadata=arg(
-        "a JSONL file (episodes JSONL for navigation), or synthetic"))
+        "a JSONL file (episodes JSONL for navigation), or synthetic; mementos also synthetic-order "
+        "(sequences whose description needs the frame order)"))
     data_seed: int = field(default=0, metadata=arg("seed of the synthetic data / navigation episodes", type=SEED))
     synthetic_n: int | None = field(default=None, metadata=arg(
         "intentions: scenes generated, the test split (10%%) is evaluated (default 1000); "
@@ -33,7 +34,7 @@ class EvalConfig(ModelArgs):  # model, reasoner, order, ablation, dtype, quant, 
         "mementos: the frames composed into one grid image, or given as one k-image prompt", choices=("grid", "multi")))
     max_frames: int | None = field(default=None, metadata=arg(
         "mementos --frames multi: at most N frames per item, subsampled evenly (first and last kept)",
-        type=Range(int, 1, 1024)))
+        type=Range(int, 1, 10 ** 6)))
     judge_model: str | None = field(default=None, metadata=arg("mementos: a preset or checkpoint run as the judge"))
     judge_url: str | None = field(default=None, metadata=arg(
         "mementos: an OpenAI-compatible server (API key from $EDGEVR_JUDGE_API_KEY)"))
@@ -41,6 +42,9 @@ class EvalConfig(ModelArgs):  # model, reasoner, order, ablation, dtype, quant, 
     # navigation
     episodes: int = field(default=20, metadata=arg("navigation episodes", type=POSITIVE_INT))
     max_steps: int = field(default=30, metadata=arg("navigation steps per episode", type=Range(int, 1, 10 ** 6)))
+    history: int = field(default=1, metadata=arg(
+        "navigation: the last K camera views in the prompt as one K-image prompt, oldest first (1: the current view)",
+        type=Range(int, 1, 10 ** 6)))
     sim: str = field(default="navsim", metadata=arg(choices=("navsim", "habitat")))
     scene: str | None = field(default=None, metadata=arg("--sim habitat: the scene file"))
     goals: str | None = field(default=None, metadata=arg(
@@ -60,5 +64,5 @@ RESUMABLE = {"out", "limit", "skip_bad", "episodes"}
 def default_out(cfg: EvalConfig) -> str:
     name = Path(cfg.model).name if cfg.backend == "torch" else Path(cfg.artifact or "artifact").name
     parts = [name, cfg.mode] + ([cfg.order] if cfg.order != "image_first" else []) + (
-        [cfg.ablation] if cfg.ablation else [])
+        [cfg.ablation] if cfg.ablation else []) + ([f"history{cfg.history}"] if cfg.history > 1 else [])
     return str(Path("runs") / cfg.task / "-".join(parts))

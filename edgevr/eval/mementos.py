@@ -1,6 +1,10 @@
 """mementos: a sequence of frames -> an open description, scored 1-5 by a judge (`--judge-model`: a local model
 run through edgevr; `--judge-url`: an OpenAI-compatible server) and always by a deterministic text overlap
-(ROUGE-L F1, labelled as not the paper's metric). The frames are composed into one grid image."""
+(ROUGE-L F1, labelled as not the paper's metric). The frames are composed into one grid image, or with --frames
+multi given as one k-image prompt.
+
+Data: a JSONL file; `synthetic` (navsim motion programs, edgevr.eval.synthetic); `synthetic-order` (a person
+approaches then waves, waves then walks away, ...: descriptions that need the frame order, edgevr.synth_seq)."""
 
 from __future__ import annotations
 
@@ -12,7 +16,7 @@ from edgevr.answers import parse_judge_score
 from edgevr.errors import EdgevrError
 from edgevr.eval.config import EvalConfig
 from edgevr.eval.synthetic import synthetic_mementos
-from edgevr.eval.task import (Context, Item, line_id, mean, per_sample_latency, result_fields, sample_image,
+from edgevr.eval.task import (BadSample, Context, Item, line_id, mean, per_sample_latency, result_fields, sample_image,
                               timed_answer)
 from edgevr.judge import OVERLAP_METRIC, HttpJudge, LocalJudge, build_judge_prompt, overlap_score
 
@@ -75,10 +79,14 @@ class Mementos:
     def items(self, cfg: EvalConfig, out: Path) -> tuple[list[Item], int]:
         from edgevr.datasets import read_mementos
 
-        path = cfg.data
+        path, n = cfg.data, cfg.synthetic_n or self.synthetic_n
         if cfg.data == "synthetic":
-            path = synthetic_mementos(out / "data", cfg.synthetic_n or self.synthetic_n, cfg.data_seed,
-                                      cfg.size or self.size, cfg.limit)
+            path = synthetic_mementos(out / "data", n, cfg.data_seed, cfg.size or self.size, cfg.limit)
+        elif cfg.data == "synthetic-order":
+            from edgevr.synth_seq import write_sequences
+
+            path = write_sequences(out / "data", n if cfg.limit is None else min(n, cfg.limit), cfg.data_seed,
+                                   cfg.size or self.size)
         loaded = read_mementos(path, skip_bad=cfg.skip_bad)
         return [Item(line_id(r.source_line), r) for r in loaded], loaded.skipped
 
@@ -89,7 +97,7 @@ class Mementos:
         r = item.data
         if ctx.cfg.frames == "multi":
             if len(r.image_paths) < 2:
-                raise EdgevrError(f"line {r.source_line}: --frames multi needs a sequence, this row has one frame")
+                raise BadSample(f"{r.source_line}: --frames multi needs a sequence, this row has one frame")
             paths = subsample(r.image_paths, ctx.cfg.max_frames)
             image, prompt = [sample_image(p, r.source_line) for p in paths], MULTI_PROMPT.format(n=len(paths))
         else:
