@@ -10,8 +10,13 @@ from collections import OrderedDict
 
 
 def image_digest(image) -> str:
-    """Content hash of a decoded PIL image (mode, size and pixels)."""
+    """Content hash of a decoded PIL image (mode, size and pixels), or of a video's frames and fps."""
     h = hashlib.blake2b(digest_size=16)
+    if hasattr(image, "frames"):
+        h.update(f"video:{image.fps!r}:".encode())
+        for f in image.frames:
+            h.update(image_digest(f).encode())
+        return h.hexdigest()
     h.update(f"{image.mode}:{image.size[0]}x{image.size[1]}:".encode())
     h.update(image.tobytes())
     return h.hexdigest()

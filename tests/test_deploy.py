@@ -171,6 +171,15 @@ def test_backbone_mismatch_is_rejected():
         DeployEngine(art, backbone="gemma3")
 
 
+def test_the_deploy_runtime_refuses_a_video_in_one_line():
+    from edgevr.sequence import Video
+
+    eng = DeployEngine(artifact("tiny-qwen2.5-vl"))
+    video = Video([random_image(i, (84, 56)) for i in range(4)])
+    with pytest.raises(EdgevrError, match="the onnx backend takes no video input"):
+        eng.answer(video, "What happens?", "loop", max_new_tokens=2)
+
+
 def test_cli_run_with_the_onnx_backend(tmp_path, capsys):
     frame = tmp_path / "f.png"
     random_image(0, (120, 90)).save(frame)

@@ -109,3 +109,20 @@ def test_bad_videos_are_clear_errors():
     vi, im = bb.preprocess(_video(2)), bb.preprocess(random_image(0))
     with pytest.raises(EdgevrError, match="images or one video"):
         build_plan(bb, PROMPT, [im, vi])
+
+
+def test_frame_cache_keys_a_video_by_its_frames_and_fps():
+    from edgevr.framecache import FrameCache, image_digest
+
+    v = _video(4, seed=3)
+    assert image_digest(v) == image_digest(Video(list(v.frames), fps=2.0))
+    assert image_digest(v) != image_digest(Video(list(v.frames), fps=3.0))
+    assert image_digest(v) != image_digest(Video(list(reversed(v.frames))))
+    bb = tiny_backbone("tiny-qwen2.5-vl")
+    r = resolve_reasoner("random:5", bb)
+    plain = Engine(bb, r, keep_logits=True).answer(v, PROMPT, "loop", max_new_tokens=4)
+    cached = Engine(bb, r, keep_logits=True, frame_cache=FrameCache.from_mb(64))
+    first, again = (cached.answer(v, PROMPT, "loop", max_new_tokens=4) for _ in range(2))
+    _close(first, plain)
+    _close(again, plain)
+    assert again.cache_hit

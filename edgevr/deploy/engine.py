@@ -17,6 +17,7 @@ from edgevr.driver import FAST_MODES, Call, Driver
 from edgevr.errors import EdgevrError
 from edgevr.framecache import FrameCache
 from edgevr.result import Result
+from edgevr.sequence import Video
 
 ATTENTION_KEYS = ("mrope", "bidirectional_images", "sliding_window", "merge_size")
 
@@ -133,6 +134,8 @@ class OnnxBackend:
         return contextlib.nullcontext()
 
     def preprocess(self, image):
+        if isinstance(image, Video):
+            raise EdgevrError("the onnx backend takes no video input (use --backend torch)")
         return self.proc(image)
 
     def positions(self, ids, mask, images):
