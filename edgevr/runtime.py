@@ -8,6 +8,7 @@ import copy
 import numpy as np
 import torch
 from transformers import DynamicCache
+from transformers.cache_utils import Cache, DynamicLayer
 
 from edgevr.driver import Call, Driver
 from edgevr.errors import EdgevrError
@@ -16,7 +17,63 @@ from edgevr.loop import prepare, reencode, run_naive
 from edgevr.result import Result
 from edgevr.sequence import MODES
 
-__all__ = ["Engine", "TorchBackend", "MODES"]
+__all__ = ["Engine", "KVCache", "TorchBackend", "MODES"]
+
+KV_HEADROOM = 64  # spare columns a cache is allocated with: a decode of up to this many tokens never reallocates
+
+
+class _GrowingLayer(DynamicLayer):
+    """A DynamicLayer whose K/V live in buffers with spare columns: update writes the new columns in place and
+    returns views, instead of concatenating a fresh copy of the whole cache for every token (at a 728-token
+    cache that copy, and the pages it faults in, was ~40 % of a decode step). Full: the buffer doubles."""
+
+    def __init__(self, **kw):
+        self._k = self._v = None
+        self._n = 0
+        super().__init__(**kw)
+
+    def _set(self, name, t):  # what DynamicLayer's own code assigns (lazy init, crop, reorder): the whole cache
+        t = None if t is None or t.numel() == 0 else t
+        setattr(self, name, t)
+        self._n = 0 if t is None else t.shape[-2]
+
+    keys = property(lambda s: None if s._k is None else s._k[..., :s._n, :], lambda s, t: s._set("_k", t))
+    values = property(lambda s: None if s._v is None else s._v[..., :s._n, :], lambda s, t: s._set("_v", t))
+
+    def update(self, key_states, value_states, *args, **kwargs):
+        if not self.is_initialized:
+            self.lazy_initialization(key_states, value_states)
+        n, t = self._n, key_states.shape[-2]
+        if self._k is None or n + t > self._k.shape[-2]:
+            cap = max(n + t + KV_HEADROOM, 2 * (0 if self._k is None else self._k.shape[-2]))
+            self._k, self._v = (self._grown(old, new, cap) for old, new in ((self._k, key_states),
+                                                                           (self._v, value_states)))
+        self._k[..., n:n + t, :].copy_(key_states)
+        self._v[..., n:n + t, :].copy_(value_states)
+        self._n = n + t
+        return self.keys, self.values
+
+    def _grown(self, old, new, cap):
+        buf = new.new_empty(*new.shape[:2], cap, new.shape[-1])
+        if old is not None and self._n:
+            buf[..., :self._n, :].copy_(old[..., :self._n, :])
+        return buf
+
+    def get_seq_length(self) -> int:
+        return self._n
+
+    def crop(self, tokens_to_remove: int) -> None:
+        if tokens_to_remove < 0:  # the columns stay allocated for the next update
+            self._n = max(self._n + tokens_to_remove, 0)
+        else:
+            super().crop(tokens_to_remove)
+
+
+class KVCache(DynamicCache):
+    """transformers' DynamicCache (same interface, same values) over preallocated, amortised-doubling buffers."""
+
+    def __init__(self):
+        Cache.__init__(self, layer_class_to_replicate=_GrowingLayer)
 
 
 class _Text:
@@ -68,7 +125,7 @@ class TorchBackend:
         return torch.cat(embeds)
 
     def new_cache(self):
-        return DynamicCache()
+        return KVCache()
 
     def fork(self, cache):
         return copy.deepcopy(cache)

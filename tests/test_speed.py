@@ -171,3 +171,44 @@ def test_gpu_check_dry_run(tmp_path):
     assert out["steps"]["kernels"]["result"]["parity_ok"] is True
     env_step = out["steps"]["env"]["result"]
     assert "transformers" in env_step["modules"] and isinstance(env_step["missing"], list)
+
+
+def test_kv_cache_equals_dynamic_cache_through_growth_fork_and_crop(monkeypatch):
+    """The torch runtime's preallocated KV cache gives transformers' DynamicCache's states, column for column,
+    across buffer growth, forks (the frame cache's copies) and crops, and writes new tokens in place."""
+    import copy
+
+    import torch
+    from transformers import DynamicCache
+
+    from edgevr import runtime
+    from edgevr.backbones import load_backbone
+
+    monkeypatch.setattr(runtime, "KV_HEADROOM", 1)  # grow on almost every step
+    bb = load_backbone("tiny-qwen2.5-vl")
+    g = torch.Generator().manual_seed(0)
+    x = torch.randn(1, 9, bb.llm_width, generator=g)
+
+    def pos(a, b):
+        return torch.arange(a, b)[None, None].expand(3, 1, b - a)
+
+    def run(cache, start, stop):
+        out = bb.lm(inputs_embeds=x[:, start:stop], position_ids=pos(start, stop), cache=cache, use_cache=True)
+        return out.last_hidden_state
+
+    with torch.no_grad():
+        ref, got = DynamicCache(), runtime.KVCache()
+        torch.testing.assert_close(run(got, 0, 4), run(ref, 0, 4), rtol=0, atol=1e-6)
+        ref_fork, got_fork = copy.deepcopy(ref), copy.deepcopy(got)
+        for t in range(4, 9):
+            torch.testing.assert_close(run(got, t, t + 1), run(ref, t, t + 1), rtol=0, atol=1e-6)
+        layer = got.layers[0]
+        assert layer._k.shape[-2] > layer.get_seq_length() == 9  # spare columns: the next token is written in place
+        buf = layer._k.data_ptr()
+        torch.testing.assert_close(run(got_fork, 4, 6), run(ref_fork, 4, 6), rtol=0, atol=1e-6)  # forks independent
+        assert got_fork.get_seq_length() == 6 and got.get_seq_length() == 9
+        got.crop(-3), ref.crop(-3)
+        torch.testing.assert_close(run(got, 6, 7), run(ref, 6, 7), rtol=0, atol=1e-6)
+        assert layer._k.data_ptr() == buf
+        for a, b in zip(got.layers, ref.layers):
+            assert torch.equal(a.keys, b.keys) and torch.equal(a.values, b.values)
