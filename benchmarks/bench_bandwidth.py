@@ -2,7 +2,7 @@
 bandwidth) for the torch and ORT backends.
 
     python benchmarks/bench_bandwidth.py [--model small-qwen2.5-vl] [--size 640x360] [--steps 16] [--reps 3]
-                                         [--mib 256] [--backends torch,onnx] [--onnx-artifact DIR] [--tag cpu]
+                                         [--mib 256] [--backends torch,torch-dynamic,onnx] [--onnx-artifact DIR] [--tag cpu]
     python benchmarks/bench_bandwidth.py --stream-only           # the triad alone, no model
 
 Triad: a = b + s*c over three float64 arrays of --mib MiB each, numpy on 1 thread and on all threads (each
@@ -36,6 +36,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 os.environ.setdefault("HF_HUB_OFFLINE", "1")
 
 PROMPT = "Is it safe for the robot to pass between the two people on the left?"
+BACKENDS = ("torch", "torch-dynamic", "onnx")  # torch-dynamic: the torch backend on DynamicCache (before/after)
 BLOCK = 1 << 15  # float64 elements per block (256 KiB): the temporary stays in L2
 
 
@@ -141,14 +142,26 @@ def decode_bench(args, bw: dict) -> dict:
     forced = (first.tokens * (args.steps + 1))[: args.steps + 1]  # steps+1 argmaxes = steps decode calls
     tc = bb.text_config
     kv_heads, head_dim = tc.num_key_value_heads, getattr(tc, "head_dim", None) or tc.hidden_size // tc.num_attention_heads
-    runners, info = {}, {}
-    if "torch" in args.backends:
-        def torch_run():
-            with torch.no_grad():  # as Engine.answer_batch runs the driver
-                return eng.driver.answer_batch([frame], [PROMPT], Call("loop", force_tokens=forced))[0]
+    # sequence length: pass 1 + pass 2 suffix, then one more key per step
+    from edgevr.driver import layout
 
-        runners["torch"] = torch_run
-        info["torch"] = dict(weight_bytes=_llm_weight_bytes_torch(bb), threads=torch.get_num_threads())
+    im = [bb.preprocess(frame)]
+    L0 = layout(eng.backend, [im], [eng.driver.plan(im, PROMPT, baseline=False)], pass2=True).ids.shape[1]
+    runners, info = {}, {}
+    engines = {"torch": eng}
+    if "torch-dynamic" in args.backends:  # before/after: transformers' DynamicCache (a torch.cat per token)
+        from transformers import DynamicCache
+
+        engines["torch-dynamic"] = Engine(bb, reasoner)
+        engines["torch-dynamic"].backend.new_cache = DynamicCache
+    for name, e in engines.items():
+        if name in args.backends:
+            def torch_run(e=e):
+                with torch.no_grad():  # as Engine.answer_batch runs the driver
+                    return e.driver.answer_batch([frame], [PROMPT], Call("loop", force_tokens=forced))[0]
+
+            runners[name] = torch_run
+            info[name] = dict(weight_bytes=_llm_weight_bytes_torch(bb), threads=torch.get_num_threads())
     tmp = None
     if "onnx" in args.backends:
         from edgevr.deploy import DeployEngine
@@ -169,12 +182,6 @@ def decode_bench(args, bw: dict) -> dict:
     for _ in range(args.reps):
         for k, fn in runners.items():
             runs[k].append(fn().timings_ms["decode"] / args.steps)
-    # sequence length: pass 1 + pass 2 suffix, then one more key per step
-    from edgevr.driver import layout
-
-    im = bb.preprocess(frame)
-    seq = layout(eng.backend, [im], [eng.driver.plan(im, PROMPT, baseline=False)], pass2=True)
-    L0 = seq.ids.shape[1]
     mean_len = L0 + (args.steps + 1) / 2
     kv = _kv_bytes(tc.num_hidden_layers, kv_heads, head_dim, mean_len)
     gbs = bw["triad_gbs"]
@@ -205,6 +212,9 @@ def main(argv=None) -> int:
     ap.add_argument("--out", default=str(Path(__file__).parent / "results"))
     args = ap.parse_args(argv)
     args.backends = args.backends.split(",")
+    bad = [b for b in args.backends if b not in BACKENDS]
+    if bad:
+        ap.error(f"unknown backend {', '.join(bad)}; use {', '.join(BACKENDS)}")
     from edgevr.hw import cpu_info
 
     info = cpu_info()
@@ -230,7 +240,7 @@ def summary(r: dict) -> str:
              "triad GB/s: " + ", ".join(f"{k[:-4]} {v:.1f}" for k, v in s.items() if k.endswith("_gbs"))]
     d = r.get("decode")
     if d:
-        for k in ("torch", "onnx"):
+        for k in BACKENDS:
             if k in d:
                 v = d[k]
                 lines.append(f"{k}: {v['ms_per_token']:.2f} ms/token, floor {v['floor_ms']:.2f} ms "
