@@ -11,6 +11,12 @@ Variants (LLM decoder / vision tower):
   dynamic-u8       the same with QUInt8 weights (MLAS u8 x u8: no int16 saturation on CPUs without VNNI)
   dynamic-rr       QInt8 with reduce_range (7-bit weights, ORT's other remedy for non-VNNI CPUs)
   *+vision         the same quantisation applied to the vision tower too
+    python benchmarks/bench_int8.py --torch [QUANTS] [--reps 3] [--tag torch_cpu]   # the torch backend's --quant
+
+With --torch: the torch loop with each --quant of edgevr.constants.TORCH_QUANTS (fp32, bitsandbytes int8/nf4,
+torch's dynamic int8), same seeded weights and reasoner, against fp32: loop latency, and token agreement / max
+|dlogits| teacher-forced on fp32's tokens on the export gate's fixtures and on the frame. Writes int8_<tag>.json.
+
 Every variant is exported from the same backbone and reasoner, validated by the export gate on the fixtures
 (token agreement, max |dlogits| vs the torch fp32 loop), and timed interleaved (A B C A B C ...) in one run, so
 ratios come from one moment of a shared machine. Writes int8_<machine>.json and int8_<machine>.md into --out.
@@ -65,6 +71,7 @@ def main(argv=None) -> int:
     from edgevr.deploy import DeployEngine
     from edgevr.export import ExportConfig, export_artifact, fixture_image
     from edgevr.reasoner import resolve_reasoner
+    from edgevr.constants import TORCH_QUANTS
     from edgevr.runtime import Engine
 
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
@@ -74,9 +81,13 @@ def main(argv=None) -> int:
     ap.add_argument("--tokens", type=int, default=16)
     ap.add_argument("--threads", type=int, default=0)
     ap.add_argument("--variants", default=DEFAULT_VARIANTS)
+    ap.add_argument("--torch", nargs="?", const=",".join(TORCH_QUANTS), default=None, metavar="QUANTS",
+                    help="compare the torch backend's --quant choices instead (default: all of them)")
     ap.add_argument("--tag", default="cpu", help="file name suffix: int8_<tag>.json")
     ap.add_argument("--out", default=str(Path(__file__).parent / "results"))
     args = ap.parse_args(argv)
+    if args.torch is not None:
+        return torch_main(args, argv)
     names = args.variants.split(",")
     unknown = [n for n in names if n not in VARIANTS]
     if unknown:
@@ -117,7 +128,7 @@ def main(argv=None) -> int:
                                             "image_embeds_rel", "reencoded_rel")},
                 bytes=dict(llm=b["llm"], llm_ratio_vs_fp16=b["llm_ratio_vs_fp16"], decoder=b["decoder"]["total"],
                            vision=b["vision"]["total"], files=sum(b["files"].values())))
-        lat = timed(runners, args.reps)
+        lat, _ = timed(runners, args.reps)
     for name, v in lat.items():
         report["variants"][name]["latency"] = dict(total_ms=v["total_ms"], stages_ms=v["stages_ms"])
     report["load_average_after"] = os.getloadavg()
@@ -134,6 +145,74 @@ def main(argv=None) -> int:
     md = markdown(report)
     (out / f"int8_{args.tag}.md").write_text(md)
     print(md)
+    return 0
+
+
+def torch_main(args, argv) -> int:
+    """The torch backend's quantisations against fp32 (module docstring)."""
+    import numpy as np
+    import torch
+
+    from bench_onnx import PROMPT, STAGES, timed
+    from edgevr.backbones import load_backbone
+    from edgevr.constants import TORCH_QUANTS
+    from edgevr.driver import Call
+    from edgevr.export import fixture_image
+    from edgevr.export.config import FIXTURES
+    from edgevr.reasoner import resolve_reasoner
+    from edgevr.runtime import Engine
+
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    w, h = (int(x) for x in args.size.split("x"))
+    cases = [(fixture_image(size, seed=i), prompt, 8) for i, (size, prompt) in enumerate(FIXTURES)]
+    frame = fixture_image((w, h), seed=11)
+    quants = ["none"] + [q for q in args.torch.split(",") if q != "none"]
+    bad = [q for q in quants if q not in TORCH_QUANTS]
+    if bad:
+        raise SystemExit(f"unknown --torch quant(s) {', '.join(bad)}; use {', '.join(TORCH_QUANTS)}")
+    engines = {}
+    for q in quants:
+        bb = load_backbone(args.model, quant=q)
+        engines[q] = Engine(bb, resolve_reasoner("random:0", bb), keep_logits=True)
+
+    def answer(eng, img, prompt, n, forced=None):
+        with torch.no_grad():
+            call = Call("loop", max_new_tokens=n, keep_logits=True, force_tokens=forced)
+            return eng.driver.answer_batch([img], [prompt], call)[0]
+
+    refs = [answer(engines["none"], *c) for c in cases + [(frame, PROMPT, args.tokens)]]
+    report = dict(model=args.model, frame=[w, h], tokens=args.tokens, machine=machine(), torch=torch.__version__,
+                  threads=torch.get_num_threads(), load_average=os.getloadavg(), variants={},
+                  command="python benchmarks/bench_int8.py " + " ".join(argv if argv is not None else sys.argv[1:]))
+    for q, eng in engines.items():
+        got = [answer(eng, img, p, n, ref.tokens) for (img, p, n), ref in zip(cases + [(frame, PROMPT, 0)], refs)]
+        agree = [float(np.mean([a == b for a, b in zip(g.tokens, r.tokens)])) for g, r in zip(got, refs)]
+        dl = [max(float((a - b).abs().max()) for a, b in zip(g.logits, r.logits)) for g, r in zip(got, refs)]
+        report["variants"][q] = dict(fixtures=dict(token_agreement=float(np.mean(agree[:-1])),
+                                                   max_dlogits=max(dl[:-1])),
+                                     frame=dict(token_agreement=agree[-1], max_dlogits=dl[-1]))
+    lat, _ = timed({q: (lambda e=e: answer(e, frame, PROMPT, args.tokens)) for q, e in engines.items()}, args.reps)
+    for q, v in lat.items():
+        st = v["stages_ms"]
+        report["variants"][q]["latency"] = dict(total_ms=v["total_ms"], stages_ms=st,
+                                                x_fp32=v["total_ms"] / lat["none"]["total_ms"],
+                                                decode_x_fp32=st["decode"] / lat["none"]["stages_ms"]["decode"])
+    report["load_average_after"] = os.getloadavg()
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    (out / f"int8_{args.tag}.json").write_text(json.dumps(report, indent=2) + "\n")
+    lines = [f"{report['machine']['cpu']}, {report['threads']} threads, load {report['load_average'][0]:.1f} -> "
+             f"{report['load_average_after'][0]:.1f}",
+             "| --quant | total ms | x fp32 | " + " | ".join(STAGES) + " | decode x fp32 | fixtures agreement / "
+             "max dlogits | frame agreement / max dlogits |"]
+    for q, v in report["variants"].items():
+        lt, f, fr = v["latency"], v["fixtures"], v["frame"]
+        lines.append(f"| {q} | {lt['total_ms']:.0f} | {lt['x_fp32']:.2f} | "
+                     + " | ".join(f"{lt['stages_ms'][s]:.0f}" for s in STAGES)
+                     + f" | {lt['decode_x_fp32']:.2f} | {f['token_agreement']:.2f} / {f['max_dlogits']:.2e} | "
+                     f"{fr['token_agreement']:.2f} / {fr['max_dlogits']:.2e} |")
+    print("\n".join(lines))
     return 0
 
 

@@ -8,7 +8,8 @@ from edgevr.sequence import ABLATIONS, MODES, ORDERS
 
 DTYPES = ("fp32", "bf16")
 BACKENDS = ("torch", "onnx")
-TORCH_QUANTS = ("none", "bnb-int8", "bnb-nf4")  # bitsandbytes weights for the torch backend
+# quantised LLM weights for the torch backend: bitsandbytes, or torch's dynamic int8 (CPU); see edgevr.quant
+TORCH_QUANTS = ("none", "bnb-int8", "bnb-nf4", "torch-int8")
 
 ACTIONS = ("stay", "forward", "left", "right")  # navigation: the simulator's steps and the replies we parse
 

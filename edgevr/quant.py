@@ -1,6 +1,8 @@
-"""bitsandbytes weights for the torch path (`--quant bnb-int8 | bnb-nf4`), on CPU or GPU: the language model's
-linear layers become Linear8bitLt / Linear4bit (nf4); embeddings, lm_head and the vision encoder stay as they
-are."""
+"""Quantised weights for the torch path, the language model's linear layers only (embeddings, lm_head and the
+vision encoder stay as they are): bitsandbytes (`--quant bnb-int8 | bnb-nf4`, CPU or GPU: Linear8bitLt /
+Linear4bit nf4), or torch's own dynamic int8 (`--quant torch-int8`, CPU, fp32 models: DynamicQuantizedLinear,
+int8 weights per output channel and int8 activations quantised per call, fbgemm/x86 kernels). Measured on an AVX2
+CPU without VNNI by `python benchmarks/bench_int8.py --torch-only` (benchmarks/results/int8_torch_cpu.json)."""
 
 from __future__ import annotations
 
@@ -10,7 +12,7 @@ from torch import nn
 from edgevr.constants import TORCH_QUANTS
 from edgevr.errors import EdgevrError
 
-BNB_QUANTS = tuple(q for q in TORCH_QUANTS if q != "none")
+BNB_QUANTS = tuple(q for q in TORCH_QUANTS if q.startswith("bnb-"))
 
 
 def _bnb():
@@ -38,10 +40,12 @@ def quantized_linear(lin: nn.Linear, quant: str) -> nn.Module:
     return new.to(lin.weight.device)  # moving the params to a device is what quantises them
 
 
-def quantize_bnb(model: nn.Module, quant: str) -> nn.Module:
+def quantize_model(model: nn.Module, quant: str) -> nn.Module:
     """Replace the language model's nn.Linear layers, in place."""
-    if quant not in BNB_QUANTS:
-        raise EdgevrError(f"unknown --quant {quant!r} for the torch backend; use none, {', '.join(BNB_QUANTS)}")
+    if quant not in TORCH_QUANTS or quant == "none":
+        raise EdgevrError(f"unknown --quant {quant!r} for the torch backend; use {', '.join(TORCH_QUANTS)}")
+    if quant == "torch-int8":
+        return quantize_torch_int8(model)
     n = 0
     with torch.no_grad():
         for mod in list(model.model.language_model.modules()):
@@ -52,4 +56,24 @@ def quantize_bnb(model: nn.Module, quant: str) -> nn.Module:
     if n == 0:
         raise EdgevrError("no linear layers to quantise in the language model")
     model.edgevr_quant = dict(method=quant, layers=n)
+    return model
+
+
+def quantize_torch_int8(model: nn.Module) -> nn.Module:
+    import warnings
+
+    lm = model.model.language_model
+    if any(p.device.type != "cpu" for p in lm.parameters()):
+        raise EdgevrError("--quant torch-int8 runs on CPU only (fbgemm kernels); use bnb-int8 on a GPU")
+    if any(p.dtype != torch.float32 for p in lm.parameters()):
+        raise EdgevrError("--quant torch-int8 quantises fp32 weights: use it with --dtype fp32")
+    n = sum(type(m) is nn.Linear for m in lm.modules())
+    if n == 0:
+        raise EdgevrError("no linear layers to quantise in the language model")
+    with warnings.catch_warnings():  # torch.ao.quantization warns that it is deprecated; it is what torch ships
+        warnings.simplefilter("ignore")
+        from torch.ao.quantization import per_channel_dynamic_qconfig, quantize_dynamic
+
+        quantize_dynamic(lm, {nn.Linear: per_channel_dynamic_qconfig}, dtype=torch.qint8, inplace=True)
+    model.edgevr_quant = dict(method="torch-int8", layers=n)
     return model

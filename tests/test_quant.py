@@ -1,5 +1,5 @@
-"""bitsandbytes on the torch path: `--quant bnb-int8 | bnb-nf4` quantises the language model's linear layers
-(on CPU), keeps embeddings, lm_head and the vision encoder, and the loop still runs."""
+"""Quantised weights on the torch path: `--quant bnb-int8 | bnb-nf4 | torch-int8` quantises the language model's
+linear layers (on CPU), keeps embeddings, lm_head and the vision encoder, and the loop still runs."""
 
 import json
 import sys
@@ -47,3 +47,26 @@ def test_missing_bitsandbytes_says_how_to_install(monkeypatch):
     monkeypatch.setitem(sys.modules, "bitsandbytes", None)
     with pytest.raises(EdgevrError, match=r"pip install 'edgevr\[quant\]'"):
         load_backbone("tiny-gemma3", quant="bnb-int8")
+
+
+def test_torch_int8_quantises_the_language_model_and_the_loop_runs():
+    from torch.ao.nn.quantized.dynamic import Linear as DynamicQuantizedLinear
+
+    bb = load_backbone("tiny-qwen2.5-vl", quant="torch-int8")
+    assert any(isinstance(m, DynamicQuantizedLinear) for m in bb.lm.modules())
+    assert not any(type(m) is torch.nn.Linear for m in bb.lm.modules())
+    assert type(bb.model.lm_head) is torch.nn.Linear
+    assert not any(isinstance(m, DynamicQuantizedLinear) for m in bb.model.model.visual.modules())
+    assert bb.model.edgevr_quant == dict(method="torch-int8", layers=14)
+    ref_bb = load_backbone("tiny-qwen2.5-vl")
+    img = random_image(0)
+    got = Engine(bb, resolve_reasoner("random:0", bb), keep_logits=True).answer(img, "Where to?", max_new_tokens=3)
+    ref = Engine(ref_bb, resolve_reasoner("random:0", ref_bb), keep_logits=True).answer(img, "Where to?",
+                                                                                         max_new_tokens=3)
+    rel = float((got.logits[0] - ref.logits[0]).norm() / ref.logits[0].norm())
+    assert 1e-6 < rel < 0.05
+
+
+def test_torch_int8_needs_fp32_weights():
+    with pytest.raises(EdgevrError, match="--dtype fp32"):
+        load_backbone("tiny-qwen2.5-vl", dtype="bf16", quant="torch-int8")

@@ -26,9 +26,9 @@ def load_backbone(model: str, dtype: str = "fp32", seed: int = 0, quant: str = "
     else:
         m, tok, ip, kind = presets.load_checkpoint(model, dtype=dtype)
     if quant != "none":
-        from edgevr.quant import quantize_bnb
+        from edgevr.quant import quantize_model
 
-        m = quantize_bnb(m, quant)
+        m = quantize_model(m, quant)
     for p in m.parameters():
         p.requires_grad_(False)
     if device != "cpu":

@@ -82,6 +82,9 @@ class Backbone:
         """peft LoRA on every linear layer of the language model (or load a saved adapter from `path`)."""
         from peft import LoraConfig, PeftModel, get_peft_model
 
+        if getattr(self.model, "edgevr_quant", {}).get("method") == "torch-int8":
+            raise EdgevrError("LoRA adapters need float linear layers: --quant torch-int8 cannot carry them "
+                              "(use --quant none or bnb-*)")
         if path is not None:
             from edgevr.presets import check_adapter_dir
 
@@ -151,9 +154,10 @@ class Backbone:
 
     def embed(self, ids: torch.Tensor, image_embeds: torch.Tensor | None) -> torch.Tensor:
         """Token embeddings with the image embeddings scattered into the image-token positions, in order."""
-        ids = torch.as_tensor(ids).to(self.device)
-        if ids.numel() and (int(ids.min()) < 0 or int(ids.max()) >= self.vocab):
+        ids = torch.as_tensor(ids)
+        if ids.numel() and (int(ids.min()) < 0 or int(ids.max()) >= self.vocab):  # on the host: no device sync
             raise EdgevrError(f"token id outside the vocabulary (0..{self.vocab - 1})")
+        ids = ids.to(self.device)
         x = self.model.get_input_embeddings()(ids)
         if image_embeds is not None:
             mask = (ids == self.image_token_id).unsqueeze(-1)
