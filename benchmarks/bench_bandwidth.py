@@ -3,7 +3,7 @@ bandwidth) for the torch and ORT backends.
 
     python benchmarks/bench_bandwidth.py [--model small-qwen2.5-vl] [--size 640x360] [--steps 16] [--reps 3]
                                          [--mib 256] [--backends torch,torch-dynamic,onnx,onnx-numpy]
-                                         [--onnx-artifact DIR] [--tag cpu]
+                                         [--onnx-artifact DIR] [--threads N] [--tag cpu]
     python benchmarks/bench_bandwidth.py --stream-only           # the triad alone, no model
 
 Triad: a = b + s*c over three float64 arrays of --mib MiB each, numpy on 1 thread and on all threads (each
@@ -130,6 +130,9 @@ def _kv_bytes(n_layers, kv_heads, head_dim, length, itemsize=4) -> int:
 def decode_bench(args, bw: dict) -> dict:
     import torch
 
+    if args.threads:
+        torch.set_num_threads(args.threads)
+
     from edgevr.backbones import load_backbone
     from edgevr.driver import Call
     from edgevr.export import ExportConfig, export_artifact, fixture_image
@@ -175,18 +178,18 @@ def decode_bench(args, bw: dict) -> dict:
             tmp = tempfile.TemporaryDirectory()
             art = Path(tmp.name) / "fp32"
             export_artifact(ExportConfig(model=args.model, out=str(art)), bb=bb, reasoner=reasoner, progress=False)
-        dep = DeployEngine(art, device="cpu")
+        dep = DeployEngine(art, device="cpu", threads=args.threads)
         wb = weight_bytes(Path(art) / "decoder.onnx")["total"]
         deps = {"onnx": dep}
         if "onnx-numpy" in args.backends:  # before/after: the KV cache converted to numpy arrays every step
-            deps["onnx-numpy"] = DeployEngine(art, device="cpu")
+            deps["onnx-numpy"] = DeployEngine(art, device="cpu", threads=args.threads)
             graph = deps["onnx-numpy"].backend.decoder
             graph.run = lambda feeds, device_outputs=(), run=graph.run: run(feeds)
         for name, d in deps.items():
             if name in args.backends:
                 call = Call("loop", force_tokens=forced)
                 runners[name] = lambda d=d, call=call: d.driver.answer_batch([frame], [PROMPT], call)[0]
-                info[name] = dict(weight_bytes=wb, artifact=str(args.onnx_artifact or "fp32 export of --model"))
+                info[name] = dict(weight_bytes=wb, threads=args.threads or "ORT default", artifact=str(args.onnx_artifact or "fp32 export of --model"))
     runs = {k: [] for k in runners}
     for fn in runners.values():
         fn()
@@ -217,6 +220,7 @@ def main(argv=None) -> int:
     ap.add_argument("--reps", type=int, default=3)
     ap.add_argument("--mib", type=int, default=256, help="MiB per triad array (3 arrays)")
     ap.add_argument("--backends", default="torch,onnx")
+    ap.add_argument("--threads", type=int, default=0, help="torch and ORT intra-op threads (0: library default)")
     ap.add_argument("--onnx-artifact", default=None, help="an artifact to time (default: a fresh fp32 export)")
     ap.add_argument("--stream-only", action="store_true")
     ap.add_argument("--tag", default="cpu")

@@ -1,8 +1,8 @@
 """Quantised weights for the torch path, the language model's linear layers only (embeddings, lm_head and the
 vision encoder stay as they are): bitsandbytes (`--quant bnb-int8 | bnb-nf4`, CPU or GPU: Linear8bitLt /
 Linear4bit nf4), or torch's own dynamic int8 (`--quant torch-int8`, CPU, fp32 models: DynamicQuantizedLinear,
-int8 weights per output channel and int8 activations quantised per call, fbgemm/x86 kernels). Measured on an AVX2
-CPU without VNNI by `python benchmarks/bench_int8.py --torch-only` (benchmarks/results/int8_torch_cpu.json)."""
+int8 weights per output channel and int8 activations quantised per call, fbgemm/x86 kernels). Compared on an AVX2
+CPU without VNNI by `python benchmarks/bench_int8.py --torch` (benchmarks/results/int8_torch_cpu_1thread.json)."""
 
 from __future__ import annotations
 
