@@ -154,7 +154,7 @@ def step_graphs() -> dict:
 
     out = dict(prefix_tokens=L0, steps=n, dtype=s["dtype"], device=str(dev))
     with torch.no_grad():
-        # eager, DynamicCache (what TorchBackend.step runs)
+        # eager, DynamicCache (TorchBackend runs edgevr.runtime.KVCache: the same values, in preallocated buffers)
         res = lm(inputs_embeds=x0, position_ids=pos(0, L0), cache=DynamicCache(), use_cache=True)
         cache, tok = res.cache, head(res.last_hidden_state).argmax(-1)
         toks, sync_t = [], time.perf_counter()
