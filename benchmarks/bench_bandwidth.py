@@ -2,7 +2,7 @@
 bandwidth) for the torch and ORT backends.
 
     python benchmarks/bench_bandwidth.py [--model small-qwen2.5-vl] [--size 640x360] [--steps 16] [--reps 3]
-                                         [--mib 256] [--backends torch,torch-dynamic,onnx,onnx-numpy]
+                                         [--mib 256] [--backends torch,torch-dynamic,onnx]
                                          [--onnx-artifact DIR] [--threads N] [--tag cpu]
     python benchmarks/bench_bandwidth.py --stream-only           # the triad alone, no model
 
@@ -37,9 +37,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 os.environ.setdefault("HF_HUB_OFFLINE", "1")
 
 PROMPT = "Is it safe for the robot to pass between the two people on the left?"
-# the runtimes' decode, and each one's previous version for before/after in one run: torch-dynamic is the torch
-# backend on transformers' DynamicCache, onnx-numpy the ORT backend converting its KV cache to numpy every step
-BACKENDS = ("torch", "torch-dynamic", "onnx", "onnx-numpy")
+BACKENDS = ("torch", "torch-dynamic", "onnx")  # torch-dynamic: the torch backend on DynamicCache (before/after)
 BLOCK = 1 << 15  # float64 elements per block (256 KiB): the temporary stays in L2
 
 
@@ -169,7 +167,7 @@ def decode_bench(args, bw: dict) -> dict:
             runners[name] = torch_run
             info[name] = dict(weight_bytes=_llm_weight_bytes_torch(bb), threads=torch.get_num_threads())
     tmp = None
-    if {"onnx", "onnx-numpy"} & set(args.backends):
+    if "onnx" in args.backends:
         from edgevr.deploy import DeployEngine
         from edgevr.export.quantize import weight_bytes
 
@@ -180,16 +178,10 @@ def decode_bench(args, bw: dict) -> dict:
             export_artifact(ExportConfig(model=args.model, out=str(art)), bb=bb, reasoner=reasoner, progress=False)
         dep = DeployEngine(art, device="cpu", threads=args.threads)
         wb = weight_bytes(Path(art) / "decoder.onnx")["total"]
-        deps = {"onnx": dep}
-        if "onnx-numpy" in args.backends:  # before/after: the KV cache converted to numpy arrays every step
-            deps["onnx-numpy"] = DeployEngine(art, device="cpu", threads=args.threads)
-            graph = deps["onnx-numpy"].backend.decoder
-            graph.run = lambda feeds, device_outputs=(), run=graph.run: run(feeds)
-        for name, d in deps.items():
-            if name in args.backends:
-                call = Call("loop", force_tokens=forced)
-                runners[name] = lambda d=d, call=call: d.driver.answer_batch([frame], [PROMPT], call)[0]
-                info[name] = dict(weight_bytes=wb, threads=args.threads or "ORT default", artifact=str(args.onnx_artifact or "fp32 export of --model"))
+        call = Call("loop", force_tokens=forced)
+        runners["onnx"] = lambda: dep.driver.answer_batch([frame], [PROMPT], call)[0]
+        info["onnx"] = dict(weight_bytes=wb, threads=args.threads or "ORT default",
+                            artifact=str(args.onnx_artifact or "fp32 export of --model"))
     runs = {k: [] for k in runners}
     for fn in runners.values():
         fn()

@@ -34,9 +34,8 @@ def providers_for(device: str) -> list[str]:
 
 
 class Graph:
-    """One ONNX session. Outputs named in `device_outputs` (the KV cache) go through I/O binding and stay
-    OrtValues in ORT's memory (the GPU's on CUDA) between calls: fed back as the next step's past, never
-    converted to numpy on the way."""
+    """One ONNX session. On CUDA, inputs/outputs go through I/O binding and the outputs named in
+    `device_outputs` (the KV cache) stay on the GPU as OrtValues between calls."""
 
     def __init__(self, path: Path, providers: list[str], threads: int = 0):
         opts = ort.SessionOptions()
@@ -58,7 +57,7 @@ class Graph:
         unknown = set(feeds) - set(self.inputs)
         if unknown:
             raise EdgevrError(f"the graph takes no input {', '.join(sorted(unknown))} (artifact and runtime differ)")
-        if not self.cuda and not device_outputs:
+        if not self.cuda:
             return dict(zip(self.outputs, self.sess.run(None, feeds)))
         io = self.sess.io_binding()
         for k, v in feeds.items():
@@ -67,7 +66,7 @@ class Graph:
             else:
                 io.bind_cpu_input(k, np.ascontiguousarray(v))
         for name in self.outputs:
-            io.bind_output(name, "cuda" if self.cuda and name in device_outputs else "cpu")
+            io.bind_output(name, "cuda" if name in device_outputs else "cpu")
         self.sess.run_with_iobinding(io)
         return {n: (v if n in device_outputs else v.numpy()) for n, v in zip(self.outputs, io.get_outputs())}
 
@@ -157,11 +156,7 @@ class OnnxBackend:
                 for i in range(self.n_layers) for kv in ("key", "value")}
 
     def fork(self, cache: dict) -> dict:
-        """The arrays are never written in place (each run returns new ones): a new dict shares them. On CPU the
-        OrtValues become numpy arrays, so a frame cache can count their bytes."""
-        if self.decoder.cuda:
-            return dict(cache)
-        return {k: v.numpy() if isinstance(v, ort.OrtValue) else v for k, v in cache.items()}
+        return dict(cache)  # the arrays are never written in place: each run returns new ones
 
     def prefill(self, seq, start, stop, image_embeds, cache):
         if cache is None:
