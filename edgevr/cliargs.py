@@ -284,7 +284,8 @@ class ModelArgs:
     ablation: str | None = field(default=None, metadata=arg(choices=ABLATIONS))
     dtype: str = field(default="fp32", metadata=arg(choices=DTYPES))
     quant: str = field(default="none", metadata=arg(
-        "bitsandbytes weights for the torch backend", choices=TORCH_QUANTS))
+        "weights of the torch backend: bitsandbytes int8/nf4, or torch-int8 (torch dynamic int8 linears, CPU fp32)",
+        choices=TORCH_QUANTS))
     seed: int = field(default=0, metadata=arg("weight seed of a preset", type=SEED))
 
 
