@@ -14,15 +14,19 @@ has a pool of captions with a {side} placeholder; the options are one caption of
 behaviour plus one caption from each of three other behaviours, shuffled, all naming the same
 side. Rendering is supersampled 2x with PIL and only depends on the seed, so the same seed
 gives byte-identical PNGs.
+
+hard=True (`edgevr data synth --hard`) draws from its own random stream a harder split: person B is
+smaller, a busy bystander (one of the non-interrupting behaviours) stands on the visitor's side, a
+plant may hide B's lower body, and the frame has lower contrast. The default split is unchanged.
 """
 
 import argparse
 import json
 import random
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
-from PIL import Image, ImageDraw
+from PIL import Image, ImageDraw, ImageEnhance
 
 from edgevr.cliargs import size_type
 from edgevr.errors import EdgevrError
@@ -73,6 +77,9 @@ PANTS = [(40, 44, 70), (30, 30, 30), (90, 70, 50), (70, 80, 90), (120, 110, 90)]
 SKINS = [(250, 215, 185), (224, 172, 130), (190, 130, 90), (140, 90, 60), (100, 66, 44)]
 HAIRS = [(30, 24, 20), (80, 50, 30), (180, 140, 70), (120, 120, 120), (150, 60, 30)]
 ACCENTS = [(40, 140, 230), (230, 120, 40), (60, 180, 120), (200, 60, 160)]
+SHIRT_NAMES = ("red", "blue", "green", "yellow", "purple", "teal", "orange", "grey", "white", "magenta")
+ACCENT_NAMES = ("blue", "orange", "green", "pink")
+BYSTANDER_POSES = ("wait", "calm_signal", "urgent_signal", "interact_while_waiting")
 
 
 @dataclass
@@ -85,6 +92,7 @@ class Sample:
     answer_text: str
     label: str
     side: str
+    info: dict = field(default_factory=dict)  # what render_scene drew (colours, wall items, hard-mode extras)
 
     def row(self, image_path: str) -> dict:
         return {"image": image_path, "question": self.question, "options": self.options, "answer": self.answer,
@@ -216,7 +224,7 @@ def _draw_robot(d: ImageDraw.ImageDraw, cx: float, desk_top: float, H: float, ac
     d.ellipse([cx - 5 * u, top - 20 * u, cx + 5 * u, top - 10 * u], fill=accent)
 
 
-def _draw_background(d: ImageDraw.ImageDraw, rng: random.Random, W: float, H: float, horizon: float) -> None:
+def _draw_background(d: ImageDraw.ImageDraw, rng: random.Random, W: float, H: float, horizon: float) -> list[str]:
     wall = _jitter(rng, rng.choice(WALLS))
     floor = _jitter(rng, rng.choice(FLOORS))
     d.rectangle([0, 0, W, horizon], fill=wall)
@@ -251,22 +259,37 @@ def _draw_background(d: ImageDraw.ImageDraw, rng: random.Random, W: float, H: fl
         elif item == "door":
             d.rectangle([x - 0.055 * W, 0.12 * H, x + 0.055 * W, horizon], fill=_jitter(rng, (170, 130, 90)))
             d.ellipse([x + 0.035 * W, 0.40 * H, x + 0.045 * W, 0.42 * H], fill=(220, 200, 90))
+    return items
 
 
-def render_scene(rng: random.Random, label: str, side: str, size: tuple[int, int]) -> Image.Image:
+def _draw_plant(d: ImageDraw.ImageDraw, rng: random.Random, x: float, feet: float, h: float) -> None:
+    """A potted plant standing in front of a person of height h: hides the legs and part of the body."""
+    pot = (150, 80, 50)
+    d.polygon([(x - 0.13 * h, feet - 0.2 * h), (x + 0.13 * h, feet - 0.2 * h), (x + 0.09 * h, feet + 0.01 * h),
+               (x - 0.09 * h, feet + 0.01 * h)], fill=_jitter(rng, pot))
+    for _ in range(7):
+        cx, cy = x + rng.uniform(-0.14, 0.14) * h, feet - rng.uniform(0.25, 0.45) * h
+        r = rng.uniform(0.06, 0.1) * h
+        d.ellipse([cx - r, cy - r, cx + r, cy + r], fill=_jitter(rng, (50, 120, 50), 25))
+
+
+def render_scene(rng: random.Random, label: str, side: str, size: tuple[int, int], hard: bool = False,
+                 info: dict | None = None) -> Image.Image:
+    """The scene; `info`, when given, receives what was drawn (shirt colours, wall items, hard-mode extras)."""
     W0, H0 = size
     ss = 2
     W, H = W0 * ss, H0 * ss
     img = Image.new("RGB", (W, H))
     d = ImageDraw.Draw(img, "RGBA")
     horizon = H * rng.uniform(0.55, 0.6)
-    _draw_background(d, rng, W, H, horizon)
+    items = _draw_background(d, rng, W, H, horizon)
 
     b_dir = -1 if side == "left" else 1  # which half person B stands in
     cx = W * (0.5 + rng.uniform(-0.03, 0.03))
     desk_top, desk_bottom = H * 0.60, H * 0.82
     desk_half = W * rng.uniform(0.15, 0.18)
-    _draw_robot(d, cx, desk_top, H, rng.choice(ACCENTS))
+    accent = rng.choice(ACCENTS)
+    _draw_robot(d, cx, desk_top, H, accent)
     desk = _jitter(rng, rng.choice(DESKS))
     d.rectangle([cx - desk_half - 0.01 * W, desk_top - 0.025 * H, cx + desk_half + 0.01 * W, desk_top],
                 fill=tuple(min(255, int(c * 1.2)) for c in desk))
@@ -291,9 +314,22 @@ def render_scene(rng: random.Random, label: str, side: str, size: tuple[int, int
         feet, scale, lean = H * rng.uniform(0.84, 0.87), 0.8, 0.0
     b = Person(x=bx, feet=feet, height=base_h * scale * rng.uniform(0.95, 1.05), facing=-b_dir, shirt=shirts[1],
                pants=rng.choice(PANTS), skin=rng.choice(SKINS), hair=rng.choice(HAIRS), pose=label, lean=lean)
+    people, extra = [a, b], {}
+    if hard:
+        b.height *= rng.uniform(0.7, 0.85)
+        c = Person(x=W * 0.5 - b_dir * W * rng.uniform(0.38, 0.43), feet=H * rng.uniform(0.82, 0.86),
+                   height=base_h * 0.75 * rng.uniform(0.9, 1.05), facing=b_dir,
+                   shirt=rng.choice([s for s in SHIRTS if s not in shirts]), pants=rng.choice(PANTS),
+                   skin=rng.choice(SKINS), hair=rng.choice(HAIRS), pose=rng.choice(BYSTANDER_POSES))
+        people.append(c)
+        extra = dict(bystander=c.pose, bystander_shirt=SHIRT_NAMES[SHIRTS.index(c.shirt)])
 
-    for p in sorted((a, b), key=lambda p: p.feet):
+    for p in sorted(people, key=lambda p: p.feet):
         _draw_person(d, p)
+    if hard:
+        extra["occluded"] = rng.random() < 0.6
+        if extra["occluded"]:
+            _draw_plant(d, rng, b.x + rng.uniform(-0.08, 0.08) * b.height, b.feet, b.height)
     # speech bubble between the visitor and the robot
     sx, sy = (a.x + cx) / 2 + b_dir * 0.01 * W, a.feet - a.height * 1.02
     bw, bh = 0.05 * W, 0.045 * H
@@ -301,18 +337,26 @@ def render_scene(rng: random.Random, label: str, side: str, size: tuple[int, int
     for k in (-1, 0, 1):
         rr = 0.008 * H
         d.ellipse([sx + k * 0.025 * W - rr, sy - rr, sx + k * 0.025 * W + rr, sy + rr], fill=(90, 90, 90))
-    return img.reduce(ss)
+    if info is not None:
+        info.update(label=label, side=side, visitor_shirt=SHIRT_NAMES[SHIRTS.index(shirts[0])],
+                    person_shirt=SHIRT_NAMES[SHIRTS.index(shirts[1])], wall=list(items),
+                    robot_accent=ACCENT_NAMES[ACCENTS.index(accent)], **extra)
+    img = img.reduce(ss)
+    if hard:
+        img = ImageEnhance.Contrast(img).enhance(rng.uniform(0.45, 0.7))
+    return img
 
 
-def make_sample(i: int, seed: int, size: tuple[int, int] = (640, 360)) -> Sample:
-    rng = random.Random(f"edgevr-synth:{seed}:{i}")
+def make_sample(i: int, seed: int, size: tuple[int, int] = (640, 360), hard: bool = False) -> Sample:
+    rng = random.Random(f"edgevr-synth{'-hard' if hard else ''}:{seed}:{i}")
     label = BEHAVIOURS[i % len(BEHAVIOURS)]
     side = rng.choice(SIDES)
     options, answer = build_mcq(rng, label, side)
     question = rng.choice(QUESTIONS)
-    image = render_scene(rng, label, side, size)
-    return Sample(id=f"s{seed}_{i:06d}", image=image, question=question, options=options, answer=answer,
-                  answer_text=options[answer], label=label, side=side)
+    info = {}
+    image = render_scene(rng, label, side, size, hard=hard, info=info)
+    return Sample(id=f"{'h' if hard else 's'}{seed}_{i:06d}", image=image, question=question, options=options,
+                  answer=answer, answer_text=options[answer], label=label, side=side, info=info)
 
 
 def _check_size(size) -> tuple[int, int]:
@@ -325,12 +369,12 @@ def _check_size(size) -> tuple[int, int]:
     return w, h
 
 
-def generate(n: int, seed: int, size: tuple[int, int] = (640, 360)) -> list[Sample]:
+def generate(n: int, seed: int, size: tuple[int, int] = (640, 360), hard: bool = False) -> list[Sample]:
     """n samples; behaviours cycle through BEHAVIOURS, everything else comes from the seed."""
     size = _check_size(size)
     if n < 0:
         raise EdgevrError(f"synth: n must be >= 0, got {n}")
-    return [make_sample(i, seed, size) for i in range(n)]
+    return [make_sample(i, seed, size, hard) for i in range(n)]
 
 
 def split_indices(n: int, seed: int, splits=(0.8, 0.1, 0.1)) -> dict[str, list[int]]:
@@ -345,7 +389,7 @@ def split_indices(n: int, seed: int, splits=(0.8, 0.1, 0.1)) -> dict[str, list[i
 
 
 def write_dataset(out_dir, n: int, seed: int, splits=(0.8, 0.1, 0.1), size: tuple[int, int] = (640, 360),
-                  progress: bool = False) -> dict[str, int]:
+                  progress: bool = False, hard: bool = False) -> dict[str, int]:
     """Writes train/val/test.jsonl (intentions rows) and images/*.png; returns rows per split."""
     size = _check_size(size)
     if n < 1:
@@ -364,7 +408,7 @@ def write_dataset(out_dir, n: int, seed: int, splits=(0.8, 0.1, 0.1), size: tupl
 
         indices = tqdm(indices, desc="synth", unit="img")
     for i in indices:
-        s = make_sample(i, seed, size)
+        s = make_sample(i, seed, size, hard)
         rel = f"images/{s.id}.png"
         s.image.save(out / rel, format="PNG")
         rows[split_of[i]].append(s.row(rel))
@@ -383,6 +427,8 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
     synth.add_argument("--n", type=int, default=1000, help="number of images (default 1000)")
     synth.add_argument("--seed", type=int, default=0)
     synth.add_argument("--size", type=size_type, default=(640, 360), help="WIDTHxHEIGHT (default 640x360)")
+    synth.add_argument("--hard", action="store_true", help="the harder split: smaller, partly hidden person, a "
+                       "busy bystander, lower contrast (its own random stream)")
     synth.set_defaults(func=main_data)
     data.set_defaults(func=main_data)
     return data
@@ -391,6 +437,7 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
 def main_data(args) -> int:
     if getattr(args, "data_command", None) != "synth":
         raise EdgevrError(f"data: unknown subcommand {getattr(args, 'data_command', None)!r}")
-    counts = write_dataset(args.out, args.n, args.seed, size=args.size, progress=True)
+    counts = write_dataset(args.out, args.n, args.seed, size=args.size, progress=True,
+                           hard=getattr(args, "hard", False))
     print(f"wrote {sum(counts.values())} images to {args.out}: " + ", ".join(f"{k}={v}" for k, v in counts.items()))
     return 0
