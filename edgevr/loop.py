@@ -115,16 +115,18 @@ def forward_full(bb, ids: torch.Tensor, mask: torch.Tensor, grids, image_embeds)
     return hidden
 
 
-def two_pass_loss(bb, reasoner, images, plans: list[Plan], answers: list[list[int]], reduction: str = "mean"):
+def two_pass_loss(bb, reasoner, images, plans: list[Plan], answers: list[list[int]], reduction: str = "mean",
+                  train_encoder: bool = False):
     """Training forward of the loop (Algorithm 1): pass 1 with LoRA on, re-encode each image with its hint
     through the frozen encoder, pass 2 with LoRA off over prompt + images + answer; cross-entropy on answer
     tokens only. images[b]: sample b's preprocessed image, or its k. Returns (loss, stats): stats has n_tokens
     (answer tokens) and the first image's mean hint and patch-embedding norms. reduction="sum" gives the summed
-    token loss (for exact gradient accumulation)."""
+    token loss (for exact gradient accumulation). train_encoder=True lets gradient reach the vision encoder through
+    the first encoding (training a backbone on the plain model's plans, edgevr.train.data.baseline_plan)."""
     pad = bb.tokenizer.pad_token_id or 0
     rows = [frames(x) for x in images]
     flat = [im for row in rows for im in row]
-    with torch.no_grad():
+    with torch.set_grad_enabled(train_encoder and torch.is_grad_enabled()):
         h_v = bb.encode(flat)
     split = list(torch.split(h_v, [im.n_tokens for im in flat]))
     per_image = [[split.pop(0) for _ in row] for row in rows]

@@ -1,5 +1,6 @@
 """Model presets: tiny/small random models of the real transformers classes, shape-only public shapes,
-and local checkpoint directories. Nothing here ever downloads."""
+the trained models shipped inside the package (SHIPPED: loaded as checkpoints, from edgevr/models/NAME), and
+local checkpoint directories. Nothing here ever downloads."""
 
 from __future__ import annotations
 
@@ -80,6 +81,39 @@ PRESETS = {
              out_hidden_size=2560),
         image=dict(min_pixels=56 * 56, max_pixels=28 * 28 * 1280, temporal_patch_size=1), shape_only=True),
 }
+
+
+MODELS_DIR = Path(__file__).resolve().parent / "models"
+
+# Trained models shipped as package data (edgevr/models/NAME: a checkpoint directory with its trained reasoner in
+# reasoner/, and TRAINING.json). The Preset is the architecture the recipe trains (training/mini/); the vocabulary
+# comes from the model's own tokenizer.
+SHIPPED = {
+    "mini-social": Preset(
+        "mini-social", "qwen2_5_vl",
+        dict(hidden_size=192, num_hidden_layers=4, num_attention_heads=6, num_key_value_heads=2,
+             intermediate_size=512, max_position_embeddings=2048,
+             rope_parameters=dict(rope_type="default", rope_theta=1e4, mrope_section=[4, 6, 6])),
+        dict(depth=3, hidden_size=128, intermediate_size=256, num_heads=4, patch_size=14, temporal_patch_size=2,
+             spatial_merge_size=2, window_size=112, out_hidden_size=192, fullatt_block_indexes=[2]),
+        image=dict(min_pixels=56 * 56, max_pixels=28 * 28 * 48)),
+}
+
+
+def shipped_dir(name: str) -> Path:
+    """The directory of a shipped model; a one-line error when this install lacks its files."""
+    d = MODELS_DIR / name
+    if not (d / "config.json").is_file():
+        raise EdgevrError(f"model {name!r} is not part of this install ({d} has no config.json); reinstall edgevr, "
+                          f"or train it with training/mini/train.py --install")
+    return d
+
+
+def shipped_reasoner(name: str, order: str) -> Path | None:
+    """The trained reasoner shipped with a model for `order` (reasoner/ is image_first), or None."""
+    d = shipped_dir(name)
+    r = d / "reasoner" if order == "image_first" else d / f"reasoner-{order}"
+    return r if (r / "reasoner.json").is_file() else None
 
 
 def _adapter(kind: str):
@@ -326,9 +360,10 @@ def load_checkpoint(path: str, dtype: str = "fp32"):
     chat template or preprocessor config."""
     from transformers import AutoTokenizer
 
-    d = Path(path)
+    d = shipped_dir(path) if path in SHIPPED else Path(path)
     if not d.is_dir():
-        raise EdgevrError(f"model {path!r} is neither a preset ({', '.join(PRESETS)}) nor a local directory")
+        raise EdgevrError(f"model {path!r} is neither a preset ({', '.join([*SHIPPED, *PRESETS])}) nor a local "
+                          f"directory")
     cfg_file = d / "config.json"
     if not cfg_file.is_file():
         raise EdgevrError(f"checkpoint {path} is incomplete: no config.json")

@@ -238,13 +238,20 @@ def resolve_reasoner(spec: str | None, bb, no_mlp: bool | None = None,
     Everything is checked before bb is changed."""
     from edgevr.sequence import ORDERS
 
-    if spec == "auto":  # the default: a seeded random reasoner for a random preset, never for real weights
-        from edgevr.presets import PRESETS
+    if spec == "auto":  # a shipped model's own trained reasoner; random:0 for a random preset; never for real weights
+        from edgevr.presets import PRESETS, SHIPPED, shipped_reasoner
 
-        if bb.name not in PRESETS:
+        if bb.name in SHIPPED:
+            shipped = shipped_reasoner(bb.name, order or "image_first")
+            if shipped is None:
+                raise EdgevrError(f"model {bb.name} ships no trained reasoner for order {order}; pass --reasoner DIR, "
+                                  f"or say --reasoner random:SEED, init or none explicitly")
+            spec = str(shipped)
+        elif bb.name not in PRESETS:
             raise EdgevrError(f"model {bb.name} is a checkpoint: pass --reasoner DIR (a trained reasoner), or say "
                               f"--reasoner random:SEED, init or none explicitly")
-        spec = "random:0"
+        else:
+            spec = "random:0"
     if order is not None and order not in ORDERS:
         raise EdgevrError(f"unknown order {order!r}; use one of {', '.join(ORDERS)}")
     if spec is None or spec == "none":
