@@ -32,7 +32,7 @@ import typing
 from dataclasses import MISSING, dataclass, field, fields
 from pathlib import Path
 
-from edgevr.constants import ABLATIONS, DTYPES, ORDERS, TORCH_QUANTS
+from edgevr.constants import ABLATIONS, DEFAULT_MODEL, DTYPES, ORDERS, TORCH_QUANTS
 from edgevr.errors import EdgevrError
 
 
@@ -136,10 +136,10 @@ def size_type(text: str) -> tuple[int, int]:
 class ModelArgs:
     """The model and the loop's layout. Keyword-only, so a config inheriting it keeps its own positional fields."""
 
-    model: str = field(default="tiny-qwen2.5-vl", metadata=arg("a preset name or a local checkpoint directory"))
+    model: str = field(default=DEFAULT_MODEL, metadata=arg("a preset name or a local checkpoint directory"))
     reasoner: str = field(default="auto", metadata=arg(
-        "a trained reasoner directory, random:SEED (seeded, non-zero hint), init, none, or auto (random:0 for a "
-        "random preset; a checkpoint needs an explicit choice)"))
+        "a trained reasoner directory, random:SEED (seeded, non-zero hint), init, none, or auto (a shipped model's "
+        "trained reasoner, random:0 for a random preset; a checkpoint needs an explicit choice)"))
     order: str = field(default="image_first", metadata=arg(choices=ORDERS))
     ablation: str | None = field(default=None, metadata=arg(choices=ABLATIONS))
     dtype: str = field(default="fp32", metadata=arg(choices=DTYPES))

@@ -26,6 +26,7 @@ import time
 import numpy as np
 from PIL import Image
 
+from edgevr.constants import DEFAULT_MODEL
 from edgevr.errors import EdgevrError
 
 RAW = ("bgr8", "rgb8")
@@ -41,9 +42,9 @@ def _env(name: str, default=None, *aliases):
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--model", default=_env("MODEL", "tiny-qwen2.5-vl", "MODEL_NAME_OR_PATH"))
-    p.add_argument("--reasoner", default=_env("REASONER", "random:0"),
-                   help="a trained reasoner directory, random:SEED, init, or none")
+    p.add_argument("--model", default=_env("MODEL", DEFAULT_MODEL, "MODEL_NAME_OR_PATH"))
+    p.add_argument("--reasoner", default=_env("REASONER", "auto"),
+                   help="a trained reasoner directory, random:SEED, init, none, or auto (the shipped model's own)")
     p.add_argument("--order", default=_env("ORDER", "image_first"), choices=["image_first", "prompt_first"])
     p.add_argument("--ablation", default=_env("ABLATION"), choices=["duplicate_image", "no_original", "no_mlp"])
     p.add_argument("--dtype", default=_env("DTYPE", "fp32"), choices=["fp32", "bf16"])

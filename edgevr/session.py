@@ -1,7 +1,7 @@
 """One in-process session: the model is loaded once and warmed up, then answers questions about frames for as
 long as the process lives. `edgevr serve` (HTTP) and the dora-rs node are thin shells over it.
 
-    s = Session.load("tiny-qwen2.5-vl")                    # or Session.load(backend="onnx", artifact="art/")
+    s = Session.load()                                     # mini-social; or Session.load(backend="onnx", artifact="art/")
     a = s.answer(image, "Who wants help?", mode="loop")    # -> Answer (text, tokens, timings_ms, ...)
     for delta in (st := s.stream(image, "Who wants help?")):
         print(delta, end="")                               # text as it is decoded; st.answer at the end
@@ -30,6 +30,7 @@ from typing import Callable, Iterator
 
 from PIL import Image
 
+from edgevr.constants import DEFAULT_MODEL
 from edgevr.errors import EdgevrError
 
 TORCH_MODES = ("baseline", "naive", "loop", "adaptive")
@@ -220,7 +221,7 @@ class Session:
         self.ready = True
 
     @classmethod
-    def load(cls, model: str = "tiny-qwen2.5-vl", reasoner: str | None = "auto", backend: str = "torch",
+    def load(cls, model: str = DEFAULT_MODEL, reasoner: str | None = "auto", backend: str = "torch",
              artifact: str | None = None, dtype: str = "fp32", order: str = "image_first", ablation: str | None = None,
              quant: str = "none", seed: int = 0, device: str = "cpu", cache_mb: float = 0, max_batch: int = 1,
              batch_wait_ms: float = 5.0, max_queue: int = 64, warmup: bool = True, threads: int = 0) -> "Session":

@@ -17,9 +17,10 @@ from edgevr.navsim import NavSim, make_episodes
 from edgevr.synth import write_dataset
 
 SMALL = ["--max-new-tokens", "4"]
-INTENTIONS = ["eval", "--task", "intentions", "--synthetic-n", "40", "--size", "64x36"]
-MEMENTOS = ["eval", "--task", "mementos", "--synthetic-n", "2", "--size", "48x36"]
-NAVIGATION = ["eval", "--task", "navigation", "--episodes", "2", "--max-steps", "3", "--size", "32x24"]
+INTENTIONS = ["eval", "--task", "intentions", "--model", "tiny-qwen2.5-vl", "--synthetic-n", "40", "--size", "64x36"]
+MEMENTOS = ["eval", "--task", "mementos", "--model", "tiny-qwen2.5-vl", "--synthetic-n", "2", "--size", "48x36"]
+NAVIGATION = ["eval", "--task", "navigation", "--model", "tiny-qwen2.5-vl", "--episodes", "2", "--max-steps", "3",
+              "--size", "32x24"]
 
 
 @pytest.fixture
@@ -53,7 +54,7 @@ def test_every_task_is_registered_and_reports_its_headline_metric(tmp_path):
     from edgevr.constants import TASK_METRICS
 
     assert tuple(REGISTRY) == TASKS
-    cfg = EvalConfig("navigation", episodes=1, max_steps=1, size=(32, 24), out=str(tmp_path))
+    cfg = EvalConfig("navigation", model="tiny-qwen2.5-vl", episodes=1, max_steps=1, size=(32, 24), out=str(tmp_path))
     s = run_eval(cfg, engine=Scripted(lambda p, i: '{"action": "stay"}'), progress=False)
     assert s[TASK_METRICS["navigation"]] == s["mean_final_distance"]
 
@@ -84,7 +85,7 @@ def test_synthetic_intentions_are_the_generators_test_split(tmp_path):
 
 
 def test_intention_scoring_and_per_behaviour_breakdown(tmp_path):
-    cfg = EvalConfig("intentions", synthetic_n=50, size=(64, 36), out=str(tmp_path / "b"))
+    cfg = EvalConfig("intentions", model="tiny-qwen2.5-vl", synthetic_n=50, size=(64, 36), out=str(tmp_path / "b"))
     s = run_eval(cfg, engine=Scripted(lambda p, i: "I think the answer is B."), progress=False)
     recs = records(tmp_path / "b")
     assert s["n"] == 5 and s["unparsed"] == 0
@@ -97,10 +98,10 @@ def test_intention_scoring_and_per_behaviour_breakdown(tmp_path):
         row = next(r for r in recs if r["prompt"] == prompt)
         return prompt.splitlines()[1 + row["answer"]][3:]
 
-    s = run_eval(EvalConfig("intentions", synthetic_n=50, size=(64, 36), out=str(tmp_path / "o")),
+    s = run_eval(EvalConfig("intentions", model="tiny-qwen2.5-vl", synthetic_n=50, size=(64, 36), out=str(tmp_path / "o")),
                  engine=Scripted(oracle), progress=False)
     assert s["accuracy"] == 1.0 and s["unparsed"] == 0
-    s = run_eval(EvalConfig("intentions", synthetic_n=50, size=(64, 36), out=str(tmp_path / "u")),
+    s = run_eval(EvalConfig("intentions", model="tiny-qwen2.5-vl", synthetic_n=50, size=(64, 36), out=str(tmp_path / "u")),
                  engine=Scripted(lambda p, i: "hard to say"), progress=False)
     assert s["accuracy"] == 0.0 and s["unparsed"] == 5
 
@@ -120,7 +121,8 @@ def _intentions_file(tmp_path, bad: dict | None):
 ])
 def test_bad_rows_name_file_and_line_or_are_skipped_and_counted(cli, tmp_path, capsys, bad, problem):
     data = _intentions_file(tmp_path, bad)
-    base = ["eval", "--task", "intentions", "--data", str(data), "--out", str(tmp_path / "r")] + SMALL
+    base = ["eval", "--task", "intentions", "--model", "tiny-qwen2.5-vl", "--data", str(data), "--out",
+            str(tmp_path / "r")] + SMALL
     assert cli(base) == 2
     err = capsys.readouterr().err
     assert err.startswith("edgevr: error: ") and f"{data}:2" in err and problem in err
@@ -132,7 +134,8 @@ def test_bad_rows_name_file_and_line_or_are_skipped_and_counted(cli, tmp_path, c
 def test_an_image_that_does_not_decode_is_a_bad_sample(cli, tmp_path, capsys):
     data = _intentions_file(tmp_path, {"image": "broken.png"})
     (tmp_path / "broken.png").write_bytes(b"not a png at all")
-    base = ["eval", "--task", "intentions", "--data", str(data), "--out", str(tmp_path / "r")] + SMALL
+    base = ["eval", "--task", "intentions", "--model", "tiny-qwen2.5-vl", "--data", str(data), "--out",
+            str(tmp_path / "r")] + SMALL
     assert cli(base) == 2
     assert f"{data}:2" in capsys.readouterr().err
     assert cli(base + ["--skip-bad", "--json", str(tmp_path / "s.json")]) == 0
@@ -176,7 +179,7 @@ def test_resume_continues_without_duplicates(cli, tmp_path, capsys):
 
 
 def test_ctrl_c_keeps_the_records_and_resume_runs_only_the_rest(tmp_path):
-    cfg = EvalConfig("intentions", synthetic_n=50, size=(64, 36), out=str(tmp_path / "run"))
+    cfg = EvalConfig("intentions", model="tiny-qwen2.5-vl", synthetic_n=50, size=(64, 36), out=str(tmp_path / "run"))
 
     def interrupted(prompt, i):
         if i == 2:
@@ -215,7 +218,7 @@ def test_mementos_end_to_end_with_a_local_judge(cli, tmp_path):
 
 def test_local_judge_scores_are_parsed_and_counted(tmp_path):
     judge_engine = Scripted(lambda p, i: ["Score: 5", "no idea", "I'd rate this 3/5"][i])
-    cfg = EvalConfig("mementos", synthetic_n=3, size=(48, 36), judge_model="some-judge", out=str(tmp_path / "r"))
+    cfg = EvalConfig("mementos", model="tiny-qwen2.5-vl", synthetic_n=3, size=(48, 36), judge_model="some-judge", out=str(tmp_path / "r"))
     s = run_eval(cfg, engine=Scripted(lambda p, i: "The robot turns left."),
                  judge=LocalJudge(judge_engine), progress=False)
     assert s["judge_scored"] == 2 and s["judge_unparsed"] == 1 and s["mean_judge_score"] == 4.0
@@ -236,7 +239,7 @@ def test_mementos_with_an_http_judge(cli, tmp_path):
 
 
 def test_mementos_without_judge_reports_overlap_only(tmp_path):
-    s = run_eval(EvalConfig("mementos", synthetic_n=1, size=(48, 36), out=str(tmp_path / "r")),
+    s = run_eval(EvalConfig("mementos", model="tiny-qwen2.5-vl", synthetic_n=1, size=(48, 36), out=str(tmp_path / "r")),
                  engine=Scripted(lambda p, i: "The robot starts in a room."), progress=False)
     assert s["mean_judge_score"] is None and s["judge"] is None and s["judge_unparsed"] == 0
     assert 0.0 < s["mean_overlap"] < 1.0
@@ -295,7 +298,7 @@ def test_the_navigation_prompt_states_the_simulators_step_sizes():
 
 
 def _nav(tmp_path, reply, name, max_steps=4):
-    cfg = EvalConfig("navigation", episodes=2, max_steps=max_steps, size=(32, 24), out=str(tmp_path / name))
+    cfg = EvalConfig("navigation", model="tiny-qwen2.5-vl", episodes=2, max_steps=max_steps, size=(32, 24), out=str(tmp_path / name))
     engine = Scripted(reply)
     return run_eval(cfg, engine=engine, progress=False), records(tmp_path / name), engine
 
@@ -334,7 +337,7 @@ def test_navigation_episodes_from_a_file(cli, tmp_path, capsys):
     ep = make_episodes(1, 5)[0]
     row = {"goal": ep.goal_name, "start": list(ep.start), "layout_seed": ep.layout_seed}
     data = write_jsonl(tmp_path / "eps.jsonl", [row, dict(row, goal_text="find the ball")])
-    cfg = EvalConfig("navigation", data=str(data), max_steps=2, size=(32, 24), out=str(tmp_path / "r"))
+    cfg = EvalConfig("navigation", model="tiny-qwen2.5-vl", data=str(data), max_steps=2, size=(32, 24), out=str(tmp_path / "r"))
     engine = Scripted(lambda p, i: '{"action": "right"}')
     s = run_eval(cfg, engine=engine, progress=False)
     assert s["n"] == 2 and [r["id"] for r in records(tmp_path / "r")] == ["line 1", "line 2"]

@@ -22,14 +22,14 @@ BENCH = {
 
 def _runs(tmp_path):
     """Run directories as eval/ablate leave them, from scripted engines (report only reads summaries)."""
-    base = EvalConfig("intentions", synthetic_n=50, size=(64, 36))
+    base = EvalConfig("intentions", model="tiny-qwen2.5-vl", synthetic_n=50, size=(64, 36))
     for model, reply in (("tiny-qwen2.5-vl", "B"), ("tiny-gemma3", "C")):
         for row in ROWS:
             cfg = replace(base, model=model, mode=row.mode, order=row.order, ablation=row.ablation,
                           out=str(tmp_path / "runs" / model / row.key))
             run_eval(cfg, engine=Scripted(lambda p, i, r=reply, loop=row.mode != "baseline": r if loop else "A"),
                      progress=False)
-    run_eval(EvalConfig("navigation", mode="loop", episodes=2, max_steps=2, size=(32, 24),
+    run_eval(EvalConfig("navigation", model="tiny-qwen2.5-vl", mode="loop", episodes=2, max_steps=2, size=(32, 24),
                         out=str(tmp_path / "runs" / "nav")),
              engine=Scripted(lambda p, i: '{"action": "forward"}'), progress=False)
     bench = tmp_path / "bench.json"

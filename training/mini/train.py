@@ -442,7 +442,8 @@ def main(argv=None) -> int:
     p.add_argument("--budget", default="full", choices=sorted(BUDGETS))
     p.add_argument("--resume", action="store_true", help="continue an interrupted run in --out")
     p.add_argument("--stop-after", type=int, default=0, help="stop stage 0 after this step (checkpointed)")
-    p.add_argument("--threads", type=int, default=2, help="torch intra-op threads")
+    p.add_argument("--threads", type=int, default=1, help="torch intra-op threads (on the shared 2-core box one "
+                   "thread ran a step in 2.6 s where two took 10 s: OpenMP threads spin against other processes)")
     p.add_argument("--install", action="store_true", help=f"copy the result to edgevr/models/{NAME}")
     args = p.parse_args(argv)
     from edgevr.errors import EdgevrError
@@ -453,7 +454,7 @@ def main(argv=None) -> int:
     import torch
 
     torch.set_num_threads(args.threads)
-    b, out, t_start = BUDGETS[args.budget], Path(args.out), time.time()
+    b, out, t_start, commit = BUDGETS[args.budget], Path(args.out), time.time(), git_commit()
     progress = sys.stderr.isatty()
     try:
         out.mkdir(parents=True, exist_ok=True)
@@ -486,7 +487,7 @@ def main(argv=None) -> int:
             log(f"stage 1 ({order}): {json.dumps(s1[order])}")
         training = {"model": NAME, "recipe": "training/mini/train.py", "command": " ".join(
             ["python", "training/mini/train.py", *(argv if argv is not None else sys.argv[1:])]),
-            **git_commit(), "seed": args.seed, "budget": args.budget, "settings": asdict(b) | {"size": list(b.size)},
+            **commit, "seed": args.seed, "budget": args.budget, "settings": asdict(b) | {"size": list(b.size)},
             "data": {"train_synth_seed": TRAIN_SEED + args.seed, "val_synth_seed": VAL_SEED + args.seed,
                      "test_synth_seed_reserved": TEST_SEED, **sizes},
             "stage0": s0, "stage1": s1, "wall_s": walls | {"total_this_invocation_s": round(time.time() - t_start, 1)},
