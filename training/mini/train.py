@@ -56,7 +56,7 @@ class Budget:
     val_scenes: int  # validation scenes per split
     size: tuple[int, int]  # rendered frame size (the processor's max_pixels decides the model's input)
     vocab: int
-    steps0: int
+    steps0: int  # warmup (5%) + cosine decay
     batch0: int
     lr0: float
     steps1: int
@@ -66,11 +66,33 @@ class Budget:
     save_every: int
     val_rows: int  # validation MCQ rows scored at the end of each stage
     tiny_model: bool = False  # the tiny-qwen2.5-vl shapes instead of mini-social's (the test)
+    restarts0: tuple = ()  # stage 0 goes on after steps0 with these (steps, peak lr / lr0) cosine cycles
+    feature_penalty: float = 1e-3  # x mean square of the image features (see stage0)
+
+    @property
+    def total0(self) -> int:
+        return self.steps0 + sum(n for n, _ in self.restarts0)
+
+
+def lr_factor(step: int, b: Budget) -> float:
+    """Stage 0's schedule: transformers' warmup + cosine over steps0 (the same arithmetic), then the restarts."""
+    warmup = max(1, b.steps0 // 20)
+    if step < b.steps0:
+        if step < warmup:
+            return float(step) / float(max(1, warmup))
+        progress = float(step - warmup) / float(max(1, b.steps0 - warmup))
+        return max(0.0, 0.5 * (1.0 + math.cos(math.pi * float(0.5) * 2.0 * progress)))
+    at = b.steps0
+    for n, scale in b.restarts0:
+        if step < at + n:
+            return scale * 0.5 * (1.0 + math.cos(math.pi * (step - at) / n))
+        at += n
+    return 0.0
 
 
 BUDGETS = {
-    "full": Budget(scenes=2000, val_scenes=150, size=(320, 180), vocab=1024, steps0=1200, batch0=16, lr0=2e-3,
-                   steps1=300, batch1=8, lr1=1e-3, stage1_rows=2400, save_every=100, val_rows=300),
+    "full": Budget(scenes=2000, val_scenes=150, size=(320, 180), vocab=1024, steps0=1000, batch0=16, lr0=2e-3,
+                   steps1=240, batch1=8, lr1=1e-3, stage1_rows=2400, save_every=100, val_rows=300),
     "tiny": Budget(scenes=6, val_scenes=2, size=(96, 54), vocab=320, steps0=8, batch0=4, lr0=3e-3, steps1=3,
                    batch1=2, lr1=1e-3, stage1_rows=8, save_every=4, val_rows=4, tiny_model=True),
 }
@@ -95,11 +117,15 @@ def describe(info: dict) -> str:
 
 
 def text_rows(s, rel: str) -> list[dict]:
-    """Free-text questions about a scene, answered from what render_scene drew."""
+    """Free-text questions about a scene, answered from what render_scene drew: a description, and two short
+    questions whose answers only the image can give (the vision tower's most direct signal)."""
     q = DESCRIBE[int(s.id.rsplit("_", 1)[1]) % len(DESCRIBE)]
+    phrase = PHRASES[s.label]
     return [{"image": rel, "question": q, "answer": describe(s.info)},
             {"image": rel, "question": f"What is the person on the {s.side} doing?",
-             "answer": f"The person on the {s.side} {PHRASES[s.label]}."}]
+             "answer": phrase[0].upper() + phrase[1:] + "."},
+            {"image": rel, "question": f"What colour is the shirt of the person on the {s.side}?",
+             "answer": s.info["person_shirt"].capitalize() + "."}]
 
 
 def write_rows(path: Path, rows: list[dict]) -> None:
@@ -119,7 +145,8 @@ def write_split(out: Path, name: str, seed: int, n: int, size, variants: int = 0
         for hard in (False, True):
             s = make_sample(i, seed, size, hard=hard)
             rel = f"images/{s.id}.png"
-            s.image.save(out / rel, format="PNG")
+            if not (out / rel).is_file():  # rows changed, pictures did not: only rendered and saved once
+                s.image.save(out / rel, format="PNG")
             mcq.append(s.row(rel) | {"hard": hard})
             for v in range(variants):
                 rng = random.Random(f"edgevr-mini-mcq:{s.id}:{v}")
@@ -134,11 +161,10 @@ def write_split(out: Path, name: str, seed: int, n: int, size, variants: int = 0
 
 def make_data(out: Path, b: Budget, seed: int) -> dict:
     done = out / "done.json"
-    want = {"budget": asdict(b) | {"size": list(b.size)}, "seed": seed}
+    want = {"scenes": b.scenes, "val_scenes": b.val_scenes, "size": list(b.size), "seed": seed, "rows": 2}
     if done.is_file() and json.loads(done.read_text()).get("want") == want:
         return json.loads(done.read_text())["sizes"]
     log(f"data: rendering {2 * (b.scenes + b.val_scenes)} scenes into {out}")
-    shutil.rmtree(out, ignore_errors=True)
     sizes = {"train": write_split(out, "train", TRAIN_SEED + seed, b.scenes, b.size, variants=1),
              "val": write_split(out, "val", VAL_SEED + seed, b.val_scenes, b.size)}
     done.write_text(json.dumps({"want": want, "sizes": sizes}, indent=1) + "\n")
@@ -210,7 +236,10 @@ def new_backbone(b: Budget, tok, seed: int):
     model = getattr(transformers, ADAPTERS[p.kind].model_class)(cfg)
     model.generation_config.eos_token_id = cfg.get_text_config().eos_token_id
     model.generation_config.pad_token_id = cfg.get_text_config().pad_token_id
-    return ADAPTERS[p.kind](model, tok, build_image_processor(p.kind, p.image), name=NAME)
+    bb = ADAPTERS[p.kind](model, tok, build_image_processor(p.kind, p.image), name=NAME)
+    with torch.no_grad():  # image features start at the token embeddings' scale (transformers' init: 5x larger)
+        bb.model.model.visual.merger.mlp[-1].weight.mul_(0.2)
+    return bb
 
 
 def train_config(**kw):
@@ -260,11 +289,12 @@ def load_stage0(path: Path, bb, opt, sched) -> int:
 
 
 def stage0(out: Path, data: Path, tok, b: Budget, seed: int, resume: bool, stop_after: int, progress: bool) -> dict:
-    """Trains the whole backbone; returns its summary. Three of every four samples are image_first."""
+    """Trains the whole backbone; returns its summary. Three of every four samples are image_first.
+    Trained jointly from scratch, the LLM first learns the text and pushes the image features to a large constant
+    (measured: feature norm 1.5 -> 420 in 800 steps, varying 0.5% between images, no behaviour learned), so the loss
+    adds feature_penalty x the features' mean square, which keeps them near the token embeddings' scale."""
     import torch
     from tqdm import tqdm
-    from transformers import get_cosine_schedule_with_warmup
-
     from edgevr.loop import two_pass_loss
     from edgevr.train.data import global_batch
     from edgevr.train.metrics import append_metrics, eval_loss, mcq_accuracy, truncate_metrics
@@ -276,7 +306,7 @@ def stage0(out: Path, data: Path, tok, b: Budget, seed: int, resume: bool, stop_
     first, second = stage0_examples(bb, data)
     n = len(first)
     opt = torch.optim.AdamW(params, lr=b.lr0, betas=(0.9, 0.95), weight_decay=0.01)
-    sched = get_cosine_schedule_with_warmup(opt, max(1, b.steps0 // 20), b.steps0)
+    sched = torch.optim.lr_scheduler.LambdaLR(opt, lambda step: lr_factor(step, b))
     ckpt, metrics = out / "checkpoint", out / "metrics.jsonl"
     start = load_stage0(ckpt, bb, opt, sched) if resume and (ckpt / "state.json").is_file() else 0
     if start:
@@ -285,42 +315,50 @@ def stage0(out: Path, data: Path, tok, b: Budget, seed: int, resume: bool, stop_
     else:
         metrics.unlink(missing_ok=True)
         torch.manual_seed(seed)
-    bar = tqdm(total=b.steps0, initial=start, desc="stage 0 (backbone)", disable=not progress, dynamic_ncols=True)
-    t0, every, row = time.time(), max(1, b.steps0 // 20), {}
-    for step in range(start, b.steps0):
+    total = b.total0
+    feats = []
+    hook = bb.model.model.visual.merger.register_forward_hook(lambda mod, args, o: feats.append(o))
+    bar = tqdm(total=total, initial=start, desc="stage 0 (backbone)", disable=not progress, dynamic_ncols=True)
+    t0, every, row = time.time(), max(1, total // 20), {}
+    for step in range(start, total):
         batch = global_batch(step, 4 * n, b.batch0, seed)
         parts = [(first, [k % n for k in batch if k < 3 * n]), (second, [k % n for k in batch if k >= 3 * n])]
-        total = sum(ex.n_tokens(i) for ex, idx in parts for i in idx)
+        tokens = sum(ex.n_tokens(i) for ex, idx in parts for i in idx)
         loss_sum = 0.0
         for ex, idx in parts:
             if idx:
                 images, plans, answers = ex.batch(idx, plain=True)
+                feats.clear()
                 loss, _ = two_pass_loss(bb, None, images, plans, answers, reduction="sum", train_encoder=True)
-                (loss / total).backward()
+                square = torch.cat(feats).float().pow(2).mean()
+                (loss / tokens + b.feature_penalty * square * (len(idx) / b.batch0)).backward()
                 loss_sum += float(loss.detach())
         grad_norm = float(torch.nn.utils.clip_grad_norm_(params, 1.0))
         lr = sched.get_last_lr()[0]
         opt.step()
         sched.step()
         opt.zero_grad(set_to_none=True)
-        row = dict(step=step + 1, loss=loss_sum / total, lr=lr, grad_norm=grad_norm, tokens=total,
+        row = dict(step=step + 1, loss=loss_sum / tokens, feature_rms=round(float(square.detach()) ** 0.5, 4), lr=lr,
+                   grad_norm=grad_norm, tokens=tokens,
                    time_s=round(time.time() - t0, 2))
         append_metrics(metrics, row)
         bar.set_postfix(loss=f"{row['loss']:.3f}", refresh=False)
         bar.update(1)
-        if not progress and ((step + 1) % every == 0 or step + 1 == b.steps0):
-            log(f"stage 0: step {step + 1}/{b.steps0} loss {row['loss']:.4f} lr {lr:.2e} ({row['time_s']:.0f} s)")
-        if (step + 1) % b.save_every == 0 or step + 1 == b.steps0 or step + 1 == stop_after:
+        if not progress and ((step + 1) % every == 0 or step + 1 == total):
+            log(f"stage 0: step {step + 1}/{total} loss {row['loss']:.4f} lr {lr:.2e} ({row['time_s']:.0f} s)")
+        if (step + 1) % b.save_every == 0 or step + 1 == total or step + 1 == stop_after:
             save_stage0(ckpt, bb, opt, sched, step + 1)
-        if (step + 1) % (4 * b.save_every) == 0 and step + 1 < b.steps0:
+        if (step + 1) % (2 * b.save_every) == 0 and step + 1 < total:
             acc = mcq_accuracy(bb, None, str(data / "mcq_val.jsonl"), b.val_rows // 3, 0, mode="baseline")
+            feats.clear()
             append_metrics(metrics, dict(step=step + 1, val_mcq_acc_baseline=acc, val_rows=b.val_rows // 3))
             log(f"stage 0: step {step + 1}: validation MCQ accuracy {acc:.3f} ({b.val_rows // 3} rows)")
-        if step + 1 == stop_after and step + 1 < b.steps0:
+        if step + 1 == stop_after and step + 1 < total:
             bar.close()
             log(f"stage 0: stopped after step {stop_after} (--stop-after); continue with --resume")
             return {}
     bar.close()
+    hook.remove()
     bb.model.eval()
     model_dir = out / "model"
     save_checkpoint_dir(bb, model_dir)
@@ -329,7 +367,7 @@ def stage0(out: Path, data: Path, tok, b: Budget, seed: int, resume: bool, stop_
 
     val = read_train_files([data / "mcq_val.jsonl"]).records[:b.val_rows]
     vex = Examples(bb, val, train_config(), cache=64)
-    summary = dict(steps=b.steps0, wall_s=round(time.time() - t0, 1), final_loss=row.get("loss"),
+    summary = dict(steps=total, wall_s=round(time.time() - t0, 1), final_loss=row.get("loss"),
                    val_loss_plain=eval_loss(bb, None, vex, batch_size=8, plain=True),
                    val_mcq_acc_baseline=mcq_accuracy(bb, None, str(data / "mcq_val.jsonl"), b.val_rows, 0,
                                                      mode="baseline"))
