@@ -68,6 +68,7 @@ class Budget:
     tiny_model: bool = False  # the tiny-qwen2.5-vl shapes instead of mini-social's (the test)
     restarts0: tuple = ()  # stage 0 goes on after steps0 with these (steps, peak lr / lr0) cosine cycles
     feature_penalty: float = 1e-3  # x mean square of the image features (see stage0)
+    image_only0: int = 0  # stage 0's first steps sample the free-text rows only (no MCQ: see stage0)
 
     @property
     def total0(self) -> int:
@@ -91,10 +92,10 @@ def lr_factor(step: int, b: Budget) -> float:
 
 
 BUDGETS = {
-    "full": Budget(scenes=2000, val_scenes=150, size=(320, 180), vocab=1024, steps0=1000, batch0=16, lr0=2e-3,
-                   steps1=240, batch1=8, lr1=1e-3, stage1_rows=2400, save_every=100, val_rows=300),
+    "full": Budget(scenes=2000, val_scenes=150, size=(320, 180), vocab=1024, steps0=900, batch0=16, lr0=2e-3,
+                   steps1=200, batch1=8, lr1=1e-3, stage1_rows=2400, save_every=100, val_rows=300, image_only0=300),
     "tiny": Budget(scenes=6, val_scenes=2, size=(96, 54), vocab=320, steps0=8, batch0=4, lr0=3e-3, steps1=3,
-                   batch1=2, lr1=1e-3, stage1_rows=8, save_every=4, val_rows=4, tiny_model=True),
+                   batch1=2, lr1=1e-3, stage1_rows=8, save_every=4, val_rows=4, tiny_model=True, image_only0=2),
 }
 
 
@@ -125,7 +126,11 @@ def text_rows(s, rel: str) -> list[dict]:
             {"image": rel, "question": f"What is the person on the {s.side} doing?",
              "answer": phrase[0].upper() + phrase[1:] + "."},
             {"image": rel, "question": f"What colour is the shirt of the person on the {s.side}?",
-             "answer": s.info["person_shirt"].capitalize() + "."}]
+             "answer": s.info["person_shirt"].capitalize() + "."},
+            {"image": rel, "question": "What colour are the robot's lights?",
+             "answer": s.info["robot_accent"].capitalize() + "."},
+            {"image": rel, "question": "What is on the wall?",
+             "answer": f"A {s.info['wall'][0]} and a {s.info['wall'][1]}."}]
 
 
 def write_rows(path: Path, rows: list[dict]) -> None:
@@ -161,7 +166,7 @@ def write_split(out: Path, name: str, seed: int, n: int, size, variants: int = 0
 
 def make_data(out: Path, b: Budget, seed: int) -> dict:
     done = out / "done.json"
-    want = {"scenes": b.scenes, "val_scenes": b.val_scenes, "size": list(b.size), "seed": seed, "rows": 2}
+    want = {"scenes": b.scenes, "val_scenes": b.val_scenes, "size": list(b.size), "seed": seed, "rows": 3}
     if done.is_file() and json.loads(done.read_text()).get("want") == want:
         return json.loads(done.read_text())["sizes"]
     log(f"data: rendering {2 * (b.scenes + b.val_scenes)} scenes into {out}")
@@ -292,7 +297,9 @@ def stage0(out: Path, data: Path, tok, b: Budget, seed: int, resume: bool, stop_
     """Trains the whole backbone; returns its summary. Three of every four samples are image_first.
     Trained jointly from scratch, the LLM first learns the text and pushes the image features to a large constant
     (measured: feature norm 1.5 -> 420 in 800 steps, varying 0.5% between images, no behaviour learned), so the loss
-    adds feature_penalty x the features' mean square, which keeps them near the token embeddings' scale."""
+    adds feature_penalty x the features' mean square, which keeps them near the token embeddings' scale; and even
+    so (second attempt) the LLM learnt to ignore the image (loss with shuffled images equal to 1e-4 after 400 steps),
+    so the first image_only0 steps sample only the free-text rows, whose answers are the image's facts."""
     import torch
     from tqdm import tqdm
     from edgevr.loop import two_pass_loss
@@ -305,6 +312,7 @@ def stage0(out: Path, data: Path, tok, b: Budget, seed: int, resume: bool, stop_
     params = list(bb.model.parameters())
     first, second = stage0_examples(bb, data)
     n = len(first)
+    n_mcq = len((data / "mcq_train.jsonl").read_text().splitlines())  # the MCQ rows come first, then the text rows
     opt = torch.optim.AdamW(params, lr=b.lr0, betas=(0.9, 0.95), weight_decay=0.01)
     sched = torch.optim.lr_scheduler.LambdaLR(opt, lambda step: lr_factor(step, b))
     ckpt, metrics = out / "checkpoint", out / "metrics.jsonl"
@@ -321,8 +329,9 @@ def stage0(out: Path, data: Path, tok, b: Budget, seed: int, resume: bool, stop_
     bar = tqdm(total=total, initial=start, desc="stage 0 (backbone)", disable=not progress, dynamic_ncols=True)
     t0, every, row = time.time(), max(1, total // 20), {}
     for step in range(start, total):
-        batch = global_batch(step, 4 * n, b.batch0, seed)
-        parts = [(first, [k % n for k in batch if k < 3 * n]), (second, [k % n for k in batch if k >= 3 * n])]
+        m, at = (n - n_mcq, n_mcq) if step < b.image_only0 else (n, 0)
+        batch = global_batch(step, 4 * m, b.batch0, seed)
+        parts = [(first, [at + k % m for k in batch if k < 3 * m]), (second, [at + k % m for k in batch if k >= 3 * m])]
         tokens = sum(ex.n_tokens(i) for ex, idx in parts for i in idx)
         loss_sum = 0.0
         for ex, idx in parts:
