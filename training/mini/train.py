@@ -92,7 +92,7 @@ def lr_factor(step: int, b: Budget) -> float:
 
 
 BUDGETS = {
-    "full": Budget(scenes=2000, val_scenes=150, size=(320, 180), vocab=1024, steps0=900, batch0=16, lr0=2e-3,
+    "full": Budget(scenes=2000, val_scenes=150, size=(320, 180), vocab=1024, steps0=900, batch0=16, lr0=5e-4,
                    steps1=200, batch1=8, lr1=1e-3, stage1_rows=2400, save_every=100, val_rows=300, image_only0=300),
     "tiny": Budget(scenes=6, val_scenes=2, size=(96, 54), vocab=320, steps0=8, batch0=4, lr0=3e-3, steps1=3,
                    batch1=2, lr1=1e-3, stage1_rows=8, save_every=4, val_rows=4, tiny_model=True, image_only0=2),
