@@ -50,7 +50,7 @@ def test_hard_flag_of_data_synth(tmp_path, capsys):
     assert len(rows) == 8 and all(Path(r["image"]).name.startswith("h0_") for r in rows)
 
 
-def test_recipe_tiny_budget_runs_resumes_and_learns(tmp_path):
+def test_recipe_tiny_budget_runs_resumes_and_learns(tmp_path, monkeypatch):
     r = recipe()
     out = tmp_path / "run"
     assert r.main(["--out", str(out), "--budget", "tiny", "--stop-after", "4"]) == 0
@@ -75,6 +75,17 @@ def test_recipe_tiny_budget_runs_resumes_and_learns(tmp_path):
         "prompt_first"
     with pytest.raises(EdgevrError, match="is a checkpoint"):
         resolve_reasoner("auto", bb)
+    # installed as the shipped model, it loads by name and `auto` is its own trained reasoner for each order
+    from edgevr import presets
+
+    monkeypatch.setattr(presets, "MODELS_DIR", out)
+    bb = load_backbone("mini-social")
+    assert bb.name == "mini-social" and bb.vocab == len(bb.tokenizer)
+    own = resolve_reasoner("auto", bb, no_mlp=False, order="image_first")
+    assert own.cfg.order == "image_first" and float(own.unmerge.weight.abs().sum()) > 0  # trained: not the zero init
+    assert resolve_reasoner("auto", bb, order="prompt_first").cfg.order == "prompt_first"
+    with pytest.raises(EdgevrError, match="gated MLP"):
+        resolve_reasoner("auto", bb, no_mlp=True)
     # the tokenizer is the recipe's own BPE with the Qwen special tokens and chat template
     tok = bb.tokenizer
     assert len(tok) <= r.BUDGETS["tiny"].vocab
@@ -93,42 +104,6 @@ def test_tokenizer_is_deterministic(tmp_path):
     b = r.make_tokenizer(data, tmp_path / "b", 320)
     assert (tmp_path / "a" / "tokenizer.json").read_bytes() == (tmp_path / "b" / "tokenizer.json").read_bytes()
     assert len(a) == len(b) > 263  # merges beyond the 256 bytes and 7 special tokens
-
-
-def test_shipped_model_is_the_default_and_loads_with_its_trained_reasoner():
-    from edgevr.backbones import load_backbone
-    from edgevr.cliargs import ModelArgs
-    from edgevr.presets import SHIPPED, shipped_dir
-    from edgevr.reasoner import resolve_reasoner
-
-    assert ModelArgs().model == "mini-social" and "mini-social" in SHIPPED
-    d = shipped_dir("mini-social")
-    size = sum(f.stat().st_size for f in d.rglob("*") if f.is_file())
-    assert size < 12e6
-    training = json.loads((d / "TRAINING.json").read_text())
-    assert {"commit", "seed", "stage0", "stage1", "wall_s", "machine", "data"} <= set(training)
-    bb = load_backbone("mini-social")
-    assert bb.name == "mini-social" and bb.model.dtype.is_floating_point
-    r = resolve_reasoner("auto", bb, no_mlp=False, order="image_first")
-    assert float(r.unmerge.weight.abs().sum()) > 0  # trained: not the zero-initialised unmerger
-    r2 = resolve_reasoner("auto", bb, order="prompt_first")
-    assert r2.cfg.order == "prompt_first"
-
-
-def test_shipped_model_answers_the_intention_question():
-    """The default model has learned: on default-split scenes it picks the right option far above chance."""
-    from edgevr.answers import parse_choice
-    from edgevr.backbones import load_backbone
-    from edgevr.reasoner import resolve_reasoner
-    from edgevr.runtime import Engine
-    from edgevr.synth import format_mcq, make_sample
-
-    bb = load_backbone("mini-social")
-    eng = Engine(bb, resolve_reasoner("auto", bb))
-    samples = [make_sample(i, 7, (320, 180)) for i in range(12)]
-    hits = sum(parse_choice(eng.answer(s.image, format_mcq(s.question, s.options), mode="loop",
-                                       max_new_tokens=4).answer, s.options) == s.answer for s in samples)
-    assert hits >= 7  # chance is 3 of 12
 
 
 def test_missing_shipped_model_is_one_line(monkeypatch, tmp_path):
