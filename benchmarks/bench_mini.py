@@ -155,7 +155,8 @@ def main(argv=None) -> int:
             acc = np.where(skip, base, loop)
             same = np.mean([(pb if s else pl) == pl for pb, pl, s in zip(parsed_b, parsed_l, skip)])
             sweep.append({"tau": tau, "accuracy": round(float(acc.mean()), 4), "ci": wilson(int(acc.sum()), acc.size),
-                          "pass2_fraction": round(float(1 - skip.mean()), 4), "agreement_with_loop": round(float(same), 4),
+                          "pass2_fraction": round(float(1 - skip.mean()), 4),
+                          "agreement_with_loop": round(float(same), 4),
                           "mean_tflops": (fl["baseline"] + (1 - skip.mean()) * (fl["loop"] - fl["baseline"])) / 1e12})
         keep = [s for s in sweep if s["agreement_with_loop"] >= 0.99]
         pick = min(keep, key=lambda s: s["tau"]) if keep else None
@@ -198,7 +199,8 @@ def markdown(r: dict) -> str:
         lines += ["", f"Adaptive: loop/baseline FLOPs {a['loop_over_baseline_flops']:.2f}x "
                       f"({a['tflops_per_sample']['baseline'] * 1e3:.2f} / {a['tflops_per_sample']['loop'] * 1e3:.2f} "
                       f"GFLOPs per sample).", "",
-                  "| tau | accuracy [95% CI] | pass 2 run | agreement with loop | FLOPs x baseline |", "|---|---|---|---|---|"]
+                  "| tau | accuracy [95% CI] | pass 2 run | agreement with loop | FLOPs x baseline |",
+                  "|---|---|---|---|---|"]
         fb = a["tflops_per_sample"]["baseline"]
         for s in a["sweep"]:
             lines.append(f"| {s['tau']:.4f} | {s['accuracy']:.3f} [{s['ci'][0]:.3f}, {s['ci'][1]:.3f}] | "

@@ -6,7 +6,9 @@ the navigation step sizes belong to the simulator (edgevr.navsim.STEP_M, TURN_DE
 
 from edgevr.sequence import ABLATIONS, MODES, ORDERS
 
-DEFAULT_MODEL = "mini-social"  # the trained model shipped in the package (edgevr.presets.SHIPPED)
+# The model of run/eval/serve/Session/dora without --model: "mini-social" (edgevr.presets.SHIPPED) once a trained
+# model that passes issue 13's checks ships in edgevr/models/ (training/mini/README.md); the random preset until then.
+DEFAULT_MODEL = "tiny-qwen2.5-vl"
 DTYPES = ("fp32", "bf16")
 BACKENDS = ("torch", "onnx")
 TORCH_QUANTS = ("none", "bnb-int8", "bnb-nf4")  # bitsandbytes weights for the torch backend
@@ -17,4 +19,5 @@ ACTIONS = ("stay", "forward", "left", "right")  # navigation: the simulator's st
 TASK_METRICS = {"intentions": "accuracy", "mementos": "mean_judge_score", "navigation": "mean_final_distance"}
 TASKS = tuple(TASK_METRICS)
 
-__all__ = ["ABLATIONS", "ACTIONS", "BACKENDS", "DEFAULT_MODEL", "DTYPES", "MODES", "ORDERS", "TASKS", "TASK_METRICS", "TORCH_QUANTS"]
+__all__ = ["ABLATIONS", "ACTIONS", "BACKENDS", "DEFAULT_MODEL", "DTYPES", "MODES", "ORDERS", "TASKS", "TASK_METRICS",
+           "TORCH_QUANTS"]

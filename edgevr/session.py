@@ -1,7 +1,7 @@
 """One in-process session: the model is loaded once and warmed up, then answers questions about frames for as
 long as the process lives. `edgevr serve` (HTTP) and the dora-rs node are thin shells over it.
 
-    s = Session.load()                                     # mini-social; or Session.load(backend="onnx", artifact="art/")
+    s = Session.load("tiny-qwen2.5-vl")                    # or Session.load(backend="onnx", artifact="art/")
     a = s.answer(image, "Who wants help?", mode="loop")    # -> Answer (text, tokens, timings_ms, ...)
     for delta in (st := s.stream(image, "Who wants help?")):
         print(delta, end="")                               # text as it is decoded; st.answer at the end

@@ -1,6 +1,6 @@
 """`edgevr serve`: an OpenAI-compatible HTTP endpoint over one in-process Session (FastAPI + uvicorn).
 
-    edgevr serve --port 8000                      # the shipped mini-social model; or --model small-qwen2.5-vl
+    edgevr serve --model small-qwen2.5-vl --port 8000
     edgevr serve --backend onnx --artifact art/ --max-batch 1 --api-key "$KEY" --cache-mb 256
 
 Binds 127.0.0.1 unless --host says otherwise. The port is open while the model loads (GET /health is 503

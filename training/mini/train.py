@@ -439,7 +439,7 @@ def untrained_val_loss(model_dir: Path, val: Path, b: Budget, order: str) -> flo
     return eval_loss(bb, VisualReasoner.for_backbone(bb, order=order), ex, batch_size=8)
 
 
-# --- package -----------------------------------------------------------------------------------------------------------
+# --- package ---------------------------------------------------------------------------------------------------
 def git_commit() -> dict:
     root = Path(__file__).resolve().parents[2]
     try:
@@ -483,7 +483,8 @@ def size_mb(d: Path) -> float:
 
 
 def main(argv=None) -> int:
-    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0], formatter_class=argparse.RawDescriptionHelpFormatter)
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0],
+                                formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--out", required=True, help="run directory")
     p.add_argument("--seed", type=int, default=0, help="model init, data order and the training scenes (0-99)")
     p.add_argument("--budget", default="full", choices=sorted(BUDGETS))
