@@ -6,6 +6,9 @@ the navigation step sizes belong to the simulator (edgevr.navsim.STEP_M, TURN_DE
 
 from edgevr.sequence import ABLATIONS, MODES, ORDERS
 
+# The model of run/eval/serve/Session/dora without --model: "mini-social" (edgevr.presets.SHIPPED) once a trained
+# model that passes issue 13's checks ships in edgevr/models/ (training/mini/README.md); the random preset until then.
+DEFAULT_MODEL = "tiny-qwen2.5-vl"
 DTYPES = ("fp32", "bf16")
 BACKENDS = ("torch", "onnx")
 # quantised LLM weights for the torch backend: bitsandbytes, or torch's dynamic int8 (CPU); see edgevr.quant
@@ -17,4 +20,5 @@ ACTIONS = ("stay", "forward", "left", "right")  # navigation: the simulator's st
 TASK_METRICS = {"intentions": "accuracy", "mementos": "mean_judge_score", "navigation": "mean_final_distance"}
 TASKS = tuple(TASK_METRICS)
 
-__all__ = ["ABLATIONS", "ACTIONS", "BACKENDS", "DTYPES", "MODES", "ORDERS", "TASKS", "TASK_METRICS", "TORCH_QUANTS"]
+__all__ = ["ABLATIONS", "ACTIONS", "BACKENDS", "DEFAULT_MODEL", "DTYPES", "MODES", "ORDERS", "TASKS", "TASK_METRICS",
+           "TORCH_QUANTS"]
