@@ -82,7 +82,8 @@ def test_recipe_tiny_budget_runs_resumes_and_learns(tmp_path, monkeypatch):
     bb = load_backbone("mini-social")
     assert bb.name == "mini-social" and bb.vocab == len(bb.tokenizer)
     own = resolve_reasoner("auto", bb, no_mlp=False, order="image_first")
-    assert own.cfg.order == "image_first" and float(own.unmerge.weight.detach().abs().sum()) > 0  # trained: not the zero init
+    assert own.cfg.order == "image_first"
+    assert float(own.unmerge.weight.detach().abs().sum()) > 0  # trained: not the zero-initialised unmerger
     assert resolve_reasoner("auto", bb, order="prompt_first").cfg.order == "prompt_first"
     with pytest.raises(EdgevrError, match="gated MLP"):
         resolve_reasoner("auto", bb, no_mlp=True)
