@@ -15,6 +15,16 @@ from edgevr.reasoner import resolve_reasoner
 from edgevr.runtime import Engine
 
 
+def _first_logits_error(bb) -> float:
+    """Relative error of the loop's first logits on bb against fp32 tiny-qwen2.5-vl (same reasoner, image, prompt)."""
+    ref_bb = load_backbone("tiny-qwen2.5-vl")
+    img = random_image(0)
+    got, ref = (Engine(b, resolve_reasoner("random:0", b), keep_logits=True).answer(img, "Where to?",
+                                                                                   max_new_tokens=3)
+                for b in (bb, ref_bb))
+    return float((got.logits[0] - ref.logits[0]).norm() / ref.logits[0].norm())
+
+
 @pytest.mark.parametrize("quant", ["bnb-int8", "bnb-nf4"])
 def test_bnb_quantises_the_language_model_and_the_loop_runs(quant):
     import bitsandbytes as bnb
@@ -26,12 +36,7 @@ def test_bnb_quantises_the_language_model_and_the_loop_runs(quant):
     assert type(bb.model.lm_head) is torch.nn.Linear
     assert not any(isinstance(m, kind) for m in bb.model.model.visual.modules())
     assert bb.model.edgevr_quant == dict(method=quant, layers=14)
-    ref_bb = load_backbone("tiny-qwen2.5-vl")
-    img = random_image(0)
-    got = Engine(bb, resolve_reasoner("random:0", bb), keep_logits=True).answer(img, "Where to?", max_new_tokens=3)
-    ref = Engine(ref_bb, resolve_reasoner("random:0", ref_bb), keep_logits=True).answer(img, "Where to?",
-                                                                                         max_new_tokens=3)
-    rel = float((got.logits[0] - ref.logits[0]).norm() / ref.logits[0].norm())
+    rel = _first_logits_error(bb)
     assert 1e-6 < rel < (0.05 if quant == "bnb-int8" else 0.4)
 
 
@@ -58,12 +63,7 @@ def test_torch_int8_quantises_the_language_model_and_the_loop_runs():
     assert type(bb.model.lm_head) is torch.nn.Linear
     assert not any(isinstance(m, DynamicQuantizedLinear) for m in bb.model.model.visual.modules())
     assert bb.model.edgevr_quant == dict(method="torch-int8", layers=14)
-    ref_bb = load_backbone("tiny-qwen2.5-vl")
-    img = random_image(0)
-    got = Engine(bb, resolve_reasoner("random:0", bb), keep_logits=True).answer(img, "Where to?", max_new_tokens=3)
-    ref = Engine(ref_bb, resolve_reasoner("random:0", ref_bb), keep_logits=True).answer(img, "Where to?",
-                                                                                         max_new_tokens=3)
-    rel = float((got.logits[0] - ref.logits[0]).norm() / ref.logits[0].norm())
+    rel = _first_logits_error(bb)
     assert 1e-6 < rel < 0.05
 
 
