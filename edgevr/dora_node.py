@@ -26,7 +26,8 @@ import time
 import numpy as np
 from PIL import Image
 
-from edgevr.constants import DEFAULT_MODEL
+from edgevr.cliargs import NONNEG, SEED, TOKENS, UNIT, Range
+from edgevr.constants import ABLATIONS, BACKENDS, DEFAULT_MODEL, DTYPES, MODES, ORDERS, TORCH_QUANTS
 from edgevr.errors import EdgevrError
 
 RAW = ("bgr8", "rgb8")
@@ -42,24 +43,26 @@ def _env(name: str, default=None, *aliases):
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
+    """Each flag defaults to $EDGEVR_<FLAG> (how a dataflow's `env:` configures the node); numbers from the
+    environment are range-checked like the flags (argparse runs a string default through the flag's type)."""
     p.add_argument("--model", default=_env("MODEL", DEFAULT_MODEL, "MODEL_NAME_OR_PATH"))
     p.add_argument("--reasoner", default=_env("REASONER", "auto"),
                    help="a trained reasoner directory, random:SEED, init, none, or auto (the shipped model's own)")
-    p.add_argument("--order", default=_env("ORDER", "image_first"), choices=["image_first", "prompt_first"])
-    p.add_argument("--ablation", default=_env("ABLATION"), choices=["duplicate_image", "no_original", "no_mlp"])
-    p.add_argument("--dtype", default=_env("DTYPE", "fp32"), choices=["fp32", "bf16"])
-    p.add_argument("--quant", default=_env("QUANT", "none"), choices=["none", "bnb-int8", "bnb-nf4"])
-    p.add_argument("--seed", type=int, default=int(_env("SEED", 0)))
-    p.add_argument("--backend", default=_env("BACKEND", "torch"), choices=["torch", "onnx"])
+    p.add_argument("--order", default=_env("ORDER", "image_first"), choices=ORDERS)
+    p.add_argument("--ablation", default=_env("ABLATION"), choices=ABLATIONS)
+    p.add_argument("--dtype", default=_env("DTYPE", "fp32"), choices=DTYPES)
+    p.add_argument("--quant", default=_env("QUANT", "none"), choices=TORCH_QUANTS)
+    p.add_argument("--seed", type=SEED, default=_env("SEED", "0"))
+    p.add_argument("--backend", default=_env("BACKEND", "torch"), choices=BACKENDS)
     p.add_argument("--artifact", default=_env("ARTIFACT"))
     p.add_argument("--device", default=_env("DEVICE", "cpu"))
-    p.add_argument("--mode", default=_env("MODE", "loop"), choices=["baseline", "naive", "loop", "adaptive"])
-    p.add_argument("--tau", type=float, default=float(_env("TAU", 0.9)))
-    p.add_argument("--max-new-tokens", type=int, default=int(_env("MAX_NEW_TOKENS", 32)))
+    p.add_argument("--mode", default=_env("MODE", "loop"), choices=MODES)
+    p.add_argument("--tau", type=UNIT, default=_env("TAU", "0.9"))
+    p.add_argument("--max-new-tokens", type=TOKENS, default=_env("MAX_NEW_TOKENS", "32"))
     p.add_argument("--question", default=_env("QUESTION", None, "DEFAULT_QUESTION"),
                    help="answer every new frame with this question when none is pending")
-    p.add_argument("--cache-mb", type=float, default=float(_env("CACHE_MB", 0)))
-    p.add_argument("--threads", type=int, default=int(_env("THREADS", 0)))
+    p.add_argument("--cache-mb", type=NONNEG, default=_env("CACHE_MB", "0"))
+    p.add_argument("--threads", type=Range(int, 0, 4096), default=_env("THREADS", "0"))
     p.add_argument("--output", default=_env("OUTPUT", "text"), help="the output id answers go to")
 
 

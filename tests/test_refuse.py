@@ -688,3 +688,15 @@ def test_mixed_image_sizes_in_one_prompt_are_taken_by_every_backbone(tmp_path, c
     code, out, err = cli(capsys, "run", "--model", name, "--prompt", "Q?", "--max-new-tokens", "2", "--json",
                          "--image", str(paths[0]), "--image", str(paths[1]))
     assert code == 0 and json.loads(out)["images"] == 2, err
+
+
+@pytest.mark.parametrize("env, value, needle", [
+    ("EDGEVR_SEED", "abc", "argument --seed: must be an integer in [0, 4294967295], got 'abc'"),
+    ("EDGEVR_TAU", "nan", "argument --tau: must be a finite number in [0, 1], got nan"),
+    ("EDGEVR_MAX_NEW_TOKENS", "0", "argument --max-new-tokens: must be an integer in [1,"),
+    ("EDGEVR_CACHE_MB", "-1", "argument --cache-mb: must be a finite number >= 0"),
+])
+def test_dora_node_settings_from_the_environment_are_range_checked(monkeypatch, capsys, env, value, needle):
+    monkeypatch.setenv(env, value)
+    code, _, err = cli(capsys, "dora-node")
+    one_line_error(code, err, needle)
