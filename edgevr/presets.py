@@ -109,10 +109,14 @@ def shipped_dir(name: str) -> Path:
     return d
 
 
-def shipped_reasoner(name: str, order: str) -> Path | None:
-    """The trained reasoner shipped with a model for `order` (reasoner/ is image_first), or None."""
+def shipped_reasoner(name: str, order: str, no_mlp: bool = False) -> Path | None:
+    """The trained reasoner shipped with a model for `order` (reasoner/ is image_first; reasoner-no_mlp/ the
+    no-MLP ablation's, image_first), or None."""
     d = shipped_dir(name)
-    r = d / "reasoner" if order == "image_first" else d / f"reasoner-{order}"
+    if no_mlp:
+        r = d / "reasoner-no_mlp" if order == "image_first" else d / f"reasoner-no_mlp-{order}"
+    else:
+        r = d / "reasoner" if order == "image_first" else d / f"reasoner-{order}"
     return r if (r / "reasoner.json").is_file() else None
 
 

@@ -242,9 +242,10 @@ def resolve_reasoner(spec: str | None, bb, no_mlp: bool | None = None,
         from edgevr.presets import PRESETS, SHIPPED, shipped_reasoner
 
         if bb.name in SHIPPED:
-            shipped = shipped_reasoner(bb.name, order or "image_first")
+            shipped = shipped_reasoner(bb.name, order or "image_first", no_mlp=bool(no_mlp))
             if shipped is None:
-                raise EdgevrError(f"model {bb.name} ships no trained reasoner for order {order}; pass --reasoner DIR, "
+                raise EdgevrError(f"model {bb.name} ships no trained {'no-MLP ' if no_mlp else ''}reasoner for order "
+                                  f"{order or 'image_first'}; pass --reasoner DIR, "
                                   f"or say --reasoner random:SEED, init or none explicitly")
             spec = str(shipped)
         elif bb.name not in PRESETS:

@@ -273,9 +273,18 @@ def _draw_plant(d: ImageDraw.ImageDraw, rng: random.Random, x: float, feet: floa
         d.ellipse([cx - r, cy - r, cx + r, cy + r], fill=_jitter(rng, (50, 120, 50), 25))
 
 
+def _person_box(p: Person, W: float, H: float) -> list[float]:
+    """Where a person (arms, lean and signal marks included) was drawn: [x0, y0, x1, y1] as fractions of the frame."""
+    back, front = 0.22 * p.height, (0.45 + 0.4 * p.lean) * p.height
+    x0, x1 = (p.x - back, p.x + front) if p.facing > 0 else (p.x - front, p.x + back)
+    return [round(max(0.0, x0 / W), 4), round(max(0.0, (p.feet - 1.22 * p.height) / H), 4),
+            round(min(1.0, x1 / W), 4), round(min(1.0, (p.feet + 0.03 * p.height) / H), 4)]
+
+
 def render_scene(rng: random.Random, label: str, side: str, size: tuple[int, int], hard: bool = False,
                  info: dict | None = None) -> Image.Image:
-    """The scene; `info`, when given, receives what was drawn (shirt colours, wall items, hard-mode extras)."""
+    """The scene; `info`, when given, receives what was drawn (shirt colours, wall items, hard-mode extras, and
+    `boxes`: where the people and the robot are, as fractions of the frame)."""
     W0, H0 = size
     ss = 2
     W, H = W0 * ss, H0 * ss
@@ -338,7 +347,12 @@ def render_scene(rng: random.Random, label: str, side: str, size: tuple[int, int
         rr = 0.008 * H
         d.ellipse([sx + k * 0.025 * W - rr, sy - rr, sx + k * 0.025 * W + rr, sy + rr], fill=(90, 90, 90))
     if info is not None:
-        info.update(label=label, side=side, visitor_shirt=SHIRT_NAMES[SHIRTS.index(shirts[0])],
+        boxes = {"visitor": _person_box(a, W, H), "person": _person_box(b, W, H),
+                 "robot": [round((cx - 36 * H / 360) / W, 4), round((desk_top - 142 * H / 360) / H, 4),
+                           round((cx + 36 * H / 360) / W, 4), round(desk_top / H, 4)]}
+        if hard:
+            boxes["bystander"] = _person_box(c, W, H)
+        info.update(boxes=boxes, label=label, side=side, visitor_shirt=SHIRT_NAMES[SHIRTS.index(shirts[0])],
                     person_shirt=SHIRT_NAMES[SHIRTS.index(shirts[1])], wall=list(items),
                     robot_accent=ACCENT_NAMES[ACCENTS.index(accent)], **extra)
     img = img.reduce(ss)

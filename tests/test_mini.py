@@ -64,7 +64,19 @@ def test_recipe_tiny_budget_runs_resumes_and_learns(tmp_path, monkeypatch):
     shipped = out / "mini-social"
     training = json.loads((shipped / "TRAINING.json").read_text())
     assert training["seed"] == 0 and training["stage0"]["steps"] == 8 and training["data"]["train"]["scenes"] == 12
-    assert set(training["stage1"]) == {"image_first", "prompt_first"}
+    assert set(training["stage1"]) == {"image_first", "prompt_first", "no_mlp"}
+    vision = [json.loads(x) for x in (out / "stageV" / "metrics.jsonl").read_text().splitlines()]
+    assert [x["step"] for x in vision if "loss" in x] == list(range(1, 5)) and training["stageV"]["steps"] == 4
+    # stage 0 starts from stage V's tower and trains only its merger: the blocks are stage V's, byte for byte
+    from safetensors.torch import load_file
+
+    tower = load_file(str(out / "stageV" / "weights" / "vision.safetensors"))
+    model = load_file(str(shipped / "model.safetensors"))
+    block = next(k for k in tower if k.startswith("blocks.") and k.endswith("weight"))
+    merger = next(k for k in tower if k.startswith("merger.") and k.endswith("weight") and tower[k].dim() == 2)
+    full = next(k for k in model if k.endswith("visual." + block))
+    assert (model[full].float() == tower[block].half().float()).all()
+    assert not (model[full.replace(block, merger)].float() == tower[merger].half().float()).all()
     # the packaged directory is a checkpoint the strict loader accepts, with the reasoners edgevr train wrote
     from edgevr.backbones import load_backbone
     from edgevr.reasoner import resolve_reasoner
@@ -85,8 +97,13 @@ def test_recipe_tiny_budget_runs_resumes_and_learns(tmp_path, monkeypatch):
     assert own.cfg.order == "image_first"
     assert float(own.unmerge.weight.detach().abs().sum()) > 0  # trained: not the zero-initialised unmerger
     assert resolve_reasoner("auto", bb, order="prompt_first").cfg.order == "prompt_first"
+    # the no-MLP ablation's `auto` is the shipped reasoner trained without the MLP (edgevr train --no-mlp)
+    plain = resolve_reasoner("auto", bb, no_mlp=True)
+    assert plain.cfg.no_mlp and float(plain.unmerge.weight.detach().abs().sum()) > 0
     with pytest.raises(EdgevrError, match="gated MLP"):
-        resolve_reasoner("auto", bb, no_mlp=True)
+        resolve_reasoner(str(shipped / "reasoner"), bb, no_mlp=True)
+    with pytest.raises(EdgevrError, match="no-MLP reasoner for order prompt_first"):
+        resolve_reasoner("auto", bb, no_mlp=True, order="prompt_first")
     # the tokenizer is the recipe's own BPE with the Qwen special tokens and chat template
     tok = bb.tokenizer
     assert len(tok) <= r.BUDGETS["tiny"].vocab
@@ -113,3 +130,50 @@ def test_missing_shipped_model_is_one_line(monkeypatch, tmp_path):
     monkeypatch.setattr(presets, "MODELS_DIR", tmp_path)
     with pytest.raises(EdgevrError, match="not part of this install"):
         presets.load_checkpoint("mini-social")
+
+
+def test_vision_targets_name_who_covers_each_image_token():
+    """Stage V's per-token targets come from the boxes render_scene reports; the person asked about wins ties."""
+    from edgevr.synth import ACCENT_NAMES, SHIRT_NAMES, make_sample
+
+    r = recipe()
+    s = make_sample(3, 5, (320, 180), hard=True)
+    boxes = s.info["boxes"]
+    assert set(boxes) == {"visitor", "person", "robot", "bystander"}
+    assert all(0 <= b[0] < b[2] <= 1 and 0 <= b[1] < b[3] <= 1 for b in boxes.values())
+    assert (boxes["person"][0] > 0.5) == (s.side == "right")
+    t = r.token_targets(s.info, 5, 9)
+    who = [r.WHO[k] for k in t["who"].tolist()]
+    assert {"person", "visitor", "robot", "bystander", "none"} <= set(who)
+    for k, w in enumerate(who):
+        has_pose = int(t["pose"][k]) != -100
+        assert has_pose == (w in ("person", "visitor", "bystander")) == (int(t["shirt"][k]) != -100)
+        assert (int(t["accent"][k]) != -100) == (w == "robot")
+        if w == "person":
+            assert r.POSES[int(t["pose"][k])] == s.label
+            assert SHIRT_NAMES[int(t["shirt"][k])] == s.info["person_shirt"]
+        if w == "visitor":
+            assert r.POSES[int(t["pose"][k])] == "talking"
+        if w == "robot":
+            assert ACCENT_NAMES[int(t["accent"][k])] == s.info["robot_accent"]
+    # a token in the person's box column and rows is theirs; the top-left corner is the wall
+    x0, y0, x1, y1 = boxes["person"]
+    c, row = int((x0 + x1) / 2 * 9), int((y0 + 2 * y1) / 3 * 5)
+    assert who[row * 9 + c] == "person" and who[0] == "none"
+
+
+def test_no_mlp_flag_trains_the_unmerger_alone(tmp_path):
+    """edgevr train --no-mlp writes a reasoner the no_mlp ablation accepts; its MLP weights stay at their init."""
+    from edgevr.cli import main
+    from edgevr.reasoner import load_reasoner
+
+    out = tmp_path / "r"
+    assert main(["train", "--model", "tiny-qwen2.5-vl", "--data", "synthetic", "--synth-n", "10", "--synth-size",
+                 "64x36", "--steps", "2", "--batch-size", "2", "--lr", "1e-2", "--no-mlp", "--out", str(out),
+                 "--image-height", "0"]) == 0
+    r = load_reasoner(str(out / "reasoner"))
+    assert r.cfg.no_mlp and float(r.unmerge.weight.abs().sum()) > 0
+    import torch
+
+    z = torch.randn(3, r.cfg.llm_width)
+    assert torch.equal(r.tokens(z), z)  # no gated MLP between the LLM states and the unmerger

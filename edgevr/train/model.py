@@ -33,7 +33,8 @@ def build_model(cfg: TrainConfig, d: Dist) -> Trainable:
 
     bb = load_backbone(cfg.model, dtype=cfg.dtype, seed=cfg.model_seed)
     torch.manual_seed(cfg.seed)
-    reasoner = VisualReasoner.for_backbone(bb, dropout=cfg.reasoner_dropout, order=cfg.order)
+    reasoner = VisualReasoner.for_backbone(bb, dropout=cfg.reasoner_dropout, order=cfg.order,
+                                         no_mlp=cfg.no_mlp)
     if cfg.stage == 2:
         torch.manual_seed(cfg.seed + 1)
         bb.add_lora(rank=cfg.lora_rank, alpha=cfg.lora_alpha, dropout=cfg.lora_dropout)

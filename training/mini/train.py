@@ -69,6 +69,9 @@ class Budget:
     restarts0: tuple = ()  # stage 0 goes on after steps0 with these (steps, peak lr / lr0) cosine cycles
     feature_penalty: float = 1e-3  # x mean square of the image features (see stage0)
     image_only0: int = 0  # stage 0's first steps sample the free-text rows only (no MCQ: see stage0)
+    stepsV: int = 0  # stage V (the vision tower, per-token supervision on scenes rendered on the fly)
+    batchV: int = 32
+    lrV: float = 1e-3
 
     @property
     def total0(self) -> int:
@@ -93,9 +96,11 @@ def lr_factor(step: int, b: Budget) -> float:
 
 BUDGETS = {
     "full": Budget(scenes=2000, val_scenes=150, size=(320, 180), vocab=1024, steps0=900, batch0=16, lr0=5e-4,
-                   steps1=200, batch1=8, lr1=1e-3, stage1_rows=2400, save_every=100, val_rows=300, image_only0=300),
+                   steps1=200, batch1=8, lr1=1e-3, stage1_rows=2400, save_every=100, val_rows=300, image_only0=300,
+                   feature_penalty=0.0, stepsV=1000, batchV=32, lrV=1e-3),
     "tiny": Budget(scenes=6, val_scenes=2, size=(96, 54), vocab=320, steps0=8, batch0=4, lr0=3e-3, steps1=3,
-                   batch1=2, lr1=1e-3, stage1_rows=8, save_every=4, val_rows=4, tiny_model=True, image_only0=2),
+                   batch1=2, lr1=1e-3, stage1_rows=8, save_every=4, val_rows=4, tiny_model=True, image_only0=2,
+                   feature_penalty=0.0, stepsV=4, batchV=2),
 }
 
 
@@ -216,6 +221,157 @@ def make_tokenizer(data: Path, out: Path, vocab: int):
     return AutoTokenizer.from_pretrained(str(out), local_files_only=True)
 
 
+# --- stage V: the vision tower, supervised per image token --------------------------------------------------------
+POSES = ("wait", "interrupt", "calm_signal", "urgent_signal", "interact_while_waiting", "talking")
+WHO = ("none", "visitor", "person", "bystander", "robot")
+HEADS = {"who": len(WHO), "pose": len(POSES), "shirt": 10, "accent": 4}
+
+
+def token_targets(info: dict, gh: int, gw: int) -> dict:
+    """Per LLM image token (the gh x gw merged grid, raster order): who covers it (the largest share of its cell,
+    at least 20%, from render_scene's boxes), and that person's pose and shirt or the robot's light colour
+    (-100 where the question does not apply)."""
+    import torch
+
+    from edgevr.synth import ACCENT_NAMES, SHIRT_NAMES
+
+    n = gh * gw
+    t = {k: torch.full((n,), -100, dtype=torch.long) for k in ("pose", "shirt", "accent")}
+    t["who"] = torch.zeros(n, dtype=torch.long)
+    pose = {"visitor": "talking", "person": info["label"], "bystander": info.get("bystander")}
+    shirt = {"visitor": info["visitor_shirt"], "person": info["person_shirt"], "bystander": info.get("bystander_shirt")}
+    for k in range(n):
+        r, c = divmod(k, gw)
+        best, who = 0.2, None
+        for name in ("person", "bystander", "visitor", "robot"):
+            if name in info["boxes"]:
+                x0, y0, x1, y1 = info["boxes"][name]
+                cover = max(0.0, min(x1, (c + 1) / gw) - max(x0, c / gw)) * max(0.0, min(y1, (r + 1) / gh) - max(y0, r / gh))
+                if cover * gw * gh > best:
+                    best, who = cover * gw * gh, name
+        if who is None:
+            continue
+        t["who"][k] = WHO.index(who)
+        if who == "robot":
+            t["accent"][k] = ACCENT_NAMES.index(info["robot_accent"])
+        else:
+            t["pose"][k], t["shirt"][k] = POSES.index(pose[who]), SHIRT_NAMES.index(shirt[who])
+    return t
+
+
+def vision_batch(bb, seed: int, indices, size) -> tuple:
+    """Scenes rendered on the fly (default and hard alternate), preprocessed, with their token targets."""
+    import torch
+
+    from edgevr.synth import make_sample
+
+    images, targets = [], []
+    for i in indices:
+        s = make_sample(i, seed, size, hard=i % 2 == 1)
+        im = bb.preprocess(s.image)
+        images.append(im)
+        targets.append(token_targets(s.info, im.grid[1] // 2, im.grid[2] // 2))
+    return images, {k: torch.cat([t[k] for t in targets]) for k in HEADS}
+
+
+def vision_loss(bb, heads, images, targets) -> tuple:
+    import torch.nn.functional as F
+
+    feats = bb.encode(images)
+    loss, acc = 0.0, {}
+    for k, head in heads.items():
+        logits, y = head(feats), targets[k]
+        m = y != -100
+        if not bool(m.any()):  # e.g. no token is mostly robot in a tiny frame
+            acc[k] = None
+            continue
+        loss = loss + F.cross_entropy(logits[m], y[m])
+        acc[k] = round(float((logits.argmax(1)[m] == y[m]).float().mean()), 4)
+    return loss, acc
+
+
+def stage_vision(out: Path, tok, b: Budget, seed: int, resume: bool, progress: bool) -> dict:
+    """Trains the vision tower and merger alone, from random init, to say for every LLM image token who is there
+    (visitor, the person the questions ask about, a bystander, the robot) and that person's pose and shirt or the
+    robot's lights: linear heads on the merger's output, so what the LLM later reads is linearly there.
+    Why: learnt only through the LLM's answers, the tower learnt nothing in 900 steps (see stage0), and even
+    supervised by whole-image labels (behaviour, shirt, lights) it reached 0.36 behaviour accuracy after 400 steps
+    of 32 fresh scenes, where per-token targets reached 0.56 (its attention-pooled behaviour) after 300.
+    Scenes are rendered on the fly from synth seed TRAIN_SEED+SEED at indices past the stored rows, a new batch
+    each step; validation: 200 scenes of VAL_SEED+SEED. Writes OUT/vision.safetensors (the `visual.` weights)."""
+    import torch
+    from tqdm import tqdm
+
+    from edgevr.train.metrics import append_metrics, truncate_metrics
+
+    out.mkdir(parents=True, exist_ok=True)
+    bb = new_backbone(b, tok, seed)
+    visual = bb.model.model.visual
+    torch.manual_seed(seed)
+    width = int(bb.config.get_text_config().hidden_size)
+    heads = torch.nn.ModuleDict({k: torch.nn.Linear(width, n) for k, n in HEADS.items()})
+    both = torch.nn.ModuleDict({"visual": visual, "heads": heads})
+    params = list(both.parameters())
+    opt = torch.optim.AdamW(params, lr=b.lrV, weight_decay=0.01)
+    warm = max(1, b.stepsV // 30)
+    sched = torch.optim.lr_scheduler.LambdaLR(
+        opt, lambda k: (k + 1) / warm if k < warm else 0.5 * (1 + math.cos(math.pi * (k - warm) / max(1, b.stepsV - warm))))
+    ckpt, metrics = out / "checkpoint", out / "metrics.jsonl"
+    start = load_stage0(ckpt, both, opt, sched) if resume and (ckpt / "state.json").is_file() else 0
+    if start:
+        truncate_metrics(metrics, start)
+        log(f"stage V: resuming at step {start}")
+    else:
+        metrics.unlink(missing_ok=True)
+    first = b.scenes + 1000  # past the rows make_data stores
+    val = vision_batch(bb, VAL_SEED + seed, range(b.val_scenes, b.val_scenes + min(200, 4 * b.val_scenes + 4)),
+                       b.size)
+    bar = tqdm(total=b.stepsV, initial=start, desc="stage V (vision)", disable=not progress, dynamic_ncols=True)
+    t0, every = time.time(), max(1, b.stepsV // 10)
+
+    def validate(step):
+        visual.eval()
+        with torch.no_grad():
+            loss, acc = vision_loss(bb, heads, *val)
+        visual.train()
+        row = dict(step=step, val_loss=round(float(loss), 4), **{f"val_acc_{k}": v for k, v in acc.items()})
+        append_metrics(metrics, row)
+        return row
+
+    visual.train()
+    for step in range(start, b.stepsV):
+        images, targets = vision_batch(bb, TRAIN_SEED + seed, range(first + step * b.batchV, first + (step + 1) * b.batchV),
+                                       b.size)
+        loss, acc = vision_loss(bb, heads, images, targets)
+        loss.backward()
+        grad_norm = float(torch.nn.utils.clip_grad_norm_(params, 1.0))
+        lr = sched.get_last_lr()[0]
+        opt.step()
+        sched.step()
+        opt.zero_grad(set_to_none=True)
+        append_metrics(metrics, dict(step=step + 1, loss=round(float(loss.detach()), 4), lr=lr, grad_norm=grad_norm,
+                                     **{f"acc_{k}": v for k, v in acc.items()}, time_s=round(time.time() - t0, 2)))
+        bar.set_postfix(loss=f"{float(loss.detach()):.3f}", refresh=False)
+        bar.update(1)
+        if (step + 1) % every == 0 or step + 1 == b.stepsV:
+            row = validate(step + 1)
+            if not progress:
+                log(f"stage V: step {step + 1}/{b.stepsV} " + " ".join(f"{k} {v}" for k, v in row.items() if k != "step")
+                    + f" ({time.time() - t0:.0f} s)")
+        if (step + 1) % b.save_every == 0 or step + 1 == b.stepsV:
+            save_stage0(ckpt, both, opt, sched, step + 1)
+    bar.close()
+    from safetensors.torch import save_file
+
+    from edgevr.files import atomic_dir
+
+    with atomic_dir(out / "weights") as tmp:
+        save_file({k: v.contiguous() for k, v in visual.state_dict().items()}, str(tmp / "vision.safetensors"))
+    summary = dict(steps=b.stepsV, batch=b.batchV, wall_s=round(time.time() - t0, 1), **validate(b.stepsV))
+    (out / "summary.json").write_text(json.dumps(summary, indent=1) + "\n")
+    return summary
+
+
 # --- stage 0: the backbone from random init ------------------------------------------------------------------------
 def architecture(b: Budget):
     from edgevr.presets import PRESETS, SHIPPED
@@ -262,14 +418,14 @@ def stage0_examples(bb, data: Path):
     return tuple(Examples(bb, records, train_config(order=o), cache=64) for o in ("image_first", "prompt_first"))
 
 
-def save_stage0(path: Path, bb, opt, sched, step: int) -> None:
+def save_stage0(path: Path, module, opt, sched, step: int) -> None:
     from safetensors.torch import save_file
 
     from edgevr.files import atomic_dir, write_json
     from edgevr.train.checkpoint import optimizer_to_files, rng_state
 
     with atomic_dir(path) as tmp:
-        save_file({k: v.contiguous() for k, v in bb.model.state_dict().items()}, str(tmp / "model.safetensors"))
+        save_file({k: v.contiguous() for k, v in module.state_dict().items()}, str(tmp / "model.safetensors"))
         ot, om = optimizer_to_files(opt)
         save_file({k: v.contiguous() for k, v in ot.items()}, str(tmp / "optimizer.safetensors"))
         write_json(tmp / "optimizer.json", om)
@@ -279,12 +435,12 @@ def save_stage0(path: Path, bb, opt, sched, step: int) -> None:
         write_json(tmp / "state.json", {"step": step, "scheduler": sched.state_dict()})
 
 
-def load_stage0(path: Path, bb, opt, sched) -> int:
+def load_stage0(path: Path, module, opt, sched) -> int:
     from safetensors.torch import load_file
 
     from edgevr.train.checkpoint import optimizer_from_files, set_rng_state
 
-    bb.model.load_state_dict(load_file(str(path / "model.safetensors")))
+    module.load_state_dict(load_file(str(path / "model.safetensors")))
     opt.load_state_dict(optimizer_from_files(load_file(str(path / "optimizer.safetensors")),
                                              json.loads((path / "optimizer.json").read_text())))
     state = json.loads((path / "state.json").read_text())
@@ -293,9 +449,12 @@ def load_stage0(path: Path, bb, opt, sched) -> int:
     return int(state["step"])
 
 
-def stage0(out: Path, data: Path, tok, b: Budget, seed: int, resume: bool, stop_after: int, progress: bool) -> dict:
-    """Trains the whole backbone; returns its summary. Three of every four samples are image_first.
-    Trained jointly from scratch, the LLM first learns the text and pushes the image features to a large constant
+def stage0(out: Path, data: Path, tok, b: Budget, seed: int, resume: bool, stop_after: int, progress: bool,
+           vision: Path | None = None) -> dict:
+    """Trains the backbone; returns its summary. Three of every four samples are image_first. With `vision` (stage
+    V's weights) the tower starts from them and only its merger trains with the LLM (the patch embedding and
+    blocks stay as stage V left them).
+    History, without stage V: trained jointly from scratch, the LLM first learns the text and pushes the image features to a large constant
     (measured: feature norm 1.5 -> 420 in 800 steps, varying 0.5% between images, no behaviour learned), so the loss
     adds feature_penalty x the features' mean square, which keeps them near the token embeddings' scale; and even
     so (second attempt) the LLM learnt to ignore the image (loss with shuffled images equal to 1e-4 after 400 steps),
@@ -308,15 +467,22 @@ def stage0(out: Path, data: Path, tok, b: Budget, seed: int, resume: bool, stop_
 
     out.mkdir(parents=True, exist_ok=True)
     bb = new_backbone(b, tok, seed)
+    if vision is not None:
+        from safetensors.torch import load_file
+
+        visual = bb.model.model.visual
+        visual.load_state_dict(load_file(str(vision)))
+        for name, prm in visual.named_parameters():
+            prm.requires_grad_(name.startswith("merger."))
     bb.model.train()
-    params = list(bb.model.parameters())
+    params = [prm for prm in bb.model.parameters() if prm.requires_grad]
     first, second = stage0_examples(bb, data)
     n = len(first)
     n_mcq = len((data / "mcq_train.jsonl").read_text().splitlines())  # the MCQ rows come first, then the text rows
     opt = torch.optim.AdamW(params, lr=b.lr0, betas=(0.9, 0.95), weight_decay=0.01)
     sched = torch.optim.lr_scheduler.LambdaLR(opt, lambda step: lr_factor(step, b))
     ckpt, metrics = out / "checkpoint", out / "metrics.jsonl"
-    start = load_stage0(ckpt, bb, opt, sched) if resume and (ckpt / "state.json").is_file() else 0
+    start = load_stage0(ckpt, bb.model, opt, sched) if resume and (ckpt / "state.json").is_file() else 0
     if start:
         truncate_metrics(metrics, start)
         log(f"stage 0: resuming at step {start}")
@@ -356,7 +522,7 @@ def stage0(out: Path, data: Path, tok, b: Budget, seed: int, resume: bool, stop_
         if not progress and ((step + 1) % every == 0 or step + 1 == total):
             log(f"stage 0: step {step + 1}/{total} loss {row['loss']:.4f} lr {lr:.2e} ({row['time_s']:.0f} s)")
         if (step + 1) % b.save_every == 0 or step + 1 == total or step + 1 == stop_after:
-            save_stage0(ckpt, bb, opt, sched, step + 1)
+            save_stage0(ckpt, bb.model, opt, sched, step + 1)
         if (step + 1) % (2 * b.save_every) == 0 and step + 1 < total:
             acc = mcq_accuracy(bb, None, str(data / "mcq_val.jsonl"), b.val_rows // 3, 0, mode="baseline")
             feats.clear()
@@ -403,7 +569,7 @@ def save_checkpoint_dir(bb, path: Path) -> None:
 
 # --- stage 1: the reasoner, by `edgevr train` -------------------------------------------------------------------------
 def stage1(out: Path, data: Path, model_dir: Path, b: Budget, seed: int, order: str, steps: int, resume: bool,
-           progress: bool) -> dict:
+           progress: bool, no_mlp: bool = False) -> dict:
     from edgevr.train import train
 
     if (out / "summary.json").is_file() and (out / "reasoner" / "reasoner.json").is_file():
@@ -411,9 +577,9 @@ def stage1(out: Path, data: Path, model_dir: Path, b: Budget, seed: int, order: 
     rows, val = stage1_files(data, b)
     cfg = train_config(model=str(model_dir), data=str(rows), val_data=str(val), out=str(out), stage=1, lr=b.lr1,
                        steps=steps, batch_size=b.batch1,
-                       warmup=0.05, order=order, seed=seed, save_every=b.save_every, keep=1,
+                       warmup=0.05, order=order, no_mlp=no_mlp, seed=seed, save_every=b.save_every, keep=1,
                        resume=resume and (out / "checkpoints").is_dir(), progress=progress)
-    log(f"stage 1 ({order}): {steps} steps of the reasoner on {b.stage1_rows} MCQ rows")
+    log(f"stage 1 ({order}{', no MLP' if no_mlp else ''}): {steps} steps of the reasoner on {b.stage1_rows} MCQ rows")
     return train(cfg)
 
 
@@ -512,33 +678,44 @@ def main(argv=None) -> int:
         tok = make_tokenizer(out / "data", out / "tokenizer", b.vocab)
         walls["data_tokenizer_s"] = round(time.time() - t, 1)
         t = time.time()
+        sv_dir, vision = out / "stageV", None
+        if b.stepsV:
+            if (sv_dir / "summary.json").is_file() and (sv_dir / "weights" / "vision.safetensors").is_file():
+                sv = json.loads((sv_dir / "summary.json").read_text())
+            else:
+                sv = stage_vision(sv_dir, tok, b, args.seed, args.resume, progress)
+            vision = sv_dir / "weights" / "vision.safetensors"
+            walls["stageV_s"] = round(time.time() - t, 1)
+            log(f"stage V: {json.dumps(sv)}")
+            t = time.time()
         s0_dir = out / "stage0"
         if (s0_dir / "summary.json").is_file() and (s0_dir / "model" / "config.json").is_file():
             s0 = json.loads((s0_dir / "summary.json").read_text())
         else:
-            s0 = stage0(s0_dir, out / "data", tok, b, args.seed, args.resume, args.stop_after, progress)
+            s0 = stage0(s0_dir, out / "data", tok, b, args.seed, args.resume, args.stop_after, progress, vision)
             if not s0:
                 return 0
         walls["stage0_s"] = round(time.time() - t, 1)
         log(f"stage 0: {json.dumps(s0)}")
         model_dir, reasoners, s1 = s0_dir / "model", {}, {}
-        for order, sub, steps in (("image_first", "reasoner", b.steps1),
-                                  ("prompt_first", "reasoner-prompt_first", max(1, b.steps1 * 2 // 3))):
-            t = time.time()
-            run = out / ("stage1" if order == "image_first" else f"stage1-{order}")
-            summary = stage1(run, out / "data", model_dir, b, args.seed, order, steps, args.resume, progress)
+        for order, sub, steps, no_mlp in (("image_first", "reasoner", b.steps1, False),
+                                          ("prompt_first", "reasoner-prompt_first", max(1, b.steps1 * 2 // 3), False),
+                                          ("image_first", "reasoner-no_mlp", max(1, b.steps1 * 2 // 3), True)):
+            t, key = time.time(), sub.replace("reasoner-", "") if no_mlp else order
+            run = out / ("stage1" if sub == "reasoner" else f"stage1-{sub.replace('reasoner-', '')}")
+            summary = stage1(run, out / "data", model_dir, b, args.seed, order, steps, args.resume, progress, no_mlp)
             summary["val_loss_untrained_loop"] = untrained_val_loss(model_dir, stage1_files(out / "data", b)[1], b,
                                                                     order)
-            walls[f"stage1_{order}_s"] = round(time.time() - t, 1)
+            walls[f"stage1_{key}_s"] = round(time.time() - t, 1)
             reasoners[sub] = run / "reasoner"
-            s1[order] = {k: summary.get(k) for k in ("steps", "val_loss", "val_loss_untrained_loop", "global_batch")}
-            log(f"stage 1 ({order}): {json.dumps(s1[order])}")
+            s1[key] = {k: summary.get(k) for k in ("steps", "val_loss", "val_loss_untrained_loop", "global_batch")}
+            log(f"stage 1 ({key}): {json.dumps(s1[key])}")
         training = {"model": NAME, "recipe": "training/mini/train.py", "command": " ".join(
             ["python", "training/mini/train.py", *(argv if argv is not None else sys.argv[1:])]),
             **commit, "seed": args.seed, "budget": args.budget, "settings": asdict(b) | {"size": list(b.size)},
             "data": {"train_synth_seed": TRAIN_SEED + args.seed, "val_synth_seed": VAL_SEED + args.seed,
                      "test_synth_seed_reserved": TEST_SEED, **sizes},
-            "stage0": s0, "stage1": s1, "wall_s": walls | {"total_this_invocation_s": round(time.time() - t_start, 1)},
+            "stageV": sv if b.stepsV else None, "stage0": s0, "stage1": s1, "wall_s": walls | {"total_this_invocation_s": round(time.time() - t_start, 1)},
             "machine": machine()}
         dest = package(out, model_dir, reasoners, training)
         log(f"packaged {dest} ({size_mb(dest)} MB)")
