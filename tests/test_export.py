@@ -154,3 +154,37 @@ def test_large_graphs_use_one_external_data_file(tmp_path, monkeypatch):
     assert {"decoder.onnx.data", "vision.onnx.data"} <= names and not any(n.endswith(".scratch") for n in names)
     assert {"decoder.onnx.data", "vision.onnx.data"} <= set(m["sha256"])
     assert m["validation"]["passed"] and m["quantization"]["bytes"]["decoder"]["quantized_ops"] == 15
+
+
+def test_a_models_own_gate_runs_its_scene_fixtures_and_floor(tmp_path, capsys):
+    """gate.json beside a model's weights: the gate runs its synthetic-scene MCQ fixtures and its token-agreement
+    floor; an artifact below the floor is refused (exit 2, report kept)."""
+    from edgevr.presets import load_preset
+
+    model, tok, ip, _ = load_preset("tiny-qwen2.5-vl")
+    ck = tmp_path / "ck"
+    for x in (model, tok, ip):
+        x.save_pretrained(ck)
+    (ck / "gate.json").write_text(json.dumps({"fixtures": {"synth_seed": 700, "n": 2, "size": [96, 54]},
+                                              "int8": {"min_agreement": 1.01}}))
+    out = tmp_path / "art"
+    rc = main(["export", "--model", str(ck), "--reasoner", "random:0", "--out", str(out), "--quant", "int8",
+               "--fixture-tokens", "2"])
+    assert rc == 2 and "token agreement" in capsys.readouterr().err
+    rep = json.loads((out / "manifest.json").read_text())["validation"]
+    assert rep["thresholds"]["min_agreement"] == 1.01 and rep["fixtures"] == 2
+    assert [c["size"] for c in rep["cases"]] == [[96, 54], [96, 54]]
+
+
+def test_calibrated_floor_sits_below_the_artifacts_that_keep_answers():
+    from edgevr.export.gate import AGREEMENT_MARGIN, calibrated_floor
+
+    def row(q, agree, kept):
+        return {"quant": q, "gate": {"token_agreement": agree}, "answer_agreement_with_fp32": kept}
+
+    f = calibrated_floor({"a": row("int8", 0.97, 0.99), "b": row("int8", 0.9, 0.96), "c": row("int4", 0.8, 0.7),
+                          "d": row("int4", 0.85, 0.97), "e": row("none", 1.0, 1.0)})
+    assert f["int8"] == {"min_agreement": round(0.9 - AGREEMENT_MARGIN, 4), "separates": True}
+    assert f["int4"]["min_agreement"] == round(0.85 - AGREEMENT_MARGIN, 4) and f["int4"]["separates"] is False
+    none_kept = calibrated_floor({"c": row("int4", 0.8, 0.7)})
+    assert none_kept["int4"]["min_agreement"] > 0.8 and none_kept["int4"]["separates"]

@@ -2,8 +2,10 @@
 
 from __future__ import annotations
 
+import json
 import math
 from dataclasses import dataclass
+from pathlib import Path
 
 from edgevr.errors import EdgevrError
 
@@ -22,6 +24,32 @@ VISION_INT8_IMAGE_REL = 0.05
 # variant whose fixture token agreement stayed 1.0 (QInt8 weights saturate without VNNI: agreement 0.75).
 CPU_INT8_DEFAULT = dict(int8_method="dynamic", int8_weight_type="u8", vision_quant="int8", accuracy_level=4)
 FIXTURES = [((120, 90), "What is in front of the robot?"), ((90, 140), "Is it safe to walk to the left?")]
+# A trained model's own gate (gate.json beside its weights, written by benchmarks/bench_mini_quant.py --write-gate):
+# fixtures drawn from its task (synthetic scenes with their MCQ, default and hard alternating) and token-agreement
+# floors calibrated on its answers. Random presets keep the noise FIXTURES and GATES.
+SCENE_FIXTURES = dict(synth_seed=700, n=8, size=[320, 180])
+
+
+def gate_file(model: str) -> Path | None:
+    """gate.json in a shipped model's directory or a checkpoint directory; None for a random preset."""
+    from edgevr.presets import MODELS_DIR, PRESETS, SHIPPED
+
+    if model in PRESETS:
+        return None
+    return (MODELS_DIR / model if model in SHIPPED else Path(model)) / "gate.json"
+
+
+def model_gate(model: str) -> dict:
+    f = gate_file(model)
+    if f is None or not f.is_file():
+        return {}
+    try:
+        g = json.loads(f.read_text())
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as e:
+        raise EdgevrError(f"{f}: not a readable gate file ({e})") from None
+    if not isinstance(g, dict):
+        raise EdgevrError(f"{f}: expected a JSON object")
+    return g
 
 
 class GateFailed(EdgevrError):
@@ -78,6 +106,8 @@ class ExportConfig:
         g = dict(GATES[self.quant])
         if self.vision_quant == "int8":
             g["max_image_rel"] = VISION_INT8_IMAGE_REL
+        own = model_gate(self.model).get(self.quant, {})
+        g.update({k: float(v) for k, v in own.items() if k in g})
         for k in g:
             if getattr(self, k) is not None:
                 g[k] = getattr(self, k)

@@ -8,7 +8,10 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from edgevr.export.config import FIXTURES, ExportConfig
+from edgevr.export.config import FIXTURES, ExportConfig, model_gate
+
+ANSWERS_KEPT = 0.95  # a quantised artifact "keeps the answers" when >= this share of test answers equal fp32's
+AGREEMENT_MARGIN = 0.05  # the floor sits this far below the lowest fixture agreement of an artifact that keeps them
 
 
 def fixture_image(size, seed: int):
@@ -28,7 +31,38 @@ def _worst(*xs: float) -> float:
     return float(np.max(np.asarray(xs, dtype=np.float64)))
 
 
-def validate(bb, reasoner, root: Path, cfg: ExportConfig, fixtures=FIXTURES) -> dict:
+def fixture_cases(model: str) -> list:
+    """(image, prompt) pairs the gate runs: the model's own scene fixtures (gate.json), else the noise FIXTURES."""
+    spec = model_gate(model).get("fixtures")
+    if not spec:
+        return [(fixture_image(size, seed=i), prompt) for i, (size, prompt) in enumerate(FIXTURES)]
+    from edgevr.synth import format_mcq, make_sample
+
+    cases = []
+    for i in range(int(spec["n"])):
+        s = make_sample(i, int(spec["synth_seed"]), tuple(spec["size"]), hard=i % 2 == 1)
+        cases.append((s.image, format_mcq(s.question, s.options)))
+    return cases
+
+
+def calibrated_floor(rows: dict) -> dict:
+    """Token-agreement floors per quantisation from measured variants (rows: variant -> {quant, gate:
+    {token_agreement}, answer_agreement_with_fp32}): AGREEMENT_MARGIN below the lowest fixture agreement among the
+    variants that keep the test answers, or, where none does, just above the best measured (so all are refused).
+    `separates` says whether every variant that changes answers falls below the floor."""
+    out = {}
+    for q in ("int8", "int4"):
+        mine = [r for r in rows.values() if r["quant"] == q]
+        if not mine:
+            continue
+        good = [r["gate"]["token_agreement"] for r in mine if r["answer_agreement_with_fp32"] >= ANSWERS_KEPT]
+        bad = [r["gate"]["token_agreement"] for r in mine if r["answer_agreement_with_fp32"] < ANSWERS_KEPT]
+        floor = min(good) - AGREEMENT_MARGIN if good else min(1.0, max(bad) + 1e-3)
+        out[q] = {"min_agreement": round(max(0.0, floor), 4), "separates": all(b < floor for b in bad)}
+    return out
+
+
+def validate(bb, reasoner, root: Path, cfg: ExportConfig, fixtures=None) -> dict:
     """The artifact vs the torch loop (Engine, mode loop, keep_logits) on fixture images: the artifact decodes
     teacher-forced on torch's greedy tokens, so every step compares logits after the same prefix: max |dlogits|,
     max relative L2, top-1 agreement per step; exact_tokens compares the free-running greedy tokens; image
@@ -37,12 +71,13 @@ def validate(bb, reasoner, root: Path, cfg: ExportConfig, fixtures=FIXTURES) -> 
     from edgevr.driver import layout
     from edgevr.runtime import Engine
 
+    fixtures = fixture_cases(cfg.model) if fixtures is None else fixtures
     eng = Engine(bb, reasoner, order=cfg.order, ablation=cfg.ablation, keep_logits=True)
     dep = DeployEngine(root, device="cpu", keep_logits=True, check_hashes=False)
     rep = dict(fixtures=len(fixtures), tokens=cfg.fixture_tokens, max_dlogits=0.0, max_rel_dlogits=0.0,
                token_agreement=0.0, exact_tokens=True, image_embeds_rel=0.0, reencoded_rel=0.0, cases=[])
-    for i, (size, prompt) in enumerate(fixtures):
-        img = fixture_image(size, seed=i)
+    for img, prompt in fixtures:
+        size = img.size
         ref = eng.answer(img, prompt, mode="loop", max_new_tokens=cfg.fixture_tokens)
         free = dep.answer(img, prompt, mode="loop", max_new_tokens=cfg.fixture_tokens)
         got = dep.answer(img, prompt, mode="loop", force_tokens=ref.tokens)  # teacher-forced on torch's tokens
