@@ -65,8 +65,10 @@ def test_recipe_tiny_budget_runs_resumes_and_learns(tmp_path, monkeypatch):
     training = json.loads((shipped / "TRAINING.json").read_text())
     assert training["seed"] == 0 and training["stage0"]["steps"] == 8 and training["data"]["train"]["scenes"] == 12
     assert set(training["stage1"]) == {"image_first", "prompt_first", "no_mlp"}
-    vision = [json.loads(x) for x in (out / "stageV" / "metrics.jsonl").read_text().splitlines()]
-    assert [x["step"] for x in vision if "loss" in x] == list(range(1, 5)) and training["stageV"]["steps"] == 4
+    for phase, steps in (("V1", 4), ("V2", 2)):
+        vision = [json.loads(x) for x in (out / "stageV" / f"metrics-{phase}.jsonl").read_text().splitlines()]
+        assert [x["step"] for x in vision if "loss" in x] == list(range(1, steps + 1))
+    assert training["stageV"]["steps"] == 6 and "val_acc_scene_pose" in training["stageV"]["V2"]
     # stage 0 starts from stage V's tower and trains only its merger: the blocks are stage V's, byte for byte
     from safetensors.torch import load_file
 

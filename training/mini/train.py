@@ -11,12 +11,16 @@ Steps, each resumable (a finished step is skipped, an interrupted one continues 
              (200+SEED); the benchmarks' test split uses seed 900 (training never sees it); rows are the
              intention MCQ (mcq_*.jsonl) and free-text questions about the scene's own attributes (text_*.jsonl)
   tokenizer  OUT/tokenizer: byte-level BPE trained on the training text, the Qwen special tokens and chat template
-  stage 0    OUT/stage0: the whole backbone (vision tower, merger, LLM) from random init on the plain model's
-             sequences (edgevr.loop.two_pass_loss on baseline plans with train_encoder=True), both orders;
-             metrics.jsonl, checkpoints/; the result is saved fp16 as a checkpoint directory (OUT/stage0/model)
-  stage 1    OUT/stage1 (image_first) and OUT/stage1-prompt_first: the reasoner on the frozen fp16 backbone,
-             loaded through edgevr's checkpoint loader, trained by `edgevr train` (edgevr.train.train)
-  package    OUT/mini-social: the checkpoint + reasoner/ + reasoner-prompt_first/ + TRAINING.json
+  stage V    OUT/stageV: the vision tower and merger alone, supervised per image token from what render_scene
+             drew (V1: who is there, their pose, shirt, the robot's lights; V2: + the asked-about person's
+             behaviour and side at every token), on scenes rendered on the fly (see stage_vision)
+  stage 0    OUT/stage0: the LLM and the merger on stage V's tower (frozen blocks), on the plain model's sequences
+             (edgevr.loop.two_pass_loss on baseline plans), both orders; free-text rows first, then half MCQ;
+             metrics.jsonl, checkpoint/; the result is saved fp16 as a checkpoint directory (OUT/stage0/model)
+  stage 1    OUT/stage1 (image_first), OUT/stage1-prompt_first and OUT/stage1-no_mlp (the ablation's): the
+             reasoner on the frozen fp16 backbone, loaded through edgevr's checkpoint loader, trained by
+             `edgevr train` (edgevr.train.train)
+  package    OUT/mini-social: the checkpoint + reasoner/ + reasoner-prompt_first/ + reasoner-no_mlp/ + TRAINING.json
 """
 
 from __future__ import annotations
@@ -39,6 +43,7 @@ os.environ.setdefault("TOKENIZERS_PARALLELISM", "false")
 NAME = "mini-social"
 TEST_SEED = 900  # the benchmarks' held-out split (benchmarks/mini/): never generated here
 TRAIN_SEED, VAL_SEED = 100, 200  # + --seed
+MCQ_TOKENS = 24  # an MCQ answer is the caption and its letter (mcq_text): up to 21 tokens
 
 PHRASES = {
     "wait": "stands back and waits for their turn",
@@ -69,9 +74,11 @@ class Budget:
     restarts0: tuple = ()  # stage 0 goes on after steps0 with these (steps, peak lr / lr0) cosine cycles
     feature_penalty: float = 1e-3  # x mean square of the image features (see stage0)
     image_only0: int = 0  # stage 0's first steps sample the free-text rows only (no MCQ: see stage0)
-    stepsV: int = 0  # stage V (the vision tower, per-token supervision on scenes rendered on the fly)
+    stepsV: int = 0  # stage V1 (the vision tower, per-token supervision on scenes rendered on the fly)
     batchV: int = 32
     lrV: float = 1e-3
+    stepsV2: int = 0  # stage V2 (V1 + the scene's answer at every token)
+    lrV2: float = 5e-4
 
     @property
     def total0(self) -> int:
@@ -95,12 +102,12 @@ def lr_factor(step: int, b: Budget) -> float:
 
 
 BUDGETS = {
-    "full": Budget(scenes=2000, val_scenes=150, size=(320, 180), vocab=1024, steps0=900, batch0=16, lr0=5e-4,
-                   steps1=200, batch1=8, lr1=1e-3, stage1_rows=2400, save_every=100, val_rows=300, image_only0=300,
-                   feature_penalty=0.0, stepsV=1000, batchV=32, lrV=1e-3),
+    "full": Budget(scenes=2000, val_scenes=150, size=(320, 180), vocab=1024, steps0=1400, batch0=16, lr0=8e-4,
+                   steps1=200, batch1=8, lr1=1e-3, stage1_rows=2400, save_every=100, val_rows=300, image_only0=500,
+                   feature_penalty=0.0, stepsV=1000, batchV=32, lrV=1e-3, stepsV2=400),
     "tiny": Budget(scenes=6, val_scenes=2, size=(96, 54), vocab=320, steps0=8, batch0=4, lr0=3e-3, steps1=3,
                    batch1=2, lr1=1e-3, stage1_rows=8, save_every=4, val_rows=4, tiny_model=True, image_only0=2,
-                   feature_penalty=0.0, stepsV=4, batchV=2),
+                   feature_penalty=0.0, stepsV=4, batchV=2, stepsV2=2),
 }
 
 
@@ -123,11 +130,21 @@ def describe(info: dict) -> str:
 
 
 def text_rows(s, rel: str) -> list[dict]:
-    """Free-text questions about a scene, answered from what render_scene drew: a description, and two short
-    questions whose answers only the image can give (the vision tower's most direct signal)."""
+    """Free-text questions about a scene, answered from what render_scene drew: a description, short questions
+    whose answers only the image can give, and two yes/no checks of one MCQ caption against the image (a caption
+    of the true behaviour and one of another: the MCQ's per-option step, asked alone)."""
+    import random
+
+    from edgevr.synth import BEHAVIOURS, CAPTIONS
+
     q = DESCRIBE[int(s.id.rsplit("_", 1)[1]) % len(DESCRIBE)]
     phrase = PHRASES[s.label]
-    return [{"image": rel, "question": q, "answer": describe(s.info)},
+    rng = random.Random(f"edgevr-mini-yesno:{s.id}")
+    other = rng.choice([x for x in BEHAVIOURS if x != s.label])
+    checks = [{"image": rel, "question": f'Does this describe the person on the {s.side}: "'
+                                         f'{rng.choice(CAPTIONS[b]).format(side=s.side)}" Answer yes or no.',
+               "answer": "Yes." if b == s.label else "No."} for b in (s.label, other)]
+    return checks + [{"image": rel, "question": q, "answer": describe(s.info)},
             {"image": rel, "question": f"What is the person on the {s.side} doing?",
              "answer": phrase[0].upper() + phrase[1:] + "."},
             {"image": rel, "question": f"What colour is the shirt of the person on the {s.side}?",
@@ -136,6 +153,16 @@ def text_rows(s, rel: str) -> list[dict]:
              "answer": s.info["robot_accent"].capitalize() + "."},
             {"image": rel, "question": "What is on the wall?",
              "answer": f"A {s.info['wall'][0]} and a {s.info['wall'][1]}."}]
+
+
+def mcq_text(row: dict) -> dict:
+    """An MCQ row as the recipe trains it: the matching option's caption first, then its letter, "... (B)" (taught
+    letter-first, "B) caption", the model learnt what the person does but stayed at chance on the MCQ: the letter
+    has to be chosen before anything is compared). edgevr.answers.parse_choice reads the letter, or the caption."""
+    from edgevr.synth import format_mcq
+
+    return {"image": row["image"], "question": format_mcq(row["question"], row["options"]),
+            "answer": f"{row['options'][row['answer']]} ({chr(65 + row['answer'])})"}
 
 
 def write_rows(path: Path, rows: list[dict]) -> None:
@@ -165,13 +192,14 @@ def write_split(out: Path, name: str, seed: int, n: int, size, variants: int = 0
                                          "answer_text": options[answer], "hard": hard})
             text += text_rows(s, rel)
     write_rows(out / f"mcq_{name}.jsonl", mcq)
+    write_rows(out / f"mcqtext_{name}.jsonl", [mcq_text(r) for r in mcq])
     write_rows(out / f"text_{name}.jsonl", text)
     return {"scenes": 2 * n, "mcq_rows": len(mcq), "text_rows": len(text), "synth_seed": seed}
 
 
 def make_data(out: Path, b: Budget, seed: int) -> dict:
     done = out / "done.json"
-    want = {"scenes": b.scenes, "val_scenes": b.val_scenes, "size": list(b.size), "seed": seed, "rows": 3}
+    want = {"scenes": b.scenes, "val_scenes": b.val_scenes, "size": list(b.size), "seed": seed, "rows": 5}
     if done.is_file() and json.loads(done.read_text()).get("want") == want:
         return json.loads(done.read_text())["sizes"]
     log(f"data: rendering {2 * (b.scenes + b.val_scenes)} scenes into {out}")
@@ -225,6 +253,7 @@ def make_tokenizer(data: Path, out: Path, vocab: int):
 POSES = ("wait", "interrupt", "calm_signal", "urgent_signal", "interact_while_waiting", "talking")
 WHO = ("none", "visitor", "person", "bystander", "robot")
 HEADS = {"who": len(WHO), "pose": len(POSES), "shirt": 10, "accent": 4}
+SCENE_HEADS = {"scene_pose": len(POSES), "scene_side": 2}  # stage V2: at every token
 
 
 def token_targets(info: dict, gh: int, gw: int) -> dict:
@@ -238,6 +267,8 @@ def token_targets(info: dict, gh: int, gw: int) -> dict:
     n = gh * gw
     t = {k: torch.full((n,), -100, dtype=torch.long) for k in ("pose", "shirt", "accent")}
     t["who"] = torch.zeros(n, dtype=torch.long)
+    t["scene_pose"] = torch.full((n,), POSES.index(info["label"]), dtype=torch.long)
+    t["scene_side"] = torch.full((n,), 0 if info["side"] == "left" else 1, dtype=torch.long)
     pose = {"visitor": "talking", "person": info["label"], "bystander": info.get("bystander")}
     shirt = {"visitor": info["visitor_shirt"], "person": info["person_shirt"], "bystander": info.get("bystander_shirt")}
     for k in range(n):
@@ -271,7 +302,7 @@ def vision_batch(bb, seed: int, indices, size) -> tuple:
         im = bb.preprocess(s.image)
         images.append(im)
         targets.append(token_targets(s.info, im.grid[1] // 2, im.grid[2] // 2))
-    return images, {k: torch.cat([t[k] for t in targets]) for k in HEADS}
+    return images, {k: torch.cat([t[k] for t in targets]) for k in targets[0]}
 
 
 def vision_loss(bb, heads, images, targets) -> tuple:
@@ -291,18 +322,19 @@ def vision_loss(bb, heads, images, targets) -> tuple:
 
 
 def stage_vision(out: Path, tok, b: Budget, seed: int, resume: bool, progress: bool) -> dict:
-    """Trains the vision tower and merger alone, from random init, to say for every LLM image token who is there
-    (visitor, the person the questions ask about, a bystander, the robot) and that person's pose and shirt or the
-    robot's lights: linear heads on the merger's output, so what the LLM later reads is linearly there.
-    Why: learnt only through the LLM's answers, the tower learnt nothing in 900 steps (see stage0), and even
-    supervised by whole-image labels (behaviour, shirt, lights) it reached 0.36 behaviour accuracy after 400 steps
-    of 32 fresh scenes, where per-token targets reached 0.56 (its attention-pooled behaviour) after 300.
+    """Trains the vision tower and merger alone, from random init, in two phases; linear heads on the merger's
+    output, so what the LLM later reads is linearly there.
+      V1 (stepsV): for every LLM image token, who is there (visitor, the person the questions ask about, a
+          bystander, the robot) and that person's pose and shirt or the robot's lights.
+      V2 (stepsV2): V1's heads plus, at every token, the asked-about person's behaviour and side (the full-attention
+          block carries them to all tokens), so the LLM can read the answer from any image token.
+    Why: learnt only through the LLM's answers, the tower learnt nothing in 900 steps (see stage0); supervised by
+    whole-image labels it reached 0.36 behaviour accuracy after 400 steps of 32 fresh scenes, per-token targets
+    0.56 after 300; after V1 alone the LLM answered what the person is doing right on 0.40 of validation scenes
+    while V1's own per-token heads were right on 0.72 (shirt and lights: 1.0), and MCQ accuracy stayed at chance.
     Scenes are rendered on the fly from synth seed TRAIN_SEED+SEED at indices past the stored rows, a new batch
-    each step; validation: 200 scenes of VAL_SEED+SEED. Writes OUT/vision.safetensors (the `visual.` weights)."""
+    each step; validation: scenes of VAL_SEED+SEED past the stored ones. Writes OUT/weights/vision.safetensors."""
     import torch
-    from tqdm import tqdm
-
-    from edgevr.train.metrics import append_metrics, truncate_metrics
 
     out.mkdir(parents=True, exist_ok=True)
     bb = new_backbone(b, tok, seed)
@@ -310,24 +342,60 @@ def stage_vision(out: Path, tok, b: Budget, seed: int, resume: bool, progress: b
     torch.manual_seed(seed)
     width = int(bb.config.get_text_config().hidden_size)
     heads = torch.nn.ModuleDict({k: torch.nn.Linear(width, n) for k, n in HEADS.items()})
+    val = vision_batch(bb, VAL_SEED + seed, range(b.val_scenes, b.val_scenes + min(200, 4 * b.val_scenes + 4)),
+                       b.size)
+    summary = {}
+    for phase, steps, lr, first in (("V1", b.stepsV, b.lrV, b.scenes + 1000),
+                                    ("V2", b.stepsV2, b.lrV2, b.scenes + 1000 + b.stepsV * b.batchV)):
+        if not steps:
+            continue
+        if phase == "V2":
+            torch.manual_seed(seed + 2)
+            heads.update({k: torch.nn.Linear(width, n) for k, n in SCENE_HEADS.items()})
+        done = out / f"{phase}.json"
+        if done.is_file():
+            from safetensors.torch import load_file
+
+            summary[phase] = json.loads(done.read_text())
+            both = torch.nn.ModuleDict({"visual": visual, "heads": heads})
+            both.load_state_dict(load_file(str(out / f"checkpoint-{phase}" / "model.safetensors")))
+            continue
+        summary[phase] = vision_phase(out, phase, bb, heads, val, b, seed, steps, lr, first, resume, progress)
+        done.write_text(json.dumps(summary[phase], indent=1) + "\n")
+    from safetensors.torch import save_file
+
+    from edgevr.files import atomic_dir
+
+    with atomic_dir(out / "weights") as tmp:
+        save_file({k: v.contiguous() for k, v in visual.state_dict().items()}, str(tmp / "vision.safetensors"))
+    summary = dict(steps=b.stepsV + b.stepsV2, batch=b.batchV, **summary)
+    (out / "summary.json").write_text(json.dumps(summary, indent=1) + "\n")
+    return summary
+
+
+def vision_phase(out: Path, phase: str, bb, heads, val, b: Budget, seed: int, steps: int, lr: float, first: int,
+                 resume: bool, progress: bool) -> dict:
+    import torch
+    from tqdm import tqdm
+
+    from edgevr.train.metrics import append_metrics, truncate_metrics
+
+    visual = bb.model.model.visual
     both = torch.nn.ModuleDict({"visual": visual, "heads": heads})
     params = list(both.parameters())
-    opt = torch.optim.AdamW(params, lr=b.lrV, weight_decay=0.01)
-    warm = max(1, b.stepsV // 30)
+    opt = torch.optim.AdamW(params, lr=lr, weight_decay=0.01)
+    warm = max(1, steps // 30)
     sched = torch.optim.lr_scheduler.LambdaLR(
-        opt, lambda k: (k + 1) / warm if k < warm else 0.5 * (1 + math.cos(math.pi * (k - warm) / max(1, b.stepsV - warm))))
-    ckpt, metrics = out / "checkpoint", out / "metrics.jsonl"
+        opt, lambda k: (k + 1) / warm if k < warm else 0.5 * (1 + math.cos(math.pi * (k - warm) / max(1, steps - warm))))
+    ckpt, metrics = out / f"checkpoint-{phase}", out / f"metrics-{phase}.jsonl"
     start = load_stage0(ckpt, both, opt, sched) if resume and (ckpt / "state.json").is_file() else 0
     if start:
         truncate_metrics(metrics, start)
-        log(f"stage V: resuming at step {start}")
+        log(f"stage {phase}: resuming at step {start}")
     else:
         metrics.unlink(missing_ok=True)
-    first = b.scenes + 1000  # past the rows make_data stores
-    val = vision_batch(bb, VAL_SEED + seed, range(b.val_scenes, b.val_scenes + min(200, 4 * b.val_scenes + 4)),
-                       b.size)
-    bar = tqdm(total=b.stepsV, initial=start, desc="stage V (vision)", disable=not progress, dynamic_ncols=True)
-    t0, every = time.time(), max(1, b.stepsV // 10)
+    bar = tqdm(total=steps, initial=start, desc=f"stage {phase} (vision)", disable=not progress, dynamic_ncols=True)
+    t0, every = time.time(), max(1, steps // 10)
 
     def validate(step):
         visual.eval()
@@ -339,37 +407,31 @@ def stage_vision(out: Path, tok, b: Budget, seed: int, resume: bool, progress: b
         return row
 
     visual.train()
-    for step in range(start, b.stepsV):
-        images, targets = vision_batch(bb, TRAIN_SEED + seed, range(first + step * b.batchV, first + (step + 1) * b.batchV),
-                                       b.size)
+    row = {}
+    for step in range(start, steps):
+        images, targets = vision_batch(bb, TRAIN_SEED + seed, range(first + step * b.batchV,
+                                                                   first + (step + 1) * b.batchV), b.size)
         loss, acc = vision_loss(bb, heads, images, targets)
         loss.backward()
         grad_norm = float(torch.nn.utils.clip_grad_norm_(params, 1.0))
-        lr = sched.get_last_lr()[0]
+        cur = sched.get_last_lr()[0]
         opt.step()
         sched.step()
         opt.zero_grad(set_to_none=True)
-        append_metrics(metrics, dict(step=step + 1, loss=round(float(loss.detach()), 4), lr=lr, grad_norm=grad_norm,
+        append_metrics(metrics, dict(step=step + 1, loss=round(float(loss.detach()), 4), lr=cur, grad_norm=grad_norm,
                                      **{f"acc_{k}": v for k, v in acc.items()}, time_s=round(time.time() - t0, 2)))
         bar.set_postfix(loss=f"{float(loss.detach()):.3f}", refresh=False)
         bar.update(1)
-        if (step + 1) % every == 0 or step + 1 == b.stepsV:
+        if (step + 1) % every == 0 or step + 1 == steps:
             row = validate(step + 1)
             if not progress:
-                log(f"stage V: step {step + 1}/{b.stepsV} " + " ".join(f"{k} {v}" for k, v in row.items() if k != "step")
+                log(f"stage {phase}: step {step + 1}/{steps} " + " ".join(f"{k} {v}" for k, v in row.items()
+                                                                           if k != "step")
                     + f" ({time.time() - t0:.0f} s)")
-        if (step + 1) % b.save_every == 0 or step + 1 == b.stepsV:
+        if (step + 1) % b.save_every == 0 or step + 1 == steps:
             save_stage0(ckpt, both, opt, sched, step + 1)
     bar.close()
-    from safetensors.torch import save_file
-
-    from edgevr.files import atomic_dir
-
-    with atomic_dir(out / "weights") as tmp:
-        save_file({k: v.contiguous() for k, v in visual.state_dict().items()}, str(tmp / "vision.safetensors"))
-    summary = dict(steps=b.stepsV, batch=b.batchV, wall_s=round(time.time() - t0, 1), **validate(b.stepsV))
-    (out / "summary.json").write_text(json.dumps(summary, indent=1) + "\n")
-    return summary
+    return dict(steps=steps, lr=lr, wall_s=round(time.time() - t0, 1), **(row or validate(steps)))
 
 
 # --- stage 0: the backbone from random init ------------------------------------------------------------------------
@@ -414,7 +476,7 @@ def stage0_examples(bb, data: Path):
     from edgevr.datasets import read_train_files
     from edgevr.train import Examples
 
-    records = read_train_files([data / "mcq_train.jsonl", data / "text_train.jsonl"]).records
+    records = read_train_files([data / "mcqtext_train.jsonl", data / "text_train.jsonl"]).records
     return tuple(Examples(bb, records, train_config(order=o), cache=64) for o in ("image_first", "prompt_first"))
 
 
@@ -479,6 +541,10 @@ def stage0(out: Path, data: Path, tok, b: Budget, seed: int, resume: bool, stop_
     first, second = stage0_examples(bb, data)
     n = len(first)
     n_mcq = len((data / "mcq_train.jsonl").read_text().splitlines())  # the MCQ rows come first, then the text rows
+    # the first phase's rows: short answers only the image gives (a description's ~60 predictable tokens would
+    # outweigh the one token that decides "what is the person doing" in a per-token loss)
+    text = [json.loads(x) for x in (data / "text_train.jsonl").read_text().splitlines()]
+    short = [n_mcq + i for i, r in enumerate(text) if len(r["answer"]) <= 48 and "wall" not in r["question"]]
     opt = torch.optim.AdamW(params, lr=b.lr0, betas=(0.9, 0.95), weight_decay=0.01)
     sched = torch.optim.lr_scheduler.LambdaLR(opt, lambda step: lr_factor(step, b))
     ckpt, metrics = out / "checkpoint", out / "metrics.jsonl"
@@ -495,9 +561,14 @@ def stage0(out: Path, data: Path, tok, b: Budget, seed: int, resume: bool, stop_
     bar = tqdm(total=total, initial=start, desc="stage 0 (backbone)", disable=not progress, dynamic_ncols=True)
     t0, every, row = time.time(), max(1, total // 20), {}
     for step in range(start, total):
-        m, at = (n - n_mcq, n_mcq) if step < b.image_only0 else (n, 0)
-        batch = global_batch(step, 4 * m, b.batch0, seed)
-        parts = [(first, [at + k % m for k in batch if k < 3 * m]), (second, [at + k % m for k in batch if k >= 3 * m])]
+        # (rows, share of the batch): the short image questions alone, then half MCQ and half free text
+        pools = [(short, b.batch0)] if step < b.image_only0 else \
+            [(range(n_mcq), b.batch0 // 2), (range(n_mcq, n), b.batch0 - b.batch0 // 2)]
+        parts = [(first, []), (second, [])]
+        for p, (rows, size) in enumerate(pools):
+            m = len(rows)
+            for k in global_batch(step, 4 * m, size, seed + p):  # 3 of 4 image first
+                parts[k >= 3 * m][1].append(rows[k % m])
         tokens = sum(ex.n_tokens(i) for ex, idx in parts for i in idx)
         loss_sum = 0.0
         for ex, idx in parts:
@@ -524,7 +595,8 @@ def stage0(out: Path, data: Path, tok, b: Budget, seed: int, resume: bool, stop_
         if (step + 1) % b.save_every == 0 or step + 1 == total or step + 1 == stop_after:
             save_stage0(ckpt, bb.model, opt, sched, step + 1)
         if (step + 1) % (2 * b.save_every) == 0 and step + 1 < total:
-            acc = mcq_accuracy(bb, None, str(data / "mcq_val.jsonl"), b.val_rows // 3, 0, mode="baseline")
+            acc = mcq_accuracy(bb, None, str(data / "mcq_val.jsonl"), b.val_rows // 3, 0, mode="baseline",
+                               max_new_tokens=MCQ_TOKENS)
             feats.clear()
             append_metrics(metrics, dict(step=step + 1, val_mcq_acc_baseline=acc, val_rows=b.val_rows // 3))
             log(f"stage 0: step {step + 1}: validation MCQ accuracy {acc:.3f} ({b.val_rows // 3} rows)")
@@ -540,12 +612,12 @@ def stage0(out: Path, data: Path, tok, b: Budget, seed: int, resume: bool, stop_
     from edgevr.datasets import read_train_files
     from edgevr.train import Examples
 
-    val = read_train_files([data / "mcq_val.jsonl"]).records[:b.val_rows]
+    val = read_train_files([data / "mcqtext_val.jsonl"]).records[:b.val_rows]
     vex = Examples(bb, val, train_config(), cache=64)
     summary = dict(steps=total, wall_s=round(time.time() - t0, 1), final_loss=row.get("loss"),
                    val_loss_plain=eval_loss(bb, None, vex, batch_size=8, plain=True),
                    val_mcq_acc_baseline=mcq_accuracy(bb, None, str(data / "mcq_val.jsonl"), b.val_rows, 0,
-                                                     mode="baseline"))
+                                                     mode="baseline", max_new_tokens=MCQ_TOKENS))
     (out / "summary.json").write_text(json.dumps(summary, indent=1) + "\n")
     return summary
 
@@ -587,8 +659,8 @@ def stage1_files(data: Path, b: Budget) -> tuple[Path, Path]:
     """The reasoner's training rows (the first stage1_rows MCQ rows) and validation rows, beside their images."""
     files = []
     for name, n in (("train", b.stage1_rows), ("val", b.val_rows)):
-        f = data / f"mcq_{name}_head{n}.jsonl"
-        f.write_text("".join(r + "\n" for r in (data / f"mcq_{name}.jsonl").read_text().splitlines()[:n]))
+        f = data / f"mcqtext_{name}_head{n}.jsonl"
+        f.write_text("".join(r + "\n" for r in (data / f"mcqtext_{name}.jsonl").read_text().splitlines()[:n]))
         files.append(f)
     return files[0], files[1]
 
@@ -680,7 +752,8 @@ def main(argv=None) -> int:
         t = time.time()
         sv_dir, vision = out / "stageV", None
         if b.stepsV:
-            if (sv_dir / "summary.json").is_file() and (sv_dir / "weights" / "vision.safetensors").is_file():
+            if (sv_dir / "summary.json").is_file() and (sv_dir / "weights" / "vision.safetensors").is_file() and \
+                    json.loads((sv_dir / "summary.json").read_text()).get("steps") == b.stepsV + b.stepsV2:
                 sv = json.loads((sv_dir / "summary.json").read_text())
             else:
                 sv = stage_vision(sv_dir, tok, b, args.seed, args.resume, progress)
