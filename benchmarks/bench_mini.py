@@ -5,9 +5,9 @@
         --json benchmarks/results/mini_intentions_hard.json
 
   rows     `edgevr ablate` (edgevr.ablate.run_ablation) on the split: plain image/prompt first, duplicated image,
-           loop image/prompt first, removing the original (the no-MLP row needs a reasoner trained without the MLP,
-           which `edgevr train` cannot make yet: left out); accuracy with its Wilson interval, and each row's
-           difference from the plain model with a paired bootstrap interval
+           loop image/prompt first, removing the original, no MLP (the model's reasoner-no_mlp/, trained by
+           `edgevr train --no-mlp`); accuracy with its Wilson interval, and each row's difference from the plain
+           model with a paired bootstrap interval
   loss     held-out pass-2 loss (edgevr.train.eval_loss) of the loop with the trained reasoner vs the untrained
            one (zero unmerger: exactly the plain model seeing its image twice) and vs the plain model
   adaptive accuracy and mean FLOPs against tau, from the plain and loop rows' records (adaptive answers from pass 1
@@ -29,7 +29,20 @@ import numpy as np
 
 TEST_SEED = 900
 ROW_KEYS = ["plain-image_first", "plain-prompt_first", "duplicate_image", "loop-image_first", "loop-prompt_first",
-            "no_original"]
+            "no_original", "no_mlp"]
+
+
+def recipe():
+    """training/mini/train.py as a module (the answer format it teaches)."""
+    import importlib.util
+
+    if "mini_recipe" not in sys.modules:
+        spec = importlib.util.spec_from_file_location("mini_recipe", Path(__file__).resolve().parents[1] / "training"
+                                                      / "mini" / "train.py")
+        mod = importlib.util.module_from_spec(spec)
+        sys.modules["mini_recipe"] = mod
+        spec.loader.exec_module(mod)
+    return sys.modules["mini_recipe"]
 
 
 def wilson(k: int, n: int, z: float = 1.96) -> list[float]:
@@ -87,15 +100,45 @@ def flops_per_sample(bb, reasoner, test: Path, k: int, max_new_tokens: int) -> d
     return out
 
 
+QUESTIONS = {  # the short questions the recipe teaches: reply -> right or wrong, from what render_scene drew
+    "doing": ("What is the person on the {side} doing?", lambda s: recipe().PHRASES[s.label]),
+    "shirt": ("What colour is the shirt of the person on the {side}?", lambda s: s.info["person_shirt"]),
+    "lights": ("What colour are the robot's lights?", lambda s: s.info["robot_accent"]),
+}
+
+
+def short_questions(bb, n: int, hard: bool, size) -> dict:
+    """Accuracy of the plain model on the short image questions over the first n test scenes, and the same with
+    each scene's question asked of the next scene's image (a model that ignores the image scores the same)."""
+    from edgevr.runtime import Engine
+    from edgevr.synth import make_sample
+
+    eng = Engine(bb, None)
+    scenes = [make_sample(i, TEST_SEED, size, hard=hard) for i in range(n)]
+    out = {}
+    for key, (q, ref) in QUESTIONS.items():
+        own = other = 0
+        for i, s in enumerate(scenes):
+            prompt = q.format(side=s.side)
+            want = ref(s).lower()
+            own += eng.answer(s.image, prompt, mode="baseline", max_new_tokens=12).answer.lower().startswith(want)
+            other += eng.answer(scenes[(i + 1) % n].image, prompt, mode="baseline",
+                                max_new_tokens=12).answer.lower().startswith(want)
+        out[key] = {"n": n, "accuracy": round(own / n, 4), "ci": wilson(own, n),
+                    "accuracy_next_scenes_image": round(other / n, 4)}
+    return out
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--model", default="mini-social")
     ap.add_argument("--n", type=int, default=1000)
     ap.add_argument("--hard", action="store_true", help="the --hard split (default: the default split)")
     ap.add_argument("--size", default="320x180")
-    ap.add_argument("--max-new-tokens", type=int, default=8)
+    ap.add_argument("--max-new-tokens", type=int, default=16, help="an MCQ answer is a behaviour phrase and its letter (13 tokens at most)")
     ap.add_argument("--rows", default=",".join(ROW_KEYS))
     ap.add_argument("--loss-rows", type=int, default=1000, help="test rows for the held-out loss (0 = skip)")
+    ap.add_argument("--questions", type=int, default=300, help="test scenes for the short image questions (0 = skip)")
     ap.add_argument("--threads", type=int, default=1)
     ap.add_argument("--out", default="runs/mini-bench")
     ap.add_argument("--json", required=True)
@@ -136,8 +179,14 @@ def main(argv=None) -> int:
 
     bb = load_backbone(args.model)
     trained = resolve_reasoner("auto", bb, order="image_first")
+    if args.questions:
+        report["short_questions"] = short_questions(bb, args.questions, args.hard, (w, h))
     if args.loss_rows:
-        ex = Examples(bb, read_train_files([test]).records[:args.loss_rows], TrainConfig(image_height=0), cache=64)
+        taught = test.with_name("test_as_trained.jsonl")  # the answers as the recipe teaches them (mcq_text)
+        taught.write_text("".join(json.dumps(recipe().mcq_text(json.loads(x))) + "\n"
+                                  for x in test.read_text().splitlines()[:args.loss_rows]))
+        ex = Examples(bb, read_train_files([taught]).records, TrainConfig(image_height=0, max_answer_tokens=96),
+                      cache=64)
         report["heldout_pass2_loss"] = {
             "rows": len(ex), "trained_loop": eval_loss(bb, trained, ex, batch_size=8),
             "untrained_loop": eval_loss(bb, VisualReasoner.for_backbone(bb), ex, batch_size=8),
@@ -190,6 +239,12 @@ def markdown(r: dict) -> str:
                                                f"{x['vs_plain']['ci'][1]:+.3f}]"
         lines.append(f"| {x['name']} | {x['accuracy']:.3f} [{x['ci'][0]:.3f}, {x['ci'][1]:.3f}] | {vs} | "
                      f"{x['unparsed']} | {x['mean_latency_ms']} |")
+    if "short_questions" in r:
+        lines += ["", "| short question (plain model) | accuracy [95% CI] | asked of the next scene's image |",
+                  "|---|---|---|"]
+        for k, q in r["short_questions"].items():
+            lines.append(f"| {QUESTIONS[k][0].format(side='SIDE')} | {q['accuracy']:.3f} [{q['ci'][0]:.3f}, "
+                         f"{q['ci'][1]:.3f}] | {q['accuracy_next_scenes_image']:.3f} |")
     if "heldout_pass2_loss" in r:
         lo = r["heldout_pass2_loss"]
         lines += ["", f"Held-out answer loss ({lo['rows']} rows): trained loop {lo['trained_loop']:.4f}, untrained "

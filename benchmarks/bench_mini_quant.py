@@ -52,7 +52,7 @@ def main(argv=None) -> int:
     ap.add_argument("--n", type=int, default=1000)
     ap.add_argument("--hard", action="store_true")
     ap.add_argument("--size", default="320x180")
-    ap.add_argument("--max-new-tokens", type=int, default=8)
+    ap.add_argument("--max-new-tokens", type=int, default=16, help="an MCQ answer is a behaviour phrase and its letter (13 tokens at most)")
     ap.add_argument("--variants", default=",".join(k for k, _, _ in VARIANTS))
     ap.add_argument("--threads", type=int, default=1)
     ap.add_argument("--out", default="runs/mini-quant")

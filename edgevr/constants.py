@@ -6,9 +6,9 @@ the navigation step sizes belong to the simulator (edgevr.navsim.STEP_M, TURN_DE
 
 from edgevr.sequence import ABLATIONS, MODES, ORDERS
 
-# The model of run/eval/serve/Session/dora without --model: "mini-social" (edgevr.presets.SHIPPED) once a trained
-# model that passes issue 13's checks ships in edgevr/models/ (training/mini/README.md); the random preset until then.
-DEFAULT_MODEL = "tiny-qwen2.5-vl"
+# The model of run/eval/serve/Session/dora without --model: the trained model shipped in edgevr/models/
+# (edgevr.presets.SHIPPED, training/mini/README.md), with its own trained reasoner (--reasoner auto).
+DEFAULT_MODEL = "mini-social"
 DTYPES = ("fp32", "bf16")
 BACKENDS = ("torch", "onnx")
 # quantised LLM weights for the torch backend: bitsandbytes, or torch's dynamic int8 (CPU); see edgevr.quant

@@ -574,7 +574,7 @@ TRAIN = ["train", "--data", "synthetic", "--synth-n", "10", "--out", "{tmp}/t"]
 ARG_ROWS = [
     ("run tokens 0", RUN + ["--max-new-tokens", "0"], "argument --max-new-tokens: must be an integer in [1,"),
     ("run tokens -1", RUN + ["--max-new-tokens", "-1"], "got -1"),
-    ("run tokens past the context", RUN + ["--max-new-tokens", "5000"], "does not fit the model's context of 4096"),
+    ("run tokens past the context", RUN + ["--max-new-tokens", "5000"], "does not fit the model's context of 2048"),
     ("run tau 2", RUN + ["--tau", "2"], "argument --tau: must be a finite number in [0, 1], got 2.0"),
     ("run tau nan", RUN + ["--tau", "nan"], "argument --tau: must be a finite number in [0, 1], got nan"),
     ("run tau -inf", RUN + ["--tau=-inf"], "got -inf"),

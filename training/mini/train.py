@@ -43,7 +43,7 @@ os.environ.setdefault("TOKENIZERS_PARALLELISM", "false")
 NAME = "mini-social"
 TEST_SEED = 900  # the benchmarks' held-out split (benchmarks/mini/): never generated here
 TRAIN_SEED, VAL_SEED = 100, 200  # + --seed
-MCQ_TOKENS = 24  # an MCQ answer is the caption and its letter (mcq_text): up to 21 tokens
+MCQ_TOKENS = 16  # an MCQ answer is a behaviour phrase and its letter (mcq_text)
 
 PHRASES = {
     "wait": "stands back and waits for their turn",
@@ -103,7 +103,7 @@ def lr_factor(step: int, b: Budget) -> float:
 
 BUDGETS = {
     "full": Budget(scenes=2000, val_scenes=150, size=(320, 180), vocab=1024, steps0=1400, batch0=16, lr0=8e-4,
-                   steps1=200, batch1=8, lr1=1e-3, stage1_rows=2400, save_every=100, val_rows=300, image_only0=500,
+                   steps1=200, batch1=8, lr1=1e-3, stage1_rows=2400, save_every=100, val_rows=300, image_only0=500, restarts0=((600, 0.6),),
                    feature_penalty=0.0, stepsV=1000, batchV=32, lrV=1e-3, stepsV2=400),
     "tiny": Budget(scenes=6, val_scenes=2, size=(96, 54), vocab=320, steps0=8, batch0=4, lr0=3e-3, steps1=3,
                    batch1=2, lr1=1e-3, stage1_rows=8, save_every=4, val_rows=4, tiny_model=True, image_only0=2,
@@ -156,13 +156,26 @@ def text_rows(s, rel: str) -> list[dict]:
 
 
 def mcq_text(row: dict) -> dict:
-    """An MCQ row as the recipe trains it: the matching option's caption first, then its letter, "... (B)" (taught
-    letter-first, "B) caption", the model learnt what the person does but stayed at chance on the MCQ: the letter
-    has to be chosen before anything is compared). edgevr.answers.parse_choice reads the letter, or the caption."""
+    """An MCQ row as the recipe trains it: what the person does in the model's own words (PHRASES, what the
+    short image questions teach), then the matching option's letter: "waves both arms urgently at the robot (B)".
+    Taught letter-first ("B) caption") the model learnt what the person does but stayed at chance on the MCQ (the
+    letter is chosen before anything is compared); taught caption-first it wrote a caption of its own and always the
+    same letter after 300 steps. Here the letter only needs the phrase matched to an option's text.
+    edgevr.answers.parse_choice reads the letter."""
     from edgevr.synth import format_mcq
 
     return {"image": row["image"], "question": format_mcq(row["question"], row["options"]),
-            "answer": f"{row['options'][row['answer']]} ({chr(65 + row['answer'])})"}
+            "answer": f"{PHRASES[row['label']][0].upper()}{PHRASES[row['label']][1:]} ({chr(65 + row['answer'])})"}
+
+
+def match_row(row: dict) -> dict:
+    """The MCQ's letter step alone: the question says what the person does (PHRASES), the answer is the MCQ's
+    (mcq_text): only the phrase has to be matched to an option's caption. Taught after stage 0's main steps, when
+    the model still answered every MCQ with one letter (see stage0)."""
+    from edgevr.synth import format_mcq
+
+    q = f"Which option says that the person on the {row['side']} {PHRASES[row['label']]}?"
+    return {"image": row["image"], "question": format_mcq(q, row["options"]), "answer": mcq_text(row)["answer"]}
 
 
 def write_rows(path: Path, rows: list[dict]) -> None:
@@ -177,7 +190,7 @@ def write_split(out: Path, name: str, seed: int, n: int, size, variants: int = 0
     from edgevr.synth import QUESTIONS, build_mcq, make_sample
 
     (out / "images").mkdir(parents=True, exist_ok=True)
-    mcq, text = [], []
+    mcq, text, match = [], [], []
     for i in range(n):
         for hard in (False, True):
             s = make_sample(i, seed, size, hard=hard)
@@ -191,15 +204,17 @@ def write_split(out: Path, name: str, seed: int, n: int, size, variants: int = 0
                 mcq.append(s.row(rel) | {"question": rng.choice(QUESTIONS), "options": options, "answer": answer,
                                          "answer_text": options[answer], "hard": hard})
             text += text_rows(s, rel)
+            match.append(match_row(s.row(rel)))
     write_rows(out / f"mcq_{name}.jsonl", mcq)
     write_rows(out / f"mcqtext_{name}.jsonl", [mcq_text(r) for r in mcq])
+    write_rows(out / f"match_{name}.jsonl", match)
     write_rows(out / f"text_{name}.jsonl", text)
     return {"scenes": 2 * n, "mcq_rows": len(mcq), "text_rows": len(text), "synth_seed": seed}
 
 
 def make_data(out: Path, b: Budget, seed: int) -> dict:
     done = out / "done.json"
-    want = {"scenes": b.scenes, "val_scenes": b.val_scenes, "size": list(b.size), "seed": seed, "rows": 5}
+    want = {"scenes": b.scenes, "val_scenes": b.val_scenes, "size": list(b.size), "seed": seed, "rows": 7}
     if done.is_file() and json.loads(done.read_text()).get("want") == want:
         return json.loads(done.read_text())["sizes"]
     log(f"data: rendering {2 * (b.scenes + b.val_scenes)} scenes into {out}")
@@ -476,7 +491,8 @@ def stage0_examples(bb, data: Path):
     from edgevr.datasets import read_train_files
     from edgevr.train import Examples
 
-    records = read_train_files([data / "mcqtext_train.jsonl", data / "text_train.jsonl"]).records
+    records = read_train_files([data / "mcqtext_train.jsonl", data / "text_train.jsonl",
+                                data / "match_train.jsonl"]).records
     return tuple(Examples(bb, records, train_config(order=o), cache=64) for o in ("image_first", "prompt_first"))
 
 
@@ -545,6 +561,7 @@ def stage0(out: Path, data: Path, tok, b: Budget, seed: int, resume: bool, stop_
     # outweigh the one token that decides "what is the person doing" in a per-token loss)
     text = [json.loads(x) for x in (data / "text_train.jsonl").read_text().splitlines()]
     short = [n_mcq + i for i, r in enumerate(text) if len(r["answer"]) <= 48 and "wall" not in r["question"]]
+    n_text = n_mcq + len(text)  # then the letter-step rows (match_row), sampled only in the restarts
     opt = torch.optim.AdamW(params, lr=b.lr0, betas=(0.9, 0.95), weight_decay=0.01)
     sched = torch.optim.lr_scheduler.LambdaLR(opt, lambda step: lr_factor(step, b))
     ckpt, metrics = out / "checkpoint", out / "metrics.jsonl"
@@ -561,9 +578,14 @@ def stage0(out: Path, data: Path, tok, b: Budget, seed: int, resume: bool, stop_
     bar = tqdm(total=total, initial=start, desc="stage 0 (backbone)", disable=not progress, dynamic_ncols=True)
     t0, every, row = time.time(), max(1, total // 20), {}
     for step in range(start, total):
-        # (rows, share of the batch): the short image questions alone, then half MCQ and half free text
-        pools = [(short, b.batch0)] if step < b.image_only0 else \
-            [(range(n_mcq), b.batch0 // 2), (range(n_mcq, n), b.batch0 - b.batch0 // 2)]
+        # (rows, share of the batch): the short image questions alone, then 3/4 MCQ and 1/4 free text
+        if step < b.image_only0:
+            pools = [(short, b.batch0)]
+        elif step < b.steps0:
+            pools = [(range(n_mcq), 3 * b.batch0 // 4), (range(n_mcq, n_text), b.batch0 - 3 * b.batch0 // 4)]
+        else:
+            pools = [(range(n_mcq), 3 * b.batch0 // 8), (range(n_text, n), 3 * b.batch0 // 8),
+                     (range(n_mcq, n_text), b.batch0 - 6 * (b.batch0 // 8))]
         parts = [(first, []), (second, [])]
         for p, (rows, size) in enumerate(pools):
             m = len(rows)
