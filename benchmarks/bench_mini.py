@@ -79,6 +79,31 @@ def write_split(out: Path, n: int, hard: bool, size) -> Path:
     return test
 
 
+def split_parser(description: str, out: str) -> argparse.ArgumentParser:
+    """The flags every mini-social benchmark shares: model, the test split, decoding, threads, output."""
+    ap = argparse.ArgumentParser(description=description)
+    ap.add_argument("--model", default="mini-social")
+    ap.add_argument("--n", type=int, default=1000)
+    ap.add_argument("--hard", action="store_true", help="the --hard split (default: the default split)")
+    ap.add_argument("--size", default="320x180")
+    ap.add_argument("--max-new-tokens", type=int, default=16,
+                    help="an MCQ answer is a behaviour phrase and its letter (13 tokens at most)")
+    ap.add_argument("--threads", type=int, default=1)
+    ap.add_argument("--out", default=out)
+    ap.add_argument("--json", required=True)
+    return ap
+
+
+def open_split(args) -> tuple[Path, Path, tuple[int, int]]:
+    """Sets torch's threads; (OUT/default|hard, the split's test.jsonl, frame size), the split written once."""
+    import torch
+
+    torch.set_num_threads(args.threads)
+    w, h = (int(x) for x in args.size.split("x"))
+    out = Path(args.out) / ("hard" if args.hard else "default")
+    return out, write_split(out / "data", args.n, args.hard, (w, h)), (w, h)
+
+
 def records(run: Path) -> dict:
     rows = [json.loads(x) for x in (run / "records.jsonl").read_text().splitlines() if x.strip()]
     return {r["id"]: r for r in rows if not r.get("bad")}
@@ -130,21 +155,11 @@ def short_questions(bb, n: int, hard: bool, size) -> dict:
 
 
 def main(argv=None) -> int:
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--model", default="mini-social")
-    ap.add_argument("--n", type=int, default=1000)
-    ap.add_argument("--hard", action="store_true", help="the --hard split (default: the default split)")
-    ap.add_argument("--size", default="320x180")
-    ap.add_argument("--max-new-tokens", type=int, default=16, help="an MCQ answer is a behaviour phrase and its letter (13 tokens at most)")
+    ap = split_parser(__doc__.splitlines()[0], "runs/mini-bench")
     ap.add_argument("--rows", default=",".join(ROW_KEYS))
     ap.add_argument("--loss-rows", type=int, default=1000, help="test rows for the held-out loss (0 = skip)")
     ap.add_argument("--questions", type=int, default=300, help="test scenes for the short image questions (0 = skip)")
-    ap.add_argument("--threads", type=int, default=1)
-    ap.add_argument("--out", default="runs/mini-bench")
-    ap.add_argument("--json", required=True)
     args = ap.parse_args(argv)
-    import torch
-
     from edgevr.ablate import pick_rows, run_ablation
     from edgevr.backbones import load_backbone
     from edgevr.benchlib.env import machine_info
@@ -153,11 +168,8 @@ def main(argv=None) -> int:
     from edgevr.reasoner import VisualReasoner, resolve_reasoner
     from edgevr.train import Examples, TrainConfig, eval_loss
 
-    torch.set_num_threads(args.threads)
     t0 = time.time()
-    w, h = (int(x) for x in args.size.split("x"))
-    out = Path(args.out) / ("hard" if args.hard else "default")
-    test = write_split(out / "data", args.n, args.hard, (w, h))
+    out, test, (w, h) = open_split(args)
     cfg = EvalConfig(task="intentions", model=args.model, data=str(test), max_new_tokens=args.max_new_tokens,
                      out=str(out / "ablate"))
     _, table = run_ablation(cfg, pick_rows(args.rows), resume=True, progress=sys.stderr.isatty())

@@ -9,7 +9,6 @@ measured agreements calibrate the export gate's token-agreement floor of this mo
 
 from __future__ import annotations
 
-import argparse
 import json
 import sys
 import time
@@ -18,7 +17,7 @@ from pathlib import Path
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from bench_mini import paired_diff, records, wilson, write_split  # noqa: E402
+from bench_mini import open_split, paired_diff, records, split_parser, wilson  # noqa: E402
 
 VARIANTS = [  # (key, quant, vision_quant)
     ("fp32", "none", "none"),
@@ -47,30 +46,17 @@ def export(model: str, key: str, quant: str, vision: str, out: Path, calibrating
 
 
 def main(argv=None) -> int:
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--model", default="mini-social")
-    ap.add_argument("--n", type=int, default=1000)
-    ap.add_argument("--hard", action="store_true")
-    ap.add_argument("--size", default="320x180")
-    ap.add_argument("--max-new-tokens", type=int, default=16, help="an MCQ answer is a behaviour phrase and its letter (13 tokens at most)")
+    ap = split_parser(__doc__.splitlines()[0], "runs/mini-quant")
     ap.add_argument("--variants", default=",".join(k for k, _, _ in VARIANTS))
-    ap.add_argument("--threads", type=int, default=1)
-    ap.add_argument("--out", default="runs/mini-quant")
-    ap.add_argument("--json", required=True)
     ap.add_argument("--write-gate", action="store_true", help="write the calibrated floors into the model's gate.json")
     args = ap.parse_args(argv)
-    import torch
-
     from edgevr.benchlib.env import machine_info
     from edgevr.eval import EvalConfig, run_eval
     from edgevr.export.config import SCENE_FIXTURES, gate_file
     from edgevr.export.gate import calibrated_floor
 
-    torch.set_num_threads(args.threads)
     t0 = time.time()
-    w, h = (int(x) for x in args.size.split("x"))
-    out = Path(args.out) / ("hard" if args.hard else "default")
-    test = write_split(out / "data", args.n, args.hard, (w, h))
+    out, test, (w, h) = open_split(args)
     wanted = [v for v in VARIANTS if v[0] in args.variants.split(",")]
     gf = gate_file(args.model)
     if args.write_gate and not gf.is_file():  # calibrate on the scene fixtures the gate will then run

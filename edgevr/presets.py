@@ -112,11 +112,7 @@ def shipped_dir(name: str) -> Path:
 def shipped_reasoner(name: str, order: str, no_mlp: bool = False) -> Path | None:
     """The trained reasoner shipped with a model for `order` (reasoner/ is image_first; reasoner-no_mlp/ the
     no-MLP ablation's, image_first), or None."""
-    d = shipped_dir(name)
-    if no_mlp:
-        r = d / "reasoner-no_mlp" if order == "image_first" else d / f"reasoner-no_mlp-{order}"
-    else:
-        r = d / "reasoner" if order == "image_first" else d / f"reasoner-{order}"
+    r = shipped_dir(name) / ("reasoner" + ("-no_mlp" if no_mlp else "") + ("" if order == "image_first" else f"-{order}"))
     return r if (r / "reasoner.json").is_file() else None
 
 

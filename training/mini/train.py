@@ -72,7 +72,6 @@ class Budget:
     val_rows: int  # validation MCQ rows scored at the end of each stage
     tiny_model: bool = False  # the tiny-qwen2.5-vl shapes instead of mini-social's (the test)
     restarts0: tuple = ()  # stage 0 goes on after steps0 with these (steps, peak lr / lr0) cosine cycles
-    feature_penalty: float = 1e-3  # x mean square of the image features (see stage0)
     image_only0: int = 0  # stage 0's first steps sample the free-text rows only (no MCQ: see stage0)
     stepsV: int = 0  # stage V1 (the vision tower, per-token supervision on scenes rendered on the fly)
     batchV: int = 32
@@ -104,10 +103,10 @@ def lr_factor(step: int, b: Budget) -> float:
 BUDGETS = {
     "full": Budget(scenes=2000, val_scenes=150, size=(320, 180), vocab=1024, steps0=1400, batch0=16, lr0=8e-4,
                    steps1=200, batch1=8, lr1=1e-3, stage1_rows=2400, save_every=100, val_rows=300, image_only0=500, restarts0=((600, 0.6),),
-                   feature_penalty=0.0, stepsV=1000, batchV=32, lrV=1e-3, stepsV2=400),
+                   stepsV=1000, batchV=32, lrV=1e-3, stepsV2=400),
     "tiny": Budget(scenes=6, val_scenes=2, size=(96, 54), vocab=320, steps0=8, batch0=4, lr0=3e-3, steps1=3,
                    batch1=2, lr1=1e-3, stage1_rows=8, save_every=4, val_rows=4, tiny_model=True, image_only0=2,
-                   feature_penalty=0.0, stepsV=4, batchV=2, stepsV2=2),
+                   stepsV=4, batchV=2, stepsV2=2),
 }
 
 
@@ -344,7 +343,7 @@ def stage_vision(out: Path, tok, b: Budget, seed: int, resume: bool, progress: b
       V2 (stepsV2): V1's heads plus, at every token, the asked-about person's behaviour and side (the full-attention
           block carries them to all tokens), so the LLM can read the answer from any image token.
     Why: learnt only through the LLM's answers, the tower learnt nothing in 900 steps (see stage0); supervised by
-    whole-image labels it reached 0.36 behaviour accuracy after 400 steps of 32 fresh scenes, per-token targets
+    whole-image labels it reached (ad-hoc probes, not kept) 0.36 behaviour accuracy after 400 steps of 32 fresh scenes, per-token targets
     0.56 after 300; after V1 alone the LLM answered what the person is doing right on 0.40 of validation scenes
     while V1's own per-token heads were right on 0.72 (shirt and lights: 1.0), and MCQ accuracy stayed at chance.
     Scenes are rendered on the fly from synth seed TRAIN_SEED+SEED at indices past the stored rows, a new batch
@@ -532,11 +531,10 @@ def stage0(out: Path, data: Path, tok, b: Budget, seed: int, resume: bool, stop_
     """Trains the backbone; returns its summary. Three of every four samples are image_first. With `vision` (stage
     V's weights) the tower starts from them and only its merger trains with the LLM (the patch embedding and
     blocks stay as stage V left them).
-    History, without stage V: trained jointly from scratch, the LLM first learns the text and pushes the image features to a large constant
-    (measured: feature norm 1.5 -> 420 in 800 steps, varying 0.5% between images, no behaviour learned), so the loss
-    adds feature_penalty x the features' mean square, which keeps them near the token embeddings' scale; and even
-    so (second attempt) the LLM learnt to ignore the image (loss with shuffled images equal to 1e-4 after 400 steps),
-    so the first image_only0 steps sample only the free-text rows, whose answers are the image's facts."""
+    The image features' RMS is logged (feature_rms). History, without stage V (earlier commits of this recipe):
+    trained jointly from scratch, the LLM learnt the text and pushed the image features to a large constant (norm
+    1.5 -> 420 in 800 steps, no behaviour learnt); a penalty on the features' mean square kept their scale, but the
+    LLM still ignored the image (loss with shuffled images equal after 400 steps)."""
     import torch
     from tqdm import tqdm
     from edgevr.loop import two_pass_loss
@@ -599,7 +597,7 @@ def stage0(out: Path, data: Path, tok, b: Budget, seed: int, resume: bool, stop_
                 feats.clear()
                 loss, _ = two_pass_loss(bb, None, images, plans, answers, reduction="sum", train_encoder=True)
                 square = torch.cat(feats).float().pow(2).mean()
-                (loss / tokens + b.feature_penalty * square * (len(idx) / b.batch0)).backward()
+                (loss / tokens).backward()
                 loss_sum += float(loss.detach())
         grad_norm = float(torch.nn.utils.clip_grad_norm_(params, 1.0))
         lr = sched.get_last_lr()[0]
