@@ -59,11 +59,14 @@ def test_recipe_tiny_budget_runs_resumes_and_learns(tmp_path, monkeypatch):
     assert r.main(["--out", str(out), "--budget", "tiny", "--resume"]) == 0
     rows = [json.loads(x) for x in (out / "stage0" / "metrics.jsonl").read_text().splitlines()]
     losses = [x["loss"] for x in rows if "loss" in x]
-    assert [x["step"] for x in rows if "loss" in x] == list(range(1, 9))
+    steps = [x for x in rows if "lr" in x]  # 8 steps, then the letter phases: 2 of text alone, 2 beside images
+    assert [x["step"] for x in steps] == list(range(1, 13))
+    assert [x["step"] for x in steps if "letter_loss" in x] == [9, 10, 11, 12]
+    assert [x["step"] for x in steps if "loss" in x] == [1, 2, 3, 4, 5, 6, 7, 8, 11, 12]
     assert sum(losses[-2:]) < sum(losses[:2])
     shipped = out / "mini-social"
     training = json.loads((shipped / "TRAINING.json").read_text())
-    assert training["seed"] == 0 and training["stage0"]["steps"] == 8 and training["data"]["train"]["scenes"] == 12
+    assert training["seed"] == 0 and training["stage0"]["steps"] == 12 and training["data"]["train"]["scenes"] == 12
     assert set(training["stage1"]) == {"image_first", "prompt_first", "no_mlp"}
     for phase, steps in (("V1", 4), ("V2", 2)):
         vision = [json.loads(x) for x in (out / "stageV" / f"metrics-{phase}.jsonl").read_text().splitlines()]
@@ -162,6 +165,36 @@ def test_vision_targets_name_who_covers_each_image_token():
     x0, y0, x1, y1 = boxes["person"]
     c, row = int((x0 + x1) / 2 * 9), int((y0 + 2 * y1) / 3 * 5)
     assert who[row * 9 + c] == "person" and who[0] == "none"
+
+
+def test_letter_rows_teach_the_letter_of_the_option_that_matches_the_phrase(tmp_path):
+    """Stage 0's letter phase: the MCQ as text, no image; only the answer's letter and what follows carry loss, and
+    the letter is the option whose caption shows the behaviour the answer's phrase names."""
+    import random
+
+    from edgevr.answers import parse_choice
+    from edgevr.backbones import load_backbone
+    from edgevr.presets import shipped_dir
+    from edgevr.synth import CAPTIONS
+
+    r = recipe()
+    bb = load_backbone(str(shipped_dir("mini-social")))
+    ids, mask, labels = r.letter_batch(bb, random.Random(0), 6)
+    assert ids.shape == labels.shape == mask.shape and int(mask.sum()) < mask.numel()  # padded to the longest
+    for row, m, lab in zip(ids.tolist(), mask.tolist(), labels.tolist()):
+        seq = row[:sum(m)]
+        assert bb.image_token_id not in seq
+        at = next(i for i, x in enumerate(lab) if x != -100)
+        assert lab[at:len(seq)] == seq[at:] and all(x == -100 for x in lab[len(seq):])
+        text = bb.tokenizer.decode(seq)
+        prompt, reply = text.split("<|im_start|>assistant")
+        letter = bb.tokenizer.decode(seq[at:at + 1])
+        assert bb.tokenizer.decode(seq[at:]).startswith(f"{letter})") and letter in "ABCD"
+        phrase = reply.strip().split(" (")[0].lower()
+        label = next(k for k, v in r.PHRASES.items() if v == phrase)
+        option = next(line[3:] for line in prompt.splitlines() if line.startswith(f"{letter}) "))
+        assert any(option == c.format(side=side) for c in CAPTIONS[label] for side in ("left", "right"))
+        assert parse_choice(reply.replace("<|im_end|>", "").strip(), ["a", "b", "c", "d"]) == "ABCD".index(letter)
 
 
 def test_no_mlp_flag_trains_the_unmerger_alone(tmp_path):

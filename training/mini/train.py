@@ -71,41 +71,47 @@ class Budget:
     save_every: int
     val_rows: int  # validation MCQ rows scored at the end of each stage
     tiny_model: bool = False  # the tiny-qwen2.5-vl shapes instead of mini-social's (the test)
-    restarts0: tuple = ()  # stage 0 goes on after steps0 with these (steps, peak lr / lr0) cosine cycles
     image_only0: int = 0  # stage 0's first steps sample the free-text rows only (no MCQ: see stage0)
     stepsV: int = 0  # stage V1 (the vision tower, per-token supervision on scenes rendered on the fly)
     batchV: int = 32
     lrV: float = 1e-3
     stepsV2: int = 0  # stage V2 (V1 + the scene's answer at every token)
     lrV2: float = 5e-4
+    stepsL: int = 0  # stage 0's letter phase L1 after steps0: the MCQ's letter step as text alone (letter_batch)
+    lettersL: int = 32  # letter rows a step (half as many in L2)
+    lrL: float = 5e-4  # 50 steps of warmup, then constant
+    stepsL2: int = 0  # L2: image MCQ rows beside letter rows (L1 alone leaves the model unable to name the behaviour)
+    imagesL2: int = 12
+    lrL2: float = 3e-4  # 30 steps of warmup, constant, then linear to 0 over the last fifth
 
     @property
     def total0(self) -> int:
-        return self.steps0 + sum(n for n, _ in self.restarts0)
+        return self.steps0 + self.stepsL + self.stepsL2
 
 
 def lr_factor(step: int, b: Budget) -> float:
-    """Stage 0's schedule: transformers' warmup + cosine over steps0 (the same arithmetic), then the restarts."""
+    """Stage 0's schedule: transformers' warmup + cosine over steps0 (the same arithmetic), then the letter phases."""
     warmup = max(1, b.steps0 // 20)
     if step < b.steps0:
         if step < warmup:
             return float(step) / float(max(1, warmup))
         progress = float(step - warmup) / float(max(1, b.steps0 - warmup))
         return max(0.0, 0.5 * (1.0 + math.cos(math.pi * float(0.5) * 2.0 * progress)))
-    at = b.steps0
-    for n, scale in b.restarts0:
-        if step < at + n:
-            return scale * 0.5 * (1.0 + math.cos(math.pi * (step - at) / n))
-        at += n
-    return 0.0
+    k = step - b.steps0
+    if k < b.stepsL:
+        return b.lrL / b.lr0 * min(1.0, (k + 1) / 50)
+    k -= b.stepsL
+    return b.lrL2 / b.lr0 * min(1.0, (k + 1) / 30, (b.stepsL2 - k) / max(1.0, b.stepsL2 / 5))
 
 
 BUDGETS = {
     "full": Budget(scenes=2000, val_scenes=150, size=(320, 180), vocab=1024, steps0=1400, batch0=16, lr0=8e-4,
-                   steps1=200, batch1=8, lr1=1e-3, stage1_rows=2400, save_every=100, val_rows=300, image_only0=500, restarts0=((600, 0.6),),
+                   steps1=200, batch1=8, lr1=1e-3, stage1_rows=2400, save_every=100, val_rows=300, image_only0=500,
+                   stepsL=900, stepsL2=300,
                    stepsV=1000, batchV=32, lrV=1e-3, stepsV2=400),
     "tiny": Budget(scenes=6, val_scenes=2, size=(96, 54), vocab=320, steps0=8, batch0=4, lr0=3e-3, steps1=3,
-                   batch1=2, lr1=1e-3, stage1_rows=8, save_every=4, val_rows=4, tiny_model=True, image_only0=2,
+                   batch1=2, lr1=1e-3, stage1_rows=8, save_every=4, val_rows=4, tiny_model=True, image_only0=2, stepsL=2, stepsL2=2, lettersL=2,
+                   imagesL2=2,
                    stepsV=4, batchV=2, stepsV2=2),
 }
 
@@ -154,27 +160,58 @@ def text_rows(s, rel: str) -> list[dict]:
              "answer": f"A {s.info['wall'][0]} and a {s.info['wall'][1]}."}]
 
 
-def mcq_text(row: dict) -> dict:
-    """An MCQ row as the recipe trains it: what the person does in the model's own words (PHRASES, what the
-    short image questions teach), then the matching option's letter: "waves both arms urgently at the robot (B)".
-    Taught letter-first ("B) caption") the model learnt what the person does but stayed at chance on the MCQ (the
-    letter is chosen before anything is compared); taught caption-first it wrote a caption of its own and always the
-    same letter after 300 steps. Here the letter only needs the phrase matched to an option's text.
+def mcq_answer(label: str, answer: int) -> str:
+    """An MCQ answer as the recipe teaches it: what the person does in the model's own words (PHRASES, what the
+    short image questions teach), then the matching option's letter: "Waves both arms urgently at the robot (B)".
     edgevr.answers.parse_choice reads the letter."""
+    return f"{PHRASES[label][0].upper()}{PHRASES[label][1:]} ({chr(65 + answer)})"
+
+
+def mcq_text(row: dict) -> dict:
     from edgevr.synth import format_mcq
 
     return {"image": row["image"], "question": format_mcq(row["question"], row["options"]),
-            "answer": f"{PHRASES[row['label']][0].upper()}{PHRASES[row['label']][1:]} ({chr(65 + row['answer'])})"}
+            "answer": mcq_answer(row["label"], row["answer"])}
 
 
-def match_row(row: dict) -> dict:
-    """The MCQ's letter step alone: the question says what the person does (PHRASES), the answer is the MCQ's
-    (mcq_text): only the phrase has to be matched to an option's caption. Taught after stage 0's main steps, when
-    the model still answered every MCQ with one letter (see stage0)."""
-    from edgevr.synth import format_mcq
+def letter_batch(bb, rng, n: int):
+    """The MCQ's letter step as text, on fresh option draws: the MCQ without its image, answered as mcq_answer, the
+    loss on the letter and what follows it only (the behaviour phrase needs the image; the letter needs the phrase
+    and the options). Returns (input ids, attention mask, labels)."""
+    import torch
 
-    q = f"Which option says that the person on the {row['side']} {PHRASES[row['label']]}?"
-    return {"image": row["image"], "question": format_mcq(q, row["options"]), "answer": mcq_text(row)["answer"]}
+    from edgevr.synth import BEHAVIOURS, QUESTIONS, build_mcq, format_mcq
+
+    eos = bb.tokenizer.convert_tokens_to_ids("<|im_end|>")
+    rows = []
+    for _ in range(n):
+        label, side = rng.choice(BEHAVIOURS), rng.choice(("left", "right"))
+        options, answer = build_mcq(rng, label, side)
+        prompt = bb.encode_text(bb.chat_prompt([{"type": "text", "text": format_mcq(rng.choice(QUESTIONS), options)}]))
+        reply = bb.encode_user_text(mcq_answer(label, answer)) + [eos]
+        letter = bb.encode_text(chr(65 + answer))
+        at = max(i for i, t in enumerate(reply) if [t] == letter)
+        rows.append((prompt + reply, len(prompt) + at))
+    width = max(len(seq) for seq, _ in rows)
+    ids = torch.full((n, width), bb.tokenizer.pad_token_id or 0)
+    labels = torch.full((n, width), -100)
+    for i, (seq, at) in enumerate(rows):
+        ids[i, :len(seq)] = torch.tensor(seq)
+        labels[i, at:len(seq)] = torch.tensor(seq[at:])
+    return ids, torch.arange(width) < torch.tensor([len(seq) for seq, _ in rows])[:, None], labels
+
+
+def letter_accuracy(bb, ids, mask, labels) -> float:
+    """Teacher-forced: how often the model's most likely next token after the behaviour phrase is the letter."""
+    import torch
+
+    was = bb.model.training
+    bb.model.eval()
+    with torch.no_grad():
+        logits = bb.model(input_ids=ids, attention_mask=mask).logits
+    bb.model.train(was)
+    rows, at = torch.arange(len(ids)), (labels != -100).int().argmax(1)
+    return float((logits[rows, at - 1].argmax(-1) == ids[rows, at]).float().mean())
 
 
 def write_rows(path: Path, rows: list[dict]) -> None:
@@ -189,7 +226,7 @@ def write_split(out: Path, name: str, seed: int, n: int, size, variants: int = 0
     from edgevr.synth import QUESTIONS, build_mcq, make_sample
 
     (out / "images").mkdir(parents=True, exist_ok=True)
-    mcq, text, match = [], [], []
+    mcq, text = [], []
     for i in range(n):
         for hard in (False, True):
             s = make_sample(i, seed, size, hard=hard)
@@ -203,10 +240,8 @@ def write_split(out: Path, name: str, seed: int, n: int, size, variants: int = 0
                 mcq.append(s.row(rel) | {"question": rng.choice(QUESTIONS), "options": options, "answer": answer,
                                          "answer_text": options[answer], "hard": hard})
             text += text_rows(s, rel)
-            match.append(match_row(s.row(rel)))
     write_rows(out / f"mcq_{name}.jsonl", mcq)
     write_rows(out / f"mcqtext_{name}.jsonl", [mcq_text(r) for r in mcq])
-    write_rows(out / f"match_{name}.jsonl", match)
     write_rows(out / f"text_{name}.jsonl", text)
     return {"scenes": 2 * n, "mcq_rows": len(mcq), "text_rows": len(text), "synth_seed": seed}
 
@@ -490,8 +525,7 @@ def stage0_examples(bb, data: Path):
     from edgevr.datasets import read_train_files
     from edgevr.train import Examples
 
-    records = read_train_files([data / "mcqtext_train.jsonl", data / "text_train.jsonl",
-                                data / "match_train.jsonl"]).records
+    records = read_train_files([data / "mcqtext_train.jsonl", data / "text_train.jsonl"]).records
     return tuple(Examples(bb, records, train_config(order=o), cache=64) for o in ("image_first", "prompt_first"))
 
 
@@ -534,9 +568,16 @@ def stage0(out: Path, data: Path, tok, b: Budget, seed: int, resume: bool, stop_
     The image features' RMS is logged (feature_rms). History, without stage V (earlier commits of this recipe):
     trained jointly from scratch, the LLM learnt the text and pushed the image features to a large constant (norm
     1.5 -> 420 in 800 steps, no behaviour learnt); a penalty on the features' mean square kept their scale, but the
-    LLM still ignored the image (loss with shuffled images equal after 400 steps)."""
+    LLM still ignored the image (loss with shuffled images equal after 400 steps).
+    The letter phases: after steps0 the model named the behaviour but wrote one letter for every MCQ, and neither
+    longer MCQ training nor the letter step with the behaviour in the question moved it. The letter step as text
+    alone (L1, letter_batch) forms after a plateau (a probe from the stage-0 weights: chance until ~400 steps, 0.87
+    after 900), but leaves the model unable to name the behaviour; L2 brings the image MCQ rows back beside it."""
+    import random
+
     import torch
     from tqdm import tqdm
+
     from edgevr.loop import two_pass_loss
     from edgevr.train.data import global_batch
     from edgevr.train.metrics import append_metrics, eval_loss, mcq_accuracy, truncate_metrics
@@ -559,7 +600,6 @@ def stage0(out: Path, data: Path, tok, b: Budget, seed: int, resume: bool, stop_
     # outweigh the one token that decides "what is the person doing" in a per-token loss)
     text = [json.loads(x) for x in (data / "text_train.jsonl").read_text().splitlines()]
     short = [n_mcq + i for i, r in enumerate(text) if len(r["answer"]) <= 48 and "wall" not in r["question"]]
-    n_text = n_mcq + len(text)  # then the letter-step rows (match_row), sampled only in the restarts
     opt = torch.optim.AdamW(params, lr=b.lr0, betas=(0.9, 0.95), weight_decay=0.01)
     sched = torch.optim.lr_scheduler.LambdaLR(opt, lambda step: lr_factor(step, b))
     ckpt, metrics = out / "checkpoint", out / "metrics.jsonl"
@@ -573,24 +613,27 @@ def stage0(out: Path, data: Path, tok, b: Budget, seed: int, resume: bool, stop_
     total = b.total0
     feats = []
     hook = bb.model.model.visual.merger.register_forward_hook(lambda mod, args, o: feats.append(o))
+    val_letters = letter_batch(bb, random.Random(f"edgevr-mini-letter-val:{seed}"), 64)
     bar = tqdm(total=total, initial=start, desc="stage 0 (backbone)", disable=not progress, dynamic_ncols=True)
     t0, every, row = time.time(), max(1, total // 20), {}
     for step in range(start, total):
-        # (rows, share of the batch): the short image questions alone, then 3/4 MCQ and 1/4 free text
+        # (rows, share of the batch): the short image questions alone, then 3/4 MCQ and 1/4 free text, then the
+        # letter phases: letter_batch's text rows alone (L1), then beside image MCQ rows (L2)
         if step < b.image_only0:
             pools = [(short, b.batch0)]
         elif step < b.steps0:
-            pools = [(range(n_mcq), 3 * b.batch0 // 4), (range(n_mcq, n_text), b.batch0 - 3 * b.batch0 // 4)]
+            pools = [(range(n_mcq), 3 * b.batch0 // 4), (range(n_mcq, n), b.batch0 - 3 * b.batch0 // 4)]
+        elif step < b.steps0 + b.stepsL:
+            pools = []
         else:
-            pools = [(range(n_mcq), 3 * b.batch0 // 8), (range(n_text, n), 3 * b.batch0 // 8),
-                     (range(n_mcq, n_text), b.batch0 - 6 * (b.batch0 // 8))]
+            pools = [(range(n_mcq), b.imagesL2)]
         parts = [(first, []), (second, [])]
         for p, (rows, size) in enumerate(pools):
             m = len(rows)
             for k in global_batch(step, 4 * m, size, seed + p):  # 3 of 4 image first
                 parts[k >= 3 * m][1].append(rows[k % m])
         tokens = sum(ex.n_tokens(i) for ex, idx in parts for i in idx)
-        loss_sum = 0.0
+        loss_sum, square = 0.0, torch.zeros(())
         for ex, idx in parts:
             if idx:
                 images, plans, answers = ex.batch(idx, plain=True)
@@ -599,27 +642,36 @@ def stage0(out: Path, data: Path, tok, b: Budget, seed: int, resume: bool, stop_
                 square = torch.cat(feats).float().pow(2).mean()
                 (loss / tokens).backward()
                 loss_sum += float(loss.detach())
+        letter = {}
+        if step >= b.steps0:  # its own mean: ~3 target tokens a row against the image rows' ~16
+            rng = random.Random(f"edgevr-mini-letter:{seed}:{step}")
+            ids, mask, labels = letter_batch(bb, rng, b.lettersL if step < b.steps0 + b.stepsL else b.lettersL // 2)
+            loss = bb.model(input_ids=ids, attention_mask=mask, labels=labels).loss
+            loss.backward()
+            letter = dict(letter_loss=round(float(loss.detach()), 4))
         grad_norm = float(torch.nn.utils.clip_grad_norm_(params, 1.0))
         lr = sched.get_last_lr()[0]
         opt.step()
         sched.step()
         opt.zero_grad(set_to_none=True)
-        row = dict(step=step + 1, loss=loss_sum / tokens, feature_rms=round(float(square.detach()) ** 0.5, 4), lr=lr,
-                   grad_norm=grad_norm, tokens=tokens,
+        image = dict(loss=loss_sum / tokens, feature_rms=round(float(square.detach()) ** 0.5, 4)) if tokens else {}
+        row = dict(step=step + 1, **image, **letter, lr=lr, grad_norm=grad_norm, tokens=tokens,
                    time_s=round(time.time() - t0, 2))
         append_metrics(metrics, row)
-        bar.set_postfix(loss=f"{row['loss']:.3f}", refresh=False)
+        shown = row.get("loss", row.get("letter_loss"))
+        bar.set_postfix(loss=f"{shown:.3f}", refresh=False)
         bar.update(1)
         if not progress and ((step + 1) % every == 0 or step + 1 == total):
-            log(f"stage 0: step {step + 1}/{total} loss {row['loss']:.4f} lr {lr:.2e} ({row['time_s']:.0f} s)")
+            log(f"stage 0: step {step + 1}/{total} loss {shown:.4f} lr {lr:.2e} ({row['time_s']:.0f} s)")
         if (step + 1) % b.save_every == 0 or step + 1 == total or step + 1 == stop_after:
             save_stage0(ckpt, bb.model, opt, sched, step + 1)
         if (step + 1) % (2 * b.save_every) == 0 and step + 1 < total:
             acc = mcq_accuracy(bb, None, str(data / "mcq_val.jsonl"), b.val_rows // 3, 0, mode="baseline",
                                max_new_tokens=MCQ_TOKENS)
             feats.clear()
-            append_metrics(metrics, dict(step=step + 1, val_mcq_acc_baseline=acc, val_rows=b.val_rows // 3))
-            log(f"stage 0: step {step + 1}: validation MCQ accuracy {acc:.3f} ({b.val_rows // 3} rows)")
+            extra = dict(val_letter_acc=letter_accuracy(bb, *val_letters)) if step >= b.steps0 else {}
+            append_metrics(metrics, dict(step=step + 1, val_mcq_acc_baseline=acc, val_rows=b.val_rows // 3, **extra))
+            log(f"stage 0: step {step + 1}: validation MCQ accuracy {acc:.3f} ({b.val_rows // 3} rows) {extra}")
         if step + 1 == stop_after and step + 1 < total:
             bar.close()
             log(f"stage 0: stopped after step {stop_after} (--stop-after); continue with --resume")
