@@ -10,6 +10,7 @@ measured agreements calibrate the export gate's token-agreement floor of this mo
 from __future__ import annotations
 
 import json
+import math
 import sys
 import time
 from pathlib import Path
@@ -35,7 +36,7 @@ def export(model: str, key: str, quant: str, vision: str, out: Path, calibrating
 
     if (out / "manifest.json").is_file():
         return json.loads((out / "manifest.json").read_text())
-    floor = {"min_agreement": 0.0} if calibrating else {}  # measure, don't refuse, while calibrating
+    floor = {"min_agreement": 0.0, "max_rel_dlogits": math.inf} if calibrating else {}  # measure, don't refuse
     cfg = ExportConfig(model=model, reasoner="auto", out=str(out), quant=quant, vision_quant=vision, force=True,
                        **floor)
     try:

@@ -177,7 +177,7 @@ def test_a_models_own_gate_runs_its_scene_fixtures_and_floor(tmp_path, capsys):
 
 
 def test_calibrated_floor_sits_below_the_artifacts_that_keep_answers():
-    from edgevr.export.gate import AGREEMENT_MARGIN, calibrated_floor
+    from edgevr.export.gate import AGREEMENT_MARGIN, REL_MARGIN, calibrated_floor
 
     def row(q, agree, kept):
         return {"quant": q, "gate": {"token_agreement": agree}, "answer_agreement_with_fp32": kept}
@@ -188,3 +188,8 @@ def test_calibrated_floor_sits_below_the_artifacts_that_keep_answers():
     assert f["int4"]["min_agreement"] == round(0.85 - AGREEMENT_MARGIN, 4) and f["int4"]["separates"] is False
     none_kept = calibrated_floor({"c": row("int4", 0.8, 0.7)})
     assert none_kept["int4"]["min_agreement"] > 0.8 and none_kept["int4"]["separates"]
+    # logits further from fp32's than the default ceiling, answers kept: the ceiling follows the kept answers only
+    sharp = row("int8", 0.97, 0.99) | {"gate": {"token_agreement": 0.97, "max_rel_dlogits": 0.1}}
+    lost = row("int8", 0.6, 0.5) | {"gate": {"token_agreement": 0.6, "max_rel_dlogits": 0.9}}
+    assert calibrated_floor({"a": sharp, "b": lost})["int8"]["max_rel_dlogits"] == round(REL_MARGIN * 0.1, 4)
+    assert "max_rel_dlogits" not in calibrated_floor({"a": row("int8", 0.97, 0.99)})["int8"]

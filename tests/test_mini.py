@@ -59,14 +59,14 @@ def test_recipe_tiny_budget_runs_resumes_and_learns(tmp_path, monkeypatch):
     assert r.main(["--out", str(out), "--budget", "tiny", "--resume"]) == 0
     rows = [json.loads(x) for x in (out / "stage0" / "metrics.jsonl").read_text().splitlines()]
     losses = [x["loss"] for x in rows if "loss" in x]
-    steps = [x for x in rows if "lr" in x]  # 8 steps, then the letter phases: 2 of text alone, 2 beside images
-    assert [x["step"] for x in steps] == list(range(1, 13))
+    steps = [x for x in rows if "lr" in x]  # 8 steps, then the letter phases: text alone, beside images, without
+    assert [x["step"] for x in steps] == list(range(1, 15))
     assert [x["step"] for x in steps if "letter_loss" in x] == [9, 10, 11, 12]
-    assert [x["step"] for x in steps if "loss" in x] == [1, 2, 3, 4, 5, 6, 7, 8, 11, 12]
+    assert [x["step"] for x in steps if "loss" in x] == [1, 2, 3, 4, 5, 6, 7, 8, 11, 12, 13, 14]
     assert sum(losses[-2:]) < sum(losses[:2])
     shipped = out / "mini-social"
     training = json.loads((shipped / "TRAINING.json").read_text())
-    assert training["seed"] == 0 and training["stage0"]["steps"] == 12 and training["data"]["train"]["scenes"] == 12
+    assert training["seed"] == 0 and training["stage0"]["steps"] == 14 and training["data"]["train"]["scenes"] == 12
     assert set(training["stage1"]) == {"image_first", "prompt_first", "no_mlp"}
     for phase, steps in (("V1", 4), ("V2", 2)):
         vision = [json.loads(x) for x in (out / "stageV" / f"metrics-{phase}.jsonl").read_text().splitlines()]

@@ -12,6 +12,7 @@ from edgevr.export.config import FIXTURES, ExportConfig, model_gate
 
 ANSWERS_KEPT = 0.95  # a quantised artifact "keeps the answers" when >= this share of test answers equal fp32's
 AGREEMENT_MARGIN = 0.05  # the floor sits this far below the lowest fixture agreement of an artifact that keeps them
+REL_MARGIN = 1.25
 
 
 def fixture_image(size, seed: int):
@@ -49,7 +50,11 @@ def calibrated_floor(rows: dict) -> dict:
     """Token-agreement floors per quantisation from measured variants (rows: variant -> {quant, gate:
     {token_agreement}, answer_agreement_with_fp32}): AGREEMENT_MARGIN below the lowest fixture agreement among the
     variants that keep the test answers, or, where none does, just above the best measured (so all are refused).
-    `separates` says whether every variant that changes answers falls below the floor."""
+    `separates` says whether every variant that changes answers falls below the floor. Where a variant that keeps
+    the answers has logits further from fp32's than the quantisation's default ceiling (GATES max_rel_dlogits),
+    the ceiling moves to REL_MARGIN x the largest such distance: the answers, not the logits, are what is kept."""
+    from edgevr.export.config import GATES
+
     out = {}
     for q in ("int8", "int4"):
         mine = [r for r in rows.values() if r["quant"] == q]
@@ -59,6 +64,10 @@ def calibrated_floor(rows: dict) -> dict:
         bad = [r["gate"]["token_agreement"] for r in mine if r["answer_agreement_with_fp32"] < ANSWERS_KEPT]
         floor = min(good) - AGREEMENT_MARGIN if good else min(1.0, max(bad) + 1e-3)
         out[q] = {"min_agreement": round(max(0.0, floor), 4), "separates": all(b < floor for b in bad)}
+        rel = [r["gate"]["max_rel_dlogits"] for r in mine
+               if r["answer_agreement_with_fp32"] >= ANSWERS_KEPT and r["gate"].get("max_rel_dlogits") is not None]
+        if rel and max(rel) > GATES[q]["max_rel_dlogits"]:
+            out[q]["max_rel_dlogits"] = round(REL_MARGIN * max(rel), 4)
     return out
 
 

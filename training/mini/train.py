@@ -83,10 +83,12 @@ class Budget:
     stepsL2: int = 0  # L2: image MCQ rows beside letter rows (L1 alone leaves the model unable to name the behaviour)
     imagesL2: int = 12
     lrL2: float = 3e-4  # 30 steps of warmup, constant, then linear to 0 over the last fifth
+    stepsL3: int = 0  # L3: image MCQ and free-text rows, half and half (after L2 every answer ended in a letter)
+    lrL3: float = 2e-4  # 10 steps of warmup, constant, then linear to 0 over the last fifth
 
     @property
     def total0(self) -> int:
-        return self.steps0 + self.stepsL + self.stepsL2
+        return self.steps0 + self.stepsL + self.stepsL2 + self.stepsL3
 
 
 def lr_factor(step: int, b: Budget) -> float:
@@ -101,16 +103,19 @@ def lr_factor(step: int, b: Budget) -> float:
     if k < b.stepsL:
         return b.lrL / b.lr0 * min(1.0, (k + 1) / 50)
     k -= b.stepsL
-    return b.lrL2 / b.lr0 * min(1.0, (k + 1) / 30, (b.stepsL2 - k) / max(1.0, b.stepsL2 / 5))
+    if k < b.stepsL2:
+        return b.lrL2 / b.lr0 * min(1.0, (k + 1) / 30, (b.stepsL2 - k) / max(1.0, b.stepsL2 / 5))
+    k -= b.stepsL2
+    return b.lrL3 / b.lr0 * min(1.0, (k + 1) / 10, (b.stepsL3 - k) / max(1.0, b.stepsL3 / 5))
 
 
 BUDGETS = {
     "full": Budget(scenes=2000, val_scenes=150, size=(320, 180), vocab=1024, steps0=1400, batch0=16, lr0=8e-4,
                    steps1=200, batch1=8, lr1=1e-3, stage1_rows=2400, save_every=100, val_rows=300, image_only0=500,
-                   stepsL=900, stepsL2=300,
+                   stepsL=900, stepsL2=300, stepsL3=150,
                    stepsV=1000, batchV=32, lrV=1e-3, stepsV2=400),
     "tiny": Budget(scenes=6, val_scenes=2, size=(96, 54), vocab=320, steps0=8, batch0=4, lr0=3e-3, steps1=3,
-                   batch1=2, lr1=1e-3, stage1_rows=8, save_every=4, val_rows=4, tiny_model=True, image_only0=2, stepsL=2, stepsL2=2, lettersL=2,
+                   batch1=2, lr1=1e-3, stage1_rows=8, save_every=4, val_rows=4, tiny_model=True, image_only0=2, stepsL=2, stepsL2=2, stepsL3=2, lettersL=2,
                    imagesL2=2,
                    stepsV=4, batchV=2, stepsV2=2),
 }
@@ -572,7 +577,8 @@ def stage0(out: Path, data: Path, tok, b: Budget, seed: int, resume: bool, stop_
     The letter phases: after steps0 the model named the behaviour but wrote one letter for every MCQ, and neither
     longer MCQ training nor the letter step with the behaviour in the question moved it. The letter step as text
     alone (L1, letter_batch) forms after a plateau (a probe from the stage-0 weights: chance until ~400 steps, 0.87
-    after 900), but leaves the model unable to name the behaviour; L2 brings the image MCQ rows back beside it."""
+    after 900), but leaves the model unable to name the behaviour; L2 brings the image MCQ rows back beside it, and
+    L3 the free-text rows (after L2 the model ended every answer with a letter: "Green (B)")."""
     import random
 
     import torch
@@ -618,15 +624,17 @@ def stage0(out: Path, data: Path, tok, b: Budget, seed: int, resume: bool, stop_
     t0, every, row = time.time(), max(1, total // 20), {}
     for step in range(start, total):
         # (rows, share of the batch): the short image questions alone, then 3/4 MCQ and 1/4 free text, then the
-        # letter phases: letter_batch's text rows alone (L1), then beside image MCQ rows (L2)
+        # letter phases: letter_batch's text rows alone (L1), then beside image MCQ rows (L2), then MCQ and free text
         if step < b.image_only0:
             pools = [(short, b.batch0)]
         elif step < b.steps0:
             pools = [(range(n_mcq), 3 * b.batch0 // 4), (range(n_mcq, n), b.batch0 - 3 * b.batch0 // 4)]
         elif step < b.steps0 + b.stepsL:
             pools = []
-        else:
+        elif step < b.steps0 + b.stepsL + b.stepsL2:
             pools = [(range(n_mcq), b.imagesL2)]
+        else:
+            pools = [(range(n_mcq), b.batch0 // 2), (range(n_mcq, n), b.batch0 - b.batch0 // 2)]
         parts = [(first, []), (second, [])]
         for p, (rows, size) in enumerate(pools):
             m = len(rows)
@@ -643,7 +651,7 @@ def stage0(out: Path, data: Path, tok, b: Budget, seed: int, resume: bool, stop_
                 (loss / tokens).backward()
                 loss_sum += float(loss.detach())
         letter = {}
-        if step >= b.steps0:  # its own mean: ~3 target tokens a row against the image rows' ~16
+        if b.steps0 <= step < b.steps0 + b.stepsL + b.stepsL2:  # own mean: ~3 target tokens a row, not ~16
             rng = random.Random(f"edgevr-mini-letter:{seed}:{step}")
             ids, mask, labels = letter_batch(bb, rng, b.lettersL if step < b.steps0 + b.stepsL else b.lettersL // 2)
             loss = bb.model(input_ids=ids, attention_mask=mask, labels=labels).loss
