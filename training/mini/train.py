@@ -1,7 +1,7 @@
 """The recipe of the shipped `mini-social` model: a Qwen2.5-VL-architecture model trained from random
 initialisation on the synthetic social scenes (edgevr.synth), then its visual reasoner.
 
-    python training/mini/train.py --out runs/mini --seed 0              # the shipped model (~50 min, 2 cores)
+    python training/mini/train.py --out runs/mini --seed 0              # the shipped model (~75 min, 2 cores)
     python training/mini/train.py --out runs/mini --seed 0 --resume     # continues an interrupted run
     python training/mini/train.py --out runs/mini --seed 0 --install    # ... and copies it to edgevr/models/
     python training/mini/train.py --out /tmp/m --budget tiny            # a few steps of a tinier model (the test)
