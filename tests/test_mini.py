@@ -64,10 +64,15 @@ def test_recipe_tiny_budget_runs_resumes_and_learns(tmp_path, monkeypatch):
     assert [x["step"] for x in steps if "letter_loss" in x] == [9, 10, 11, 12]
     assert [x["step"] for x in steps if "loss" in x] == [1, 2, 3, 4, 5, 6, 7, 8, 11, 12, 13, 14]
     assert sum(losses[-2:]) < sum(losses[:2])
+    # after the short questions, a share of the image rows are taught in the loop's pass-2 layout (the image twice)
+    assert all(x["pass2_rows"] == 0 for x in steps if x["step"] <= 2 or "loss" not in x)
+    assert sum(x["pass2_rows"] for x in steps) > 0
+    assert [x["step"] for x in rows if "val_mcq_acc_baseline" in x] == [8, 10, 12]  # after the main phase, L1, L2
     shipped = out / "mini-social"
     training = json.loads((shipped / "TRAINING.json").read_text())
     assert training["seed"] == 0 and training["stage0"]["steps"] == 14 and training["data"]["train"]["scenes"] == 12
     assert set(training["stage1"]) == {"image_first", "prompt_first", "no_mlp"}
+    assert 0 <= training["stage0"]["val_mcq_acc_pass2_layout"] <= 1
     for phase, steps in (("V1", 4), ("V2", 2)):
         vision = [json.loads(x) for x in (out / "stageV" / f"metrics-{phase}.jsonl").read_text().splitlines()]
         assert [x["step"] for x in vision if "loss" in x] == list(range(1, steps + 1))
@@ -212,3 +217,20 @@ def test_no_mlp_flag_trains_the_unmerger_alone(tmp_path):
 
     z = torch.randn(3, r.cfg.llm_width)
     assert torch.equal(r.tokens(z), z)  # no gated MLP between the LLM states and the unmerger
+
+
+def test_duplicate_plan_is_the_duplicate_image_ablations_plan():
+    from edgevr.backbones import load_backbone
+    from edgevr.sequence import build_plan
+    from edgevr.train.data import duplicate_plan
+
+    bb = load_backbone("tiny-qwen2.5-vl")
+
+    class Img:
+        n_tokens = 6
+
+    for order in ("image_first", "prompt_first"):
+        for k in (1, 2):
+            loop = build_plan(bb, "Who waits?", [Img()] * k, order=order)
+            assert duplicate_plan(loop) == build_plan(bb, "Who waits?", [Img()] * k, order=order,
+                                                      ablation="duplicate_image")

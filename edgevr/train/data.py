@@ -35,6 +35,13 @@ def baseline_plan(plan: Plan) -> Plan:
                 prefix_reuse=True)
 
 
+def duplicate_plan(plan: Plan) -> Plan:
+    """The duplicate_image ablation's plan of a loop plan: pass 2's layout with the original image(s) in every span
+    (what the untrained loop sees: its zero unmerger adds no hint)."""
+    return Plan(plan.pass1_ids, plan.pass2_ids, [ORIGINAL] * len(plan.pass2_images), needs_reasoner=False,
+                prefix_reuse=True)
+
+
 class Examples:
     """Records -> (ImageInput, Plan, answer ids), preprocessed lazily and cached."""
 
@@ -71,10 +78,12 @@ class Examples:
             self._cache[i] = (x, plan)
         return self._cache[i]
 
-    def batch(self, idx: list[int], plain: bool = False, answers: list[list[int]] | None = None):
-        """(images, plans, answer ids) of the samples idx; `answers` replaces their targets."""
+    def batch(self, idx: list[int], plain: bool = False, answers: list[list[int]] | None = None,
+              duplicate: bool = False):
+        """(images, plans, answer ids) of the samples idx; `answers` replaces their targets. plain: the plain
+        model's plans; duplicate: the loop's layout with the original image(s) again (duplicate_plan)."""
         got = [self.get(i) for i in idx]
-        plans = [baseline_plan(p) if plain else p for _, p in got]
+        plans = [baseline_plan(p) if plain else duplicate_plan(p) if duplicate else p for _, p in got]
         return [x for x, _ in got], plans, answers or [self.answers[i] for i in idx]
 
 

@@ -1,7 +1,7 @@
 """The recipe of the shipped `mini-social` model: a Qwen2.5-VL-architecture model trained from random
 initialisation on the synthetic social scenes (edgevr.synth), then its visual reasoner.
 
-    python training/mini/train.py --out runs/mini --seed 0              # the shipped model (~75 min, 2 cores)
+    python training/mini/train.py --out runs/mini --seed 0              # the shipped model (2 threads, idle 2-core box)
     python training/mini/train.py --out runs/mini --seed 0 --resume     # continues an interrupted run
     python training/mini/train.py --out runs/mini --seed 0 --install    # ... and copies it to edgevr/models/
     python training/mini/train.py --out /tmp/m --budget tiny            # a few steps of a tinier model (the test)
@@ -15,7 +15,8 @@ Steps, each resumable (a finished step is skipped, an interrupted one continues 
              drew (V1: who is there, their pose, shirt, the robot's lights; V2: + the asked-about person's
              behaviour and side at every token), on scenes rendered on the fly (see stage_vision)
   stage 0    OUT/stage0: the LLM and the merger on stage V's tower (frozen blocks), on the plain model's sequences
-             (edgevr.loop.two_pass_loss on baseline plans), both orders; free-text rows first, then half MCQ;
+             (edgevr.loop.two_pass_loss on baseline plans) and, for a quarter of them, the loop's pass-2 layout
+             with the image twice; both orders; free-text rows first, then MCQ, then the letter phases;
              metrics.jsonl, checkpoint/; the result is saved fp16 as a checkpoint directory (OUT/stage0/model)
   stage 1    OUT/stage1 (image_first), OUT/stage1-prompt_first and OUT/stage1-no_mlp (the ablation's): the
              reasoner on the frozen fp16 backbone, loaded through edgevr's checkpoint loader, trained by
@@ -85,6 +86,7 @@ class Budget:
     lrL2: float = 3e-4  # 30 steps of warmup, constant, then linear to 0 over the last fifth
     stepsL3: int = 0  # L3: image MCQ and free-text rows, half and half (after L2 every answer ended in a letter)
     lrL3: float = 2e-4  # 10 steps of warmup, constant, then linear to 0 over the last fifth
+    pass2_share: float = 0.0  # image rows after image_only0 taught in the loop's pass-2 layout (the image twice)
 
     @property
     def total0(self) -> int:
@@ -112,11 +114,11 @@ def lr_factor(step: int, b: Budget) -> float:
 BUDGETS = {
     "full": Budget(scenes=2000, val_scenes=150, size=(320, 180), vocab=1024, steps0=1400, batch0=16, lr0=8e-4,
                    steps1=200, batch1=8, lr1=1e-3, stage1_rows=2400, save_every=100, val_rows=300, image_only0=500,
-                   stepsL=900, stepsL2=300, stepsL3=150,
+                   stepsL=900, stepsL2=300, stepsL3=150, pass2_share=0.25,
                    stepsV=1000, batchV=32, lrV=1e-3, stepsV2=400),
     "tiny": Budget(scenes=6, val_scenes=2, size=(96, 54), vocab=320, steps0=8, batch0=4, lr0=3e-3, steps1=3,
                    batch1=2, lr1=1e-3, stage1_rows=8, save_every=4, val_rows=4, tiny_model=True, image_only0=2, stepsL=2, stepsL2=2, stepsL3=2, lettersL=2,
-                   imagesL2=2,
+                   imagesL2=2, pass2_share=0.5,
                    stepsV=4, batchV=2, stepsV2=2),
 }
 
@@ -578,7 +580,11 @@ def stage0(out: Path, data: Path, tok, b: Budget, seed: int, resume: bool, stop_
     longer MCQ training nor the letter step with the behaviour in the question moved it. The letter step as text
     alone (L1, letter_batch) forms after a plateau (a probe from the stage-0 weights: chance until ~400 steps, 0.87
     after 900), but leaves the model unable to name the behaviour; L2 brings the image MCQ rows back beside it, and
-    L3 the free-text rows (after L2 the model ended every answer with a letter: "Green (B)")."""
+    L3 the free-text rows (after L2 the model ended every answer with a letter: "Green (B)").
+    The pass-2 layout: from the main phase on, pass2_share of the image rows are the loop's pass-2 sequence with the
+    original image in both spans (duplicate_plan, what the untrained loop sees). Without them the second image
+    was out of distribution: the untrained loop lost ~0.23 MCQ accuracy against the plain model (run 10); a probe of
+    150 steps with half the rows so laid out (from run 10's weights) moved it from 0.65 to 0.75 (plain 0.78 -> 0.77)."""
     import random
 
     import torch
@@ -622,6 +628,7 @@ def stage0(out: Path, data: Path, tok, b: Budget, seed: int, resume: bool, stop_
     val_letters = letter_batch(bb, random.Random(f"edgevr-mini-letter-val:{seed}"), 64)
     bar = tqdm(total=total, initial=start, desc="stage 0 (backbone)", disable=not progress, dynamic_ncols=True)
     t0, every, row = time.time(), max(1, total // 20), {}
+    phase_ends = {b.steps0, b.steps0 + b.stepsL, b.steps0 + b.stepsL + b.stepsL2} - {total}  # validation after each
     for step in range(start, total):
         # (rows, share of the batch): the short image questions alone, then 3/4 MCQ and 1/4 free text, then the
         # letter phases: letter_batch's text rows alone (L1), then beside image MCQ rows (L2), then MCQ and free text
@@ -635,16 +642,18 @@ def stage0(out: Path, data: Path, tok, b: Budget, seed: int, resume: bool, stop_
             pools = [(range(n_mcq), b.imagesL2)]
         else:
             pools = [(range(n_mcq), b.batch0 // 2), (range(n_mcq, n), b.batch0 - b.batch0 // 2)]
-        parts = [(first, []), (second, [])]
+        parts = {(ex, dup): [] for ex in (first, second) for dup in (False, True)}
+        share = b.pass2_share if step >= b.image_only0 else 0.0
         for p, (rows, size) in enumerate(pools):
             m = len(rows)
-            for k in global_batch(step, 4 * m, size, seed + p):  # 3 of 4 image first
-                parts[k >= 3 * m][1].append(rows[k % m])
-        tokens = sum(ex.n_tokens(i) for ex, idx in parts for i in idx)
+            for j, k in enumerate(global_batch(step, 4 * m, size, seed + p)):  # 3 of 4 image first
+                dup = random.Random(f"edgevr-mini-pass2:{seed}:{step}:{p}:{j}").random() < share
+                parts[(second if k >= 3 * m else first, dup)].append(rows[k % m])
+        tokens = sum(ex.n_tokens(i) for (ex, _), idx in parts.items() for i in idx)
         loss_sum, square = 0.0, torch.zeros(())
-        for ex, idx in parts:
+        for (ex, dup), idx in parts.items():
             if idx:
-                images, plans, answers = ex.batch(idx, plain=True)
+                images, plans, answers = ex.batch(idx, plain=not dup, duplicate=dup)
                 feats.clear()
                 loss, _ = two_pass_loss(bb, None, images, plans, answers, reduction="sum", train_encoder=True)
                 square = torch.cat(feats).float().pow(2).mean()
@@ -664,6 +673,7 @@ def stage0(out: Path, data: Path, tok, b: Budget, seed: int, resume: bool, stop_
         opt.zero_grad(set_to_none=True)
         image = dict(loss=loss_sum / tokens, feature_rms=round(float(square.detach()) ** 0.5, 4)) if tokens else {}
         row = dict(step=step + 1, **image, **letter, lr=lr, grad_norm=grad_norm, tokens=tokens,
+                   pass2_rows=sum(len(idx) for (_, dup), idx in parts.items() if dup),
                    time_s=round(time.time() - t0, 2))
         append_metrics(metrics, row)
         shown = row.get("loss", row.get("letter_loss"))
@@ -673,7 +683,7 @@ def stage0(out: Path, data: Path, tok, b: Budget, seed: int, resume: bool, stop_
             log(f"stage 0: step {step + 1}/{total} loss {shown:.4f} lr {lr:.2e} ({row['time_s']:.0f} s)")
         if (step + 1) % b.save_every == 0 or step + 1 == total or step + 1 == stop_after:
             save_stage0(ckpt, bb.model, opt, sched, step + 1)
-        if (step + 1) % (2 * b.save_every) == 0 and step + 1 < total:
+        if step + 1 in phase_ends:
             acc = mcq_accuracy(bb, None, str(data / "mcq_val.jsonl"), b.val_rows // 3, 0, mode="baseline",
                                max_new_tokens=MCQ_TOKENS)
             feats.clear()
@@ -690,6 +700,7 @@ def stage0(out: Path, data: Path, tok, b: Budget, seed: int, resume: bool, stop_
     model_dir = out / "model"
     save_checkpoint_dir(bb, model_dir)
     from edgevr.datasets import read_train_files
+    from edgevr.reasoner import VisualReasoner
     from edgevr.train import Examples
 
     val = read_train_files([data / "mcqtext_val.jsonl"]).records[:b.val_rows]
@@ -697,7 +708,10 @@ def stage0(out: Path, data: Path, tok, b: Budget, seed: int, resume: bool, stop_
     summary = dict(steps=total, wall_s=round(time.time() - t0, 1), final_loss=row.get("loss"),
                    val_loss_plain=eval_loss(bb, None, vex, batch_size=8, plain=True),
                    val_mcq_acc_baseline=mcq_accuracy(bb, None, str(data / "mcq_val.jsonl"), b.val_rows, 0,
-                                                     mode="baseline", max_new_tokens=MCQ_TOKENS))
+                                                     mode="baseline", max_new_tokens=MCQ_TOKENS),
+                   val_mcq_acc_pass2_layout=mcq_accuracy(bb, VisualReasoner.for_backbone(bb, order="image_first"),
+                                                         str(data / "mcq_val.jsonl"), b.val_rows, 0, mode="loop",
+                                                         max_new_tokens=MCQ_TOKENS))
     (out / "summary.json").write_text(json.dumps(summary, indent=1) + "\n")
     return summary
 
@@ -808,8 +822,9 @@ def main(argv=None) -> int:
     p.add_argument("--budget", default="full", choices=sorted(BUDGETS))
     p.add_argument("--resume", action="store_true", help="continue an interrupted run in --out")
     p.add_argument("--stop-after", type=int, default=0, help="stop stage 0 after this step (checkpointed)")
-    p.add_argument("--threads", type=int, default=1, help="torch intra-op threads (on the shared 2-core box one "
-                   "thread ran a step in 2.6 s where two took 10 s: OpenMP threads spin against other processes)")
+    p.add_argument("--threads", type=int, default=2, help="torch intra-op threads (2: both cores of the idle 2-core "
+                   "box, 1.4x one thread's stage-0 steps; on a box shared with other work use 1: there one thread ran "
+                   "a step in 2.6 s where two took 10 s, OpenMP threads spin against other processes)")
     p.add_argument("--install", action="store_true", help=f"copy the result to edgevr/models/{NAME}")
     args = p.parse_args(argv)
     from edgevr.errors import EdgevrError
