@@ -64,8 +64,8 @@ def test_recipe_tiny_budget_runs_resumes_and_learns(tmp_path, monkeypatch):
     assert [x["step"] for x in steps if "letter_loss" in x] == [9, 10, 11, 12]
     assert [x["step"] for x in steps if "loss" in x] == [1, 2, 3, 4, 5, 6, 7, 8, 11, 12, 13, 14]
     assert sum(losses[-2:]) < sum(losses[:2])
-    # after the short questions, a share of the image rows are taught in the loop's pass-2 layout (the image twice)
-    assert all(x["pass2_rows"] == 0 for x in steps if x["step"] <= 2 or "loss" not in x)
+    # the last phase teaches half its image rows in the loop's pass-2 layout (the image twice); no other phase does
+    assert all(x["pass2_rows"] == 0 for x in steps if x["step"] <= 12)
     assert sum(x["pass2_rows"] for x in steps) > 0
     assert [x["step"] for x in rows if "val_mcq_acc_baseline" in x] == [8, 10, 12]  # after the main phase, L1, L2
     shipped = out / "mini-social"
@@ -234,3 +234,19 @@ def test_duplicate_plan_is_the_duplicate_image_ablations_plan():
             loop = build_plan(bb, "Who waits?", [Img()] * k, order=order)
             assert duplicate_plan(loop) == build_plan(bb, "Who waits?", [Img()] * k, order=order,
                                                       ablation="duplicate_image")
+
+
+def test_bench_mini_tasks_writes_both_tables(tmp_path):
+    spec = importlib.util.spec_from_file_location("bench_mini_tasks", ROOT / "benchmarks" / "bench_mini_tasks.py")
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    out = tmp_path / "results" / "tasks.json"
+    assert mod.main(["--model", "tiny-qwen2.5-vl", "--sequences", "2", "--episodes", "1", "--max-steps", "2",
+                     "--out", str(tmp_path / "runs"), "--json", str(out)]) == 0
+    report = json.loads(out.read_text())
+    assert [r["row"] for r in report["mementos"]["rows"]] == ["plain-image_first", "duplicate_image",
+                                                            "loop-image_first"]
+    assert all(r["n"] == 2 and 0 <= r["mean_overlap"] <= 1 for r in report["mementos"]["rows"])
+    assert [r["row"] for r in report["navigation"]["rows"]] == ["plain-image_first", "loop-image_first"]
+    assert all(r["n"] == 1 and r["mean_final_distance"] >= 0 for r in report["navigation"]["rows"])
+    assert "| loop, image first |" in out.with_suffix(".md").read_text()

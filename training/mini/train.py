@@ -15,8 +15,8 @@ Steps, each resumable (a finished step is skipped, an interrupted one continues 
              drew (V1: who is there, their pose, shirt, the robot's lights; V2: + the asked-about person's
              behaviour and side at every token), on scenes rendered on the fly (see stage_vision)
   stage 0    OUT/stage0: the LLM and the merger on stage V's tower (frozen blocks), on the plain model's sequences
-             (edgevr.loop.two_pass_loss on baseline plans) and, for a quarter of them, the loop's pass-2 layout
-             with the image twice; both orders; free-text rows first, then MCQ, then the letter phases;
+             (edgevr.loop.two_pass_loss on baseline plans), both orders; free-text rows first, then MCQ, then the
+             letter phases, the last with half its image rows in the loop's pass-2 layout (the image twice);
              metrics.jsonl, checkpoint/; the result is saved fp16 as a checkpoint directory (OUT/stage0/model)
   stage 1    OUT/stage1 (image_first), OUT/stage1-prompt_first and OUT/stage1-no_mlp (the ablation's): the
              reasoner on the frozen fp16 backbone, loaded through edgevr's checkpoint loader, trained by
@@ -86,7 +86,7 @@ class Budget:
     lrL2: float = 3e-4  # 30 steps of warmup, constant, then linear to 0 over the last fifth
     stepsL3: int = 0  # L3: image MCQ and free-text rows, half and half (after L2 every answer ended in a letter)
     lrL3: float = 2e-4  # 10 steps of warmup, constant, then linear to 0 over the last fifth
-    pass2_share: float = 0.0  # image rows after image_only0 taught in the loop's pass-2 layout (the image twice)
+    pass2_share: float = 0.0  # L3's image rows taught in the loop's pass-2 layout (the image twice)
 
     @property
     def total0(self) -> int:
@@ -114,7 +114,7 @@ def lr_factor(step: int, b: Budget) -> float:
 BUDGETS = {
     "full": Budget(scenes=2000, val_scenes=150, size=(320, 180), vocab=1024, steps0=1400, batch0=16, lr0=8e-4,
                    steps1=200, batch1=8, lr1=1e-3, stage1_rows=2400, save_every=100, val_rows=300, image_only0=500,
-                   stepsL=900, stepsL2=300, stepsL3=150, pass2_share=0.25,
+                   stepsL=900, stepsL2=300, stepsL3=150, pass2_share=0.5,
                    stepsV=1000, batchV=32, lrV=1e-3, stepsV2=400),
     "tiny": Budget(scenes=6, val_scenes=2, size=(96, 54), vocab=320, steps0=8, batch0=4, lr0=3e-3, steps1=3,
                    batch1=2, lr1=1e-3, stage1_rows=8, save_every=4, val_rows=4, tiny_model=True, image_only0=2, stepsL=2, stepsL2=2, stepsL3=2, lettersL=2,
@@ -581,10 +581,12 @@ def stage0(out: Path, data: Path, tok, b: Budget, seed: int, resume: bool, stop_
     alone (L1, letter_batch) forms after a plateau (a probe from the stage-0 weights: chance until ~400 steps, 0.87
     after 900), but leaves the model unable to name the behaviour; L2 brings the image MCQ rows back beside it, and
     L3 the free-text rows (after L2 the model ended every answer with a letter: "Green (B)").
-    The pass-2 layout: from the main phase on, pass2_share of the image rows are the loop's pass-2 sequence with the
-    original image in both spans (duplicate_plan, what the untrained loop sees). Without them the second image
-    was out of distribution: the untrained loop lost ~0.23 MCQ accuracy against the plain model (run 10); a probe of
-    150 steps with half the rows so laid out (from run 10's weights) moved it from 0.65 to 0.75 (plain 0.78 -> 0.77)."""
+    The pass-2 layout: in L3, pass2_share of the image rows are the loop's pass-2 sequence with the original image in
+    both spans (duplicate_plan, what the untrained loop sees). Without them the second image was out of distribution:
+    the untrained loop lost ~0.23 MCQ accuracy against the plain model (run 10); a probe of L3 with half its rows so
+    laid out, from run 10's step-2600 weights, moved it from 0.65 to 0.75 (plain 0.78 -> 0.77; 300 validation rows).
+    A quarter of the image rows so laid out from the main phase on (run 11) kept the letter step from forming (letter
+    accuracy 0.63 after L2 where run 10 had 0.95; MCQ 0.50, pass-2 layout 0.44)."""
     import random
 
     import torch
@@ -643,7 +645,7 @@ def stage0(out: Path, data: Path, tok, b: Budget, seed: int, resume: bool, stop_
         else:
             pools = [(range(n_mcq), b.batch0 // 2), (range(n_mcq, n), b.batch0 - b.batch0 // 2)]
         parts = {(ex, dup): [] for ex in (first, second) for dup in (False, True)}
-        share = b.pass2_share if step >= b.image_only0 else 0.0
+        share = b.pass2_share if step >= b.steps0 + b.stepsL + b.stepsL2 else 0.0
         for p, (rows, size) in enumerate(pools):
             m = len(rows)
             for j, k in enumerate(global_batch(step, 4 * m, size, seed + p)):  # 3 of 4 image first
