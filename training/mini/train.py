@@ -1,7 +1,7 @@
 """The recipe of the shipped `mini-social` model: a Qwen2.5-VL-architecture model trained from random
 initialisation on the synthetic social scenes (edgevr.synth), then its visual reasoner.
 
-    python training/mini/train.py --out runs/mini --seed 0              # the shipped model (2 threads, idle 2-core box)
+    python training/mini/train.py --out runs/mini --seed 0              # the shipped model (~55 min: 2 threads, idle 2-core box)
     python training/mini/train.py --out runs/mini --seed 0 --resume     # continues an interrupted run
     python training/mini/train.py --out runs/mini --seed 0 --install    # ... and copies it to edgevr/models/
     python training/mini/train.py --out /tmp/m --budget tiny            # a few steps of a tinier model (the test)
@@ -584,9 +584,10 @@ def stage0(out: Path, data: Path, tok, b: Budget, seed: int, resume: bool, stop_
     The pass-2 layout: in L3, pass2_share of the image rows are the loop's pass-2 sequence with the original image in
     both spans (duplicate_plan, what the untrained loop sees). Without them the second image was out of distribution:
     the untrained loop lost ~0.23 MCQ accuracy against the plain model (run 10); a probe of L3 with half its rows so
-    laid out, from run 10's step-2600 weights, moved it from 0.65 to 0.75 (plain 0.78 -> 0.77; 300 validation rows).
+    laid out, from run 10's weights, moved it from 0.65 (100 validation rows) to 0.75 (300 rows; plain 0.82 -> 0.77).
     A quarter of the image rows so laid out from the main phase on (run 11) kept the letter step from forming (letter
-    accuracy 0.63 after L2 where run 10 had 0.95; MCQ 0.50, pass-2 layout 0.44)."""
+    accuracy 0.63 after L2 where the shipped run 11 has 1.00; MCQ 0.50, pass-2 layout 0.44). Run 11, L3 only: plain
+    0.76, pass-2 layout 0.66 (300 rows)."""
     import random
 
     import torch
