@@ -104,6 +104,14 @@ def open_split(args) -> tuple[Path, Path, tuple[int, int]]:
     return out, write_split(out / "data", args.n, args.hard, (w, h)), (w, h)
 
 
+def write_results(path: str, report: dict, md: str) -> None:
+    """The benchmark's JSON at `path` and its markdown beside it (printed too)."""
+    Path(path).parent.mkdir(parents=True, exist_ok=True)
+    Path(path).write_text(json.dumps(report, indent=1) + "\n")
+    Path(path).with_suffix(".md").write_text(md)
+    print(md)
+
+
 def records(run: Path) -> dict:
     rows = [json.loads(x) for x in (run / "records.jsonl").read_text().splitlines() if x.strip()]
     return {r["id"]: r for r in rows if not r.get("bad")}
@@ -232,11 +240,7 @@ def main(argv=None) -> int:
                               "tau_keeping_99pct_of_loop": pick, "real_run_at_that_tau": check}
     report["machine"] = machine_info("cpu")
     report["wall_s"] = round(time.time() - t0, 1)
-    Path(args.json).parent.mkdir(parents=True, exist_ok=True)
-    Path(args.json).write_text(json.dumps(report, indent=1) + "\n")
-    md = Path(args.json).with_suffix(".md")
-    md.write_text(markdown(report))
-    print(md.read_text())
+    write_results(args.json, report, markdown(report))
     return 0
 
 

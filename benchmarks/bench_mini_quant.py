@@ -18,7 +18,7 @@ from pathlib import Path
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from bench_mini import open_split, paired_diff, records, split_parser, wilson  # noqa: E402
+from bench_mini import open_split, paired_diff, records, split_parser, wilson, write_results  # noqa: E402
 
 VARIANTS = [  # (key, quant, vision_quant)
     ("fp32", "none", "none"),
@@ -100,11 +100,7 @@ def main(argv=None) -> int:
         report["gate_written"] = {"file": str(gf), **floors}
     report["machine"] = machine_info("cpu")
     report["wall_s"] = round(time.time() - t0, 1)
-    Path(args.json).parent.mkdir(parents=True, exist_ok=True)
-    Path(args.json).write_text(json.dumps(report, indent=1) + "\n")
-    md = Path(args.json).with_suffix(".md")
-    md.write_text(markdown(report))
-    print(md.read_text())
+    write_results(args.json, report, markdown(report))
     return 0
 
 

@@ -14,10 +14,12 @@ these rows measure what the intention-trained model does out of its training dis
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 import time
 from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from bench_mini import write_results  # noqa: E402
 
 MEMENTOS_ROWS = "plain-image_first,duplicate_image,loop-image_first"
 NAVIGATION_ROWS = "plain-image_first,loop-image_first"
@@ -78,13 +80,10 @@ def main(argv=None) -> int:
               "mementos": {"sequences": args.sequences, "data": "synthetic-order",
                            "rows": task_rows(mem_table, ["mean_judge_score", "mean_overlap"])},
               "navigation": {"episodes": args.episodes, "max_steps": args.max_steps,
-                             "rows": task_rows(nav_table, ["mean_start_distance", "mean_final_distance", "malformed_rate", "success_rate"])},
+                             "rows": task_rows(nav_table, ["mean_start_distance", "mean_final_distance",
+                                                           "malformed_rate", "success_rate"])},
               "machine": machine_info("cpu") | {"threads": args.threads}, "wall_s": round(time.time() - t0, 1)}
-    Path(args.json).parent.mkdir(parents=True, exist_ok=True)
-    Path(args.json).write_text(json.dumps(report, indent=1) + "\n")
-    md = Path(args.json).with_suffix(".md")
-    md.write_text(markdown(report))
-    print(md.read_text())
+    write_results(args.json, report, markdown(report))
     return 0
 
 

@@ -78,12 +78,10 @@ class Examples:
             self._cache[i] = (x, plan)
         return self._cache[i]
 
-    def batch(self, idx: list[int], plain: bool = False, answers: list[list[int]] | None = None,
-              duplicate: bool = False):
-        """(images, plans, answer ids) of the samples idx; `answers` replaces their targets. plain: the plain
-        model's plans; duplicate: the loop's layout with the original image(s) again (duplicate_plan)."""
+    def batch(self, idx: list[int], plain: bool = False, answers: list[list[int]] | None = None):
+        """(images, plans, answer ids) of the samples idx; `answers` replaces their targets."""
         got = [self.get(i) for i in idx]
-        plans = [baseline_plan(p) if plain else duplicate_plan(p) if duplicate else p for _, p in got]
+        plans = [baseline_plan(p) if plain else p for _, p in got]
         return [x for x, _ in got], plans, answers or [self.answers[i] for i in idx]
 
 

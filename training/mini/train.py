@@ -594,7 +594,7 @@ def stage0(out: Path, data: Path, tok, b: Budget, seed: int, resume: bool, stop_
     from tqdm import tqdm
 
     from edgevr.loop import two_pass_loss
-    from edgevr.train.data import global_batch
+    from edgevr.train.data import duplicate_plan, global_batch
     from edgevr.train.metrics import append_metrics, eval_loss, mcq_accuracy, truncate_metrics
 
     out.mkdir(parents=True, exist_ok=True)
@@ -656,7 +656,8 @@ def stage0(out: Path, data: Path, tok, b: Budget, seed: int, resume: bool, stop_
         loss_sum, square = 0.0, torch.zeros(())
         for (ex, dup), idx in parts.items():
             if idx:
-                images, plans, answers = ex.batch(idx, plain=not dup, duplicate=dup)
+                images, plans, answers = ex.batch(idx, plain=not dup)
+                plans = [duplicate_plan(q) for q in plans] if dup else plans
                 feats.clear()
                 loss, _ = two_pass_loss(bb, None, images, plans, answers, reduction="sum", train_encoder=True)
                 square = torch.cat(feats).float().pow(2).mean()
