@@ -62,6 +62,30 @@ def paired_diff(a: np.ndarray, b: np.ndarray, n_boot: int = 4000, seed: int = 0)
                                                       round(float(np.quantile(boots, 0.975)), 4)]}
 
 
+def heldout_loss(bb, trained, test: Path, n: int, n_boot: int = 4000, seed: int = 0) -> dict:
+    """Held-out answer loss of the first n test rows (answers as the recipe teaches them): the loop with the trained
+    reasoner, the untrained loop (zero unmerger: the image twice), the plain model; trained - untrained with a
+    percentile-bootstrap 95% interval (rows resampled, token-weighted like the means)."""
+    from edgevr.datasets import read_train_files
+    from edgevr.reasoner import VisualReasoner
+    from edgevr.train import Examples, TrainConfig, row_losses
+
+    taught = test.with_name("test_as_trained.jsonl")
+    taught.write_text("".join(json.dumps(recipe().mcq_text(json.loads(x))) + "\n"
+                              for x in test.read_text().splitlines()[:n]))
+    ex = Examples(bb, read_train_files([taught]).records, TrainConfig(image_height=0, max_answer_tokens=96), cache=64)
+    (st, nt), (su, _) = row_losses(bb, trained, ex, 8), row_losses(bb, VisualReasoner.for_backbone(bb), ex, 8)
+    sp, n_p = row_losses(bb, None, ex, 8, plain=True)
+    st, su, nt = np.array(st), np.array(su), np.array(nt, dtype=float)
+    idx = np.random.default_rng(seed).integers(0, nt.size, (n_boot, nt.size))
+    boots = (st[idx] - su[idx]).sum(1) / nt[idx].sum(1)
+    return {"rows": len(ex), "trained_loop": float(st.sum() / nt.sum()), "untrained_loop": float(su.sum() / nt.sum()),
+            "plain": float(sum(sp) / sum(n_p)),
+            "trained_minus_untrained": {"diff": float((st.sum() - su.sum()) / nt.sum()),
+                                        "ci": [float(np.quantile(boots, 0.025)), float(np.quantile(boots, 0.975))]},
+            "rows_lower_with_trained": round(float(np.mean(st < su)), 4)}
+
+
 def write_split(out: Path, n: int, hard: bool, size) -> Path:
     from edgevr.synth import make_sample
 
@@ -171,10 +195,8 @@ def main(argv=None) -> int:
     from edgevr.ablate import pick_rows, run_ablation
     from edgevr.backbones import load_backbone
     from edgevr.benchlib.env import machine_info
-    from edgevr.datasets import read_train_files
     from edgevr.eval import EvalConfig, run_eval, torch_engine
-    from edgevr.reasoner import VisualReasoner, resolve_reasoner
-    from edgevr.train import Examples, TrainConfig, eval_loss
+    from edgevr.reasoner import resolve_reasoner
 
     t0 = time.time()
     out, test, (w, h) = open_split(args)
@@ -202,15 +224,7 @@ def main(argv=None) -> int:
     if args.questions:
         report["short_questions"] = short_questions(bb, args.questions, args.hard, (w, h))
     if args.loss_rows:
-        taught = test.with_name("test_as_trained.jsonl")  # the answers as the recipe teaches them (mcq_text)
-        taught.write_text("".join(json.dumps(recipe().mcq_text(json.loads(x))) + "\n"
-                                  for x in test.read_text().splitlines()[:args.loss_rows]))
-        ex = Examples(bb, read_train_files([taught]).records, TrainConfig(image_height=0, max_answer_tokens=96),
-                      cache=64)
-        report["heldout_pass2_loss"] = {
-            "rows": len(ex), "trained_loop": eval_loss(bb, trained, ex, batch_size=8),
-            "untrained_loop": eval_loss(bb, VisualReasoner.for_backbone(bb), ex, batch_size=8),
-            "plain": eval_loss(bb, None, ex, batch_size=8, plain=True)}
+        report["heldout_pass2_loss"] = heldout_loss(bb, trained, test, args.loss_rows)
 
     if {"plain-image_first", "loop-image_first"} <= set(recs):
         fl = flops_per_sample(bb, trained, test, 8, args.max_new_tokens)
@@ -263,8 +277,11 @@ def markdown(r: dict) -> str:
                          f"{q['ci'][1]:.3f}] | {q['accuracy_next_scenes_image']:.3f} |")
     if "heldout_pass2_loss" in r:
         lo = r["heldout_pass2_loss"]
+        d = lo["trained_minus_untrained"]
         lines += ["", f"Held-out answer loss ({lo['rows']} rows): trained loop {lo['trained_loop']:.4f}, untrained "
-                      f"loop {lo['untrained_loop']:.4f}, plain model {lo['plain']:.4f}."]
+                      f"loop {lo['untrained_loop']:.4f} (trained - untrained {d['diff']:+.4f} [{d['ci'][0]:+.4f}, "
+                      f"{d['ci'][1]:+.4f}]; lower on {lo['rows_lower_with_trained']:.1%} of rows), plain model "
+                      f"{lo['plain']:.4f}."]
     if "adaptive" in r:
         a = r["adaptive"]
         lines += ["", f"Adaptive: loop/baseline FLOPs {a['loop_over_baseline_flops']:.2f}x "

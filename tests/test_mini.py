@@ -71,7 +71,13 @@ def test_recipe_tiny_budget_runs_resumes_and_learns(tmp_path, monkeypatch):
     shipped = out / "mini-social"
     training = json.loads((shipped / "TRAINING.json").read_text())
     assert training["seed"] == 0 and training["stage0"]["steps"] == 14 and training["data"]["train"]["scenes"] == 12
-    assert set(training["stage1"]) == {"image_first", "prompt_first", "no_mlp"}
+    assert {k: v["steps"] for k, v in training["stage1"].items()} == {"image_first": 3, "prompt_first": 2, "no_mlp": 2}
+    walls = training["wall_s"]  # every stage's wall, the stopped and the resumed invocation of stage 0 summed
+    stages = {"data_tokenizer_s", "stageV_s", "stage0_s", "stage1_image_first_s", "stage1_prompt_first_s",
+              "stage1_no_mlp_s"}
+    assert set(walls) == stages | {"total_s", "this_invocation_s"}
+    assert walls["total_s"] == pytest.approx(sum(walls[k] for k in stages), abs=0.2)
+    assert walls["this_invocation_s"] < walls["total_s"]
     assert 0 <= training["stage0"]["val_mcq_acc_pass2_layout"] <= 1
     for phase, steps in (("V1", 4), ("V2", 2)):
         vision = [json.loads(x) for x in (out / "stageV" / f"metrics-{phase}.jsonl").read_text().splitlines()]

@@ -149,6 +149,28 @@ def test_grad_accumulation_equals_one_big_batch(data, tmp_path):
         assert metric(out, "grad_norm") == pytest.approx(metric(ref.out, "grad_norm"), rel=1e-4)
 
 
+def test_row_losses_are_per_row_whatever_the_batching(data, tmp_path):
+    # the held-out comparison of two reasoners is paired per row: padding a row into a batch must not change it
+    from edgevr.loop import two_pass_loss
+    from edgevr.train import eval_loss, row_losses
+
+    c = cfg(data, tmp_path / "rows", stage=1)
+    t = build_model(c, Dist())
+    with torch.no_grad():
+        t.reasoner.randomize(0)
+    ex = Examples(t.bb, read_train(c.data).records, c)
+    sums, counts = row_losses(t.bb, t.reasoner, ex, batch_size=8)
+    one = row_losses(t.bb, t.reasoner, ex, batch_size=1)
+    assert counts == one[1] == [ex.n_tokens(i) for i in range(8)] and len(set(counts)) > 2
+    assert sums == pytest.approx(one[0], rel=1e-5)
+    assert all(x > 0 for x in sums) and len(set(round(x, 4) for x in sums)) == 8
+    with torch.no_grad():  # the token-weighted mean over the whole batch at once
+        t.reasoner.eval()
+        mean, _ = two_pass_loss(t.bb, t.reasoner, *ex.batch(list(range(8))))
+    assert sum(sums) / sum(counts) == pytest.approx(float(mean), rel=1e-5)
+    assert eval_loss(t.bb, t.reasoner, ex, batch_size=3) == pytest.approx(float(mean), rel=1e-5)
+
+
 def test_global_batch_is_deterministic_and_shards_cover_it():
     b = global_batch(3, 10, 4, seed=0)
     assert b == global_batch(3, 10, 4, seed=0) and len(set(b)) == 4

@@ -14,9 +14,9 @@
 
 from edgevr.train.config import SweepConfig, TrainConfig
 from edgevr.train.data import Examples
-from edgevr.train.metrics import eval_loss, mcq_accuracy
+from edgevr.train.metrics import eval_loss, mcq_accuracy, row_losses
 from edgevr.train.sweep import merge, sweep
 from edgevr.train.trainer import train, train_model
 
-__all__ = ["Examples", "SweepConfig", "TrainConfig", "eval_loss", "mcq_accuracy", "merge", "sweep", "train",
+__all__ = ["Examples", "SweepConfig", "TrainConfig", "eval_loss", "mcq_accuracy", "merge", "row_losses", "sweep", "train",
            "train_model"]

@@ -43,21 +43,31 @@ def eval_mode(bb, reasoner):
 
 
 @torch.no_grad()
-def eval_loss(bb, reasoner, ex: Examples, batch_size: int = 4, plain: bool = False, max_batches: int = 0,
-              amp=None) -> float:
-    """Mean answer-token cross-entropy of the loop (or the plain model, plain=True) over `ex`."""
+def row_losses(bb, reasoner, ex: Examples, batch_size: int = 4, plain: bool = False, max_batches: int = 0,
+               amp=None) -> tuple[list[float], list[int]]:
+    """Per row of `ex`: the summed answer-token cross-entropy of the loop (or the plain model, plain=True) and
+    its answer-token count (for paired comparisons of two reasoners on the same rows)."""
     from edgevr.loop import two_pass_loss
 
-    total, n = 0.0, 0
+    sums, counts = [], []
     with eval_mode(bb, reasoner):
         for b, s in enumerate(range(0, len(ex), batch_size)):
             if max_batches and b >= max_batches:
                 break
-            images, plans, answers = ex.batch(list(range(s, min(s + batch_size, len(ex)))), plain=plain)
+            idx = list(range(s, min(s + batch_size, len(ex))))
+            images, plans, answers = ex.batch(idx, plain=plain)
             with amp or torch.autocast("cpu", enabled=False):
-                loss, st = two_pass_loss(bb, reasoner, images, plans, answers, reduction="sum")
-            total, n = total + float(loss), n + st["n_tokens"]
-    return total / max(n, 1)
+                loss, _ = two_pass_loss(bb, reasoner, images, plans, answers, reduction="none")
+            sums += loss.view(len(idx), -1).sum(1).tolist()
+            counts += [len(a) for a in answers]
+    return sums, counts
+
+
+def eval_loss(bb, reasoner, ex: Examples, batch_size: int = 4, plain: bool = False, max_batches: int = 0,
+              amp=None) -> float:
+    """Mean answer-token cross-entropy of the loop (or the plain model, plain=True) over `ex`."""
+    sums, counts = row_losses(bb, reasoner, ex, batch_size, plain, max_batches, amp)
+    return sum(sums) / max(sum(counts), 1)
 
 
 def mcq_accuracy(bb, reasoner, path: str, limit: int, image_height: int, mode: str = "loop",

@@ -65,7 +65,7 @@ class Budget:
     steps0: int  # warmup (5%) + cosine decay
     batch0: int
     lr0: float
-    steps1: int
+    steps1: int  # the image-first reasoner (one epoch of stage1_rows)
     batch1: int
     lr1: float
     stage1_rows: int  # MCQ rows the reasoner trains on
@@ -87,6 +87,7 @@ class Budget:
     stepsL3: int = 0  # L3: image MCQ and free-text rows, half and half (after L2 every answer ended in a letter)
     lrL3: float = 2e-4  # 10 steps of warmup, constant, then linear to 0 over the last fifth
     pass2_share: float = 0.0  # L3's image rows taught in the loop's pass-2 layout (the image twice)
+    steps1_ablations: int = 0  # the prompt-first and no-MLP reasoners (0: steps1); the wall bound leaves them fewer
 
     @property
     def total0(self) -> int:
@@ -113,10 +114,11 @@ def lr_factor(step: int, b: Budget) -> float:
 
 BUDGETS = {
     "full": Budget(scenes=2000, val_scenes=150, size=(320, 180), vocab=1024, steps0=1400, batch0=16, lr0=8e-4,
-                   steps1=200, batch1=8, lr1=1e-3, stage1_rows=2400, save_every=100, val_rows=300, image_only0=500,
-                   stepsL=900, stepsL2=300, stepsL3=150, pass2_share=0.5,
+                   steps1=500, batch1=8, lr1=3e-4, stage1_rows=4000, save_every=100, val_rows=300, image_only0=500,
+                   stepsL=900, stepsL2=300, stepsL3=150, pass2_share=0.5, steps1_ablations=200,
                    stepsV=1000, batchV=32, lrV=1e-3, stepsV2=400),
     "tiny": Budget(scenes=6, val_scenes=2, size=(96, 54), vocab=320, steps0=8, batch0=4, lr0=3e-3, steps1=3,
+                   steps1_ablations=2,
                    batch1=2, lr1=1e-3, stage1_rows=8, save_every=4, val_rows=4, tiny_model=True, image_only0=2, stepsL=2, stepsL2=2, stepsL3=2, lettersL=2,
                    imagesL2=2, pass2_share=0.5,
                    stepsV=4, batchV=2, stepsV2=2),
@@ -814,6 +816,21 @@ def package(out: Path, model_dir: Path, reasoners: dict, training: dict) -> Path
     return dest
 
 
+def add_wall(out: Path, key: str, seconds: float) -> None:
+    """Adds a stage's wall to OUT/walls.json: each stage's time summed over the invocations that ran it (a resumed
+    run keeps what the earlier ones spent)."""
+    f = out / "walls.json"
+    walls = json.loads(f.read_text()) if f.is_file() else {}
+    walls[key] = round(walls.get(key, 0.0) + seconds, 1)
+    f.write_text(json.dumps(walls, indent=1) + "\n")
+
+
+def wall_summary(out: Path, this_invocation: float) -> dict:
+    f = out / "walls.json"
+    walls = json.loads(f.read_text()) if f.is_file() else {}
+    return walls | {"total_s": round(sum(walls.values()), 1), "this_invocation_s": round(this_invocation, 1)}
+
+
 def size_mb(d: Path) -> float:
     return round(sum(f.stat().st_size for f in d.rglob("*") if f.is_file()) / 1e6, 2)
 
@@ -843,11 +860,11 @@ def main(argv=None) -> int:
     progress = sys.stderr.isatty()
     try:
         out.mkdir(parents=True, exist_ok=True)
-        walls = {}
-        t = time.time()
+        t, fresh = time.time(), not (out / "tokenizer").is_dir()
         sizes = make_data(out / "data", b, args.seed)
         tok = make_tokenizer(out / "data", out / "tokenizer", b.vocab)
-        walls["data_tokenizer_s"] = round(time.time() - t, 1)
+        if fresh:
+            add_wall(out, "data_tokenizer_s", time.time() - t)
         t = time.time()
         sv_dir, vision = out / "stageV", None
         if b.stepsV:
@@ -856,8 +873,8 @@ def main(argv=None) -> int:
                 sv = json.loads((sv_dir / "summary.json").read_text())
             else:
                 sv = stage_vision(sv_dir, tok, b, args.seed, args.resume, progress)
+                add_wall(out, "stageV_s", time.time() - t)
             vision = sv_dir / "weights" / "vision.safetensors"
-            walls["stageV_s"] = round(time.time() - t, 1)
             log(f"stage V: {json.dumps(sv)}")
             t = time.time()
         s0_dir = out / "stage0"
@@ -865,20 +882,24 @@ def main(argv=None) -> int:
             s0 = json.loads((s0_dir / "summary.json").read_text())
         else:
             s0 = stage0(s0_dir, out / "data", tok, b, args.seed, args.resume, args.stop_after, progress, vision)
+            add_wall(out, "stage0_s", time.time() - t)
             if not s0:
                 return 0
-        walls["stage0_s"] = round(time.time() - t, 1)
         log(f"stage 0: {json.dumps(s0)}")
-        model_dir, reasoners, s1 = s0_dir / "model", {}, {}
+        model_dir, reasoners, s1, untrained = s0_dir / "model", {}, {}, {}
+        ablation_steps = b.steps1_ablations or b.steps1
         for order, sub, steps, no_mlp in (("image_first", "reasoner", b.steps1, False),
-                                          ("prompt_first", "reasoner-prompt_first", max(1, b.steps1 * 2 // 3), False),
-                                          ("image_first", "reasoner-no_mlp", max(1, b.steps1 * 2 // 3), True)):
+                                          ("prompt_first", "reasoner-prompt_first", ablation_steps, False),
+                                          ("image_first", "reasoner-no_mlp", ablation_steps, True)):
             t, key = time.time(), sub.replace("reasoner-", "") if no_mlp else order
             run = out / ("stage1" if sub == "reasoner" else f"stage1-{sub.replace('reasoner-', '')}")
+            ran = not (run / "summary.json").is_file()
             summary = stage1(run, out / "data", model_dir, b, args.seed, order, steps, args.resume, progress, no_mlp)
-            summary["val_loss_untrained_loop"] = untrained_val_loss(model_dir, stage1_files(out / "data", b)[1], b,
-                                                                    order)
-            walls[f"stage1_{key}_s"] = round(time.time() - t, 1)
+            if order not in untrained:  # the zero unmerger adds no hint, with or without the MLP
+                untrained[order] = untrained_val_loss(model_dir, stage1_files(out / "data", b)[1], b, order)
+            summary["val_loss_untrained_loop"] = untrained[order]
+            if ran:
+                add_wall(out, f"stage1_{key}_s", time.time() - t)
             reasoners[sub] = run / "reasoner"
             s1[key] = {k: summary.get(k) for k in ("steps", "val_loss", "val_loss_untrained_loop", "global_batch")}
             log(f"stage 1 ({key}): {json.dumps(s1[key])}")
@@ -887,7 +908,7 @@ def main(argv=None) -> int:
             **commit, "seed": args.seed, "budget": args.budget, "settings": asdict(b) | {"size": list(b.size)},
             "data": {"train_synth_seed": TRAIN_SEED + args.seed, "val_synth_seed": VAL_SEED + args.seed,
                      "test_synth_seed_reserved": TEST_SEED, **sizes},
-            "stageV": sv if b.stepsV else None, "stage0": s0, "stage1": s1, "wall_s": walls | {"total_this_invocation_s": round(time.time() - t_start, 1)},
+            "stageV": sv if b.stepsV else None, "stage0": s0, "stage1": s1, "wall_s": wall_summary(out, time.time() - t_start),
             "machine": machine()}
         dest = package(out, model_dir, reasoners, training)
         log(f"packaged {dest} ({size_mb(dest)} MB)")
