@@ -262,7 +262,8 @@ def markdown(r: dict) -> str:
     sp = r["split"]
     lines = [f"# mini-social on the {'hard' if sp['hard'] else 'default'} intention split "
              f"(synth seed {sp['synth_seed']}, n={sp['n']}, {sp['size'][0]}x{sp['size'][1]})", "",
-             "| row | accuracy [95% CI] | vs plain, paired [95% CI] | unparsed | mean latency ms (loaded box) |",
+             f"| row | accuracy [95% CI] | vs plain, paired [95% CI] | unparsed | mean latency ms "
+             f"({r['machine']['torch_threads']} threads) |",
              "|---|---|---|---|---|"]
     for x in r["rows"]:
         vs = "-" if x["vs_plain"] is None else f"{x['vs_plain']['diff']:+.3f} [{x['vs_plain']['ci'][0]:+.3f}, " \

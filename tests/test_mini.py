@@ -256,3 +256,21 @@ def test_bench_mini_tasks_writes_both_tables(tmp_path):
     assert [r["row"] for r in report["navigation"]["rows"]] == ["plain-image_first", "loop-image_first"]
     assert all(r["n"] == 1 and r["mean_final_distance"] >= 0 for r in report["navigation"]["rows"])
     assert "| loop, image first |" in out.with_suffix(".md").read_text()
+
+
+def test_bench_mini_heldout_loss_is_paired_per_row(tmp_path):
+    from edgevr.backbones import load_backbone
+    from edgevr.reasoner import resolve_reasoner
+
+    spec = importlib.util.spec_from_file_location("bench_mini", ROOT / "benchmarks" / "bench_mini.py")
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    bb = load_backbone("tiny-qwen2.5-vl")
+    test = mod.write_split(tmp_path / "data", 6, False, (96, 54))
+    lo = mod.heldout_loss(bb, resolve_reasoner("random:0", bb), test, 5)
+    assert lo["rows"] == 5 and lo["trained_loop"] != lo["untrained_loop"]
+    d = lo["trained_minus_untrained"]
+    assert d["diff"] == pytest.approx(lo["trained_loop"] - lo["untrained_loop"], abs=1e-12)
+    assert d["ci"][0] <= d["diff"] <= d["ci"][1] and d["ci"][0] < d["ci"][1]
+    assert 0 <= lo["rows_lower_with_trained"] <= 1
+    assert len((tmp_path / "data" / "test_as_trained.jsonl").read_text().splitlines()) == 5
