@@ -1,7 +1,7 @@
 """The recipe of the shipped `mini-social` model: a Qwen2.5-VL-architecture model trained from random
 initialisation on the synthetic social scenes (edgevr.synth), then its visual reasoner.
 
-    python training/mini/train.py --out runs/mini --seed 0              # the shipped model (~55 min: 2 threads, idle 2-core box)
+    python training/mini/train.py --out runs/mini --seed 0              # the shipped model (~60 min: 2 threads, idle 2-core box)
     python training/mini/train.py --out runs/mini --seed 0 --resume     # continues an interrupted run
     python training/mini/train.py --out runs/mini --seed 0 --install    # ... and copies it to edgevr/models/
     python training/mini/train.py --out /tmp/m --budget tiny            # a few steps of a tinier model (the test)
@@ -20,7 +20,7 @@ Steps, each resumable (a finished step is skipped, an interrupted one continues 
              metrics.jsonl, checkpoint/; the result is saved fp16 as a checkpoint directory (OUT/stage0/model)
   stage 1    OUT/stage1 (image_first), OUT/stage1-prompt_first and OUT/stage1-no_mlp (the ablation's): the
              reasoner on the frozen fp16 backbone, loaded through edgevr's checkpoint loader, trained by
-             `edgevr train` (edgevr.train.train)
+             `edgevr train` (edgevr.train.train); OUT/walls.json: each stage's wall, summed over invocations
   package    OUT/mini-social: the checkpoint + reasoner/ + reasoner-prompt_first/ + reasoner-no_mlp/ + TRAINING.json
 """
 
