@@ -53,13 +53,19 @@ def wilson(k: int, n: int, z: float = 1.96) -> list[float]:
     return [round(max(0.0, c - h), 4), round(min(1.0, c + h), 4)]
 
 
+def bootstrap(d: np.ndarray, w: np.ndarray | None = None, n_boot: int = 4000, seed: int = 0) -> tuple[float, list]:
+    """The w-weighted mean of per-item differences d (w: ones) and its percentile-bootstrap 95% interval, items
+    resampled."""
+    w = np.ones_like(d) if w is None else w
+    idx = np.random.default_rng(seed).integers(0, d.size, (n_boot, d.size))
+    boots = (d[idx] * w[idx]).sum(1) / w[idx].sum(1)
+    return float((d * w).sum() / w.sum()), [float(np.quantile(boots, 0.025)), float(np.quantile(boots, 0.975))]
+
+
 def paired_diff(a: np.ndarray, b: np.ndarray, n_boot: int = 4000, seed: int = 0) -> dict:
     """mean(b - a) over the same items, with a percentile-bootstrap 95% interval (items resampled)."""
-    d = b.astype(float) - a.astype(float)
-    rng = np.random.default_rng(seed)
-    boots = d[rng.integers(0, d.size, (n_boot, d.size))].mean(axis=1)
-    return {"diff": round(float(d.mean()), 4), "ci": [round(float(np.quantile(boots, 0.025)), 4),
-                                                      round(float(np.quantile(boots, 0.975)), 4)]}
+    diff, ci = bootstrap(b.astype(float) - a.astype(float), None, n_boot, seed)
+    return {"diff": round(diff, 4), "ci": [round(x, 4) for x in ci]}
 
 
 def heldout_loss(bb, trained, test: Path, n: int, n_boot: int = 4000, seed: int = 0) -> dict:
@@ -77,12 +83,9 @@ def heldout_loss(bb, trained, test: Path, n: int, n_boot: int = 4000, seed: int 
     (st, nt), (su, _) = row_losses(bb, trained, ex, 8), row_losses(bb, VisualReasoner.for_backbone(bb), ex, 8)
     sp, n_p = row_losses(bb, None, ex, 8, plain=True)
     st, su, nt = np.array(st), np.array(su), np.array(nt, dtype=float)
-    idx = np.random.default_rng(seed).integers(0, nt.size, (n_boot, nt.size))
-    boots = (st[idx] - su[idx]).sum(1) / nt[idx].sum(1)
+    diff, ci = bootstrap((st - su) / nt, nt, n_boot, seed)  # per-token differences, weighted by tokens
     return {"rows": len(ex), "trained_loop": float(st.sum() / nt.sum()), "untrained_loop": float(su.sum() / nt.sum()),
-            "plain": float(sum(sp) / sum(n_p)),
-            "trained_minus_untrained": {"diff": float((st.sum() - su.sum()) / nt.sum()),
-                                        "ci": [float(np.quantile(boots, 0.025)), float(np.quantile(boots, 0.975))]},
+            "plain": float(sum(sp) / sum(n_p)), "trained_minus_untrained": {"diff": diff, "ci": ci},
             "rows_lower_with_trained": round(float(np.mean(st < su)), 4)}
 
 

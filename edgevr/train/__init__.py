@@ -18,5 +18,5 @@ from edgevr.train.metrics import eval_loss, mcq_accuracy, row_losses
 from edgevr.train.sweep import merge, sweep
 from edgevr.train.trainer import train, train_model
 
-__all__ = ["Examples", "SweepConfig", "TrainConfig", "eval_loss", "mcq_accuracy", "merge", "row_losses", "sweep", "train",
-           "train_model"]
+__all__ = ["Examples", "SweepConfig", "TrainConfig", "eval_loss", "mcq_accuracy", "merge", "row_losses", "sweep",
+           "train", "train_model"]
