@@ -3,20 +3,23 @@ bandwidth) for the torch and ORT backends.
 
     python benchmarks/bench_bandwidth.py [--model small-qwen2.5-vl] [--size 640x360] [--steps 16] [--reps 3]
                                          [--mib 256] [--backends torch,torch-dynamic,onnx]
-                                         [--onnx-artifact DIR] [--threads N] [--tag cpu]
+                                         [--onnx-artifact DIR] [--threads N] [--kv-lengths 744,3000]
+                                         [--tag cpu]
     python benchmarks/bench_bandwidth.py --stream-only           # the triad alone, no model
 
-Triad: a = b + s*c over three float64 arrays of --mib MiB each, numpy on 1 thread and on all threads (each
-thread a contiguous slice, processed in L2-sized blocks so the temporary s*c never leaves cache: 3 streams, as in
-STREAM), and torch (one fused kernel, its own threads). Bandwidth counts 24 bytes per element (no
+Triad: a = b + s*c over three float64 arrays of --mib MiB each, numpy on 1 thread and on N threads (--threads, or
+all cores; each thread a contiguous slice, processed in L2-sized blocks so the temporary s*c never leaves cache: 3
+streams, as in STREAM), and torch (one fused kernel) on 1 and N threads. Bandwidth counts 24 bytes per element (no
 write-allocate), best of --reps, as STREAM reports. A read-only sum over the same arrays is reported too, since
 decoding mostly reads.
 
 Decode: the fast loop on one frame, then --steps teacher-forced decode steps (fixed tokens, so EOS cannot cut it
 short); ms/token = the driver's "decode" stage / steps (the per-step host argmax is outside it and tiny). Bytes per
 token = the LLM weights every step reads (all decoder weights and lm_head; one embedding row) + the KV cache it
-attends over (its mean length over the steps). floor = bytes / triad bandwidth (all threads). Each backend is
-timed interleaved (torch, onnx, torch, onnx, ...). Writes bandwidth_<tag>.json into --out.
+attends over (its mean length over the steps). floor = bytes / the faster triad at the decode's thread count.
+Each backend is timed interleaved (torch, onnx, torch, onnx, ...). --kv-lengths also times the ORT decoder step
+alone on caches of those lengths (the KV share of a token grows with the context). Writes bandwidth_<tag>.json
+into --out.
 """
 
 from __future__ import annotations
@@ -98,12 +101,16 @@ def stream(mib: int = 256, reps: int = 5, threads: int | None = None) -> dict:
     except ImportError:
         return out
     ta, tb_, tc = (torch.from_numpy(x) for x in (a, b, c))
-    t_best, _ = best(lambda: torch.add(tb_, tc, alpha=s, out=ta))
-    out["torch_triad_gbs"] = 24 * n / t_best / 1e9
-    out["torch_threads"] = torch.get_num_threads()
-    t_best, _ = best(lambda: ta.sum())
-    out["torch_read_gbs"] = 8 * n / t_best / 1e9
-    out["triad_gbs"] = max(out[f"numpy_triad_{threads}t_gbs"], out["torch_triad_gbs"])
+    was = torch.get_num_threads()
+    for k in sorted({1, threads}):
+        torch.set_num_threads(k)
+        t_best, _ = best(lambda: torch.add(tb_, tc, alpha=s, out=ta))
+        out[f"torch_triad_{k}t_gbs"] = 24 * n / t_best / 1e9
+        t_best, _ = best(lambda: ta.sum())
+        out[f"torch_read_{k}t_gbs"] = 8 * n / t_best / 1e9
+        # the floor's bandwidth at k threads: the faster triad (torch's is one fused pass, numpy's is blocked)
+        out[f"triad_{k}t_gbs"] = max(out[f"numpy_triad_{k}t_gbs"], out[f"torch_triad_{k}t_gbs"])
+    torch.set_num_threads(was)
     return out
 
 
@@ -190,8 +197,10 @@ def decode_bench(args, bw: dict) -> dict:
             runs[k].append(fn().timings_ms["decode"] / args.steps)
     mean_len = L0 + (args.steps + 1) / 2
     kv = _kv_bytes(tc.num_hidden_layers, kv_heads, head_dim, mean_len)
-    gbs = bw["triad_gbs"]
-    out = dict(prefix_tokens=L0, steps=args.steps, mean_kv_len=mean_len, kv_bytes_per_token=kv)
+    key = f"triad_{bw['threads']}t_gbs"  # the triad at the decode's thread count
+    gbs = bw[key]
+    out = dict(prefix_tokens=L0, steps=args.steps, mean_kv_len=mean_len, kv_bytes_per_token=kv, floor_bandwidth=key,
+               floor_gbs=gbs)
     for k, ms in runs.items():
         bytes_tok = info[k]["weight_bytes"] + kv
         floor_ms = bytes_tok / (gbs * 1e9) * 1e3
@@ -199,9 +208,45 @@ def decode_bench(args, bw: dict) -> dict:
         out[k] = dict(**info[k], bytes_per_token=bytes_tok, ms_per_token=med, ms_per_token_runs=ms,
                       floor_ms=floor_ms, x_floor=med / floor_ms,
                       effective_gbs=bytes_tok / (med / 1e3) / 1e9)
+    if "onnx" in runners and args.kv_lengths:
+        out["onnx_kv_sweep"] = kv_sweep(dep.backend, args.kv_lengths, info["onnx"]["weight_bytes"], gbs, args.reps)
     if tmp is not None:
         tmp.cleanup()
     return out
+
+
+def kv_sweep(be, lengths: list[int], weight_bytes: int, gbs: float, reps: int) -> list[dict]:
+    """The ORT decoder's step alone on a cache of L columns (random keys/values, one text token, batch 1), for each L:
+    ms per step, median of `reps` rounds of 10 steps, against (weights + KV bytes) / bandwidth."""
+    from edgevr import index
+
+    bb, rng, rows = be.bb, np.random.default_rng(0), []
+    for L in lengths:
+        cache = be.new_cache()
+        cache.reserve(L + 1)
+        cache.write({n.replace("past_", "new_"): rng.standard_normal(a.shape[:2] + (L,) + a.shape[3:], np.float32)
+                     for n, a in cache.arrays.items()}, 0, L)
+        x = be.embed([bb["eos_ids"][0]], None)
+        pos = np.full((3, 1, 1) if bb["mrope"] else (1, 1), L, dtype=np.int64)
+        masks = index.decode_masks(np.ones((1, L + 1), dtype=np.int64), bb["sliding_window"])
+
+        def step():
+            be._run(x, pos, cache, masks, L)
+            cache.length = L  # the same column again next time
+
+        step()
+        times = []
+        for _ in range(reps):
+            t = time.perf_counter()
+            for _ in range(10):
+                step()
+            times.append((time.perf_counter() - t) / 10 * 1e3)
+        kv = _kv_bytes(bb["n_layers"], bb["n_kv_heads"], bb["head_dim"], L)
+        floor = (weight_bytes + kv) / (gbs * 1e9) * 1e3
+        ms = statistics.median(times)
+        rows.append(dict(kv_len=L, cap=cache.cap, kv_bytes=kv, ms_per_step=ms, ms_runs=times, floor_ms=floor,
+                         x_floor=ms / floor))
+    return rows
 
 
 def main(argv=None) -> int:
@@ -214,11 +259,19 @@ def main(argv=None) -> int:
     ap.add_argument("--backends", default="torch,onnx")
     ap.add_argument("--threads", type=int, default=0, help="torch and ORT intra-op threads (0: library default)")
     ap.add_argument("--onnx-artifact", default=None, help="an artifact to time (default: a fresh fp32 export)")
+    ap.add_argument("--kv-lengths", default="", help="also time the ORT decoder step alone at these KV lengths "
+                    "(comma-separated), e.g. 744,1500,3000,6000")
     ap.add_argument("--stream-only", action="store_true")
     ap.add_argument("--tag", default="cpu")
     ap.add_argument("--out", default=str(Path(__file__).parent / "results"))
     args = ap.parse_args(argv)
     args.backends = args.backends.split(",")
+    try:
+        args.kv_lengths = [int(x) for x in args.kv_lengths.split(",") if x]
+    except ValueError:
+        ap.error(f"--kv-lengths {args.kv_lengths!r}: expected comma-separated integers")
+    if any(x < 1 for x in args.kv_lengths):
+        ap.error("--kv-lengths must be positive")
     bad = [b for b in args.backends if b not in BACKENDS]
     if bad:
         ap.error(f"unknown backend {', '.join(bad)}; use {', '.join(BACKENDS)}")
@@ -228,7 +281,7 @@ def main(argv=None) -> int:
     report = dict(machine=dict(cpu=info["model"], flags=info["flags"], cpu_count=os.cpu_count()),
                   load_average=os.getloadavg(),
                   command="python benchmarks/bench_bandwidth.py " + " ".join(argv if argv is not None else sys.argv[1:]))
-    report["stream"] = bw = stream(args.mib, reps=args.reps + 2)
+    report["stream"] = bw = stream(args.mib, reps=args.reps + 2, threads=args.threads or None)
     if not args.stream_only:
         report["model"], report["frame"] = args.model, args.size
         report["decode"] = decode_bench(args, bw)
@@ -253,6 +306,10 @@ def summary(r: dict) -> str:
                 lines.append(f"{k}: {v['ms_per_token']:.2f} ms/token, floor {v['floor_ms']:.2f} ms "
                              f"({v['bytes_per_token'] / 2**20:.1f} MiB/token), {v['x_floor']:.2f}x the floor, "
                              f"{v['effective_gbs']:.1f} GB/s effective")
+        lines.append(f"floor bandwidth: {d['floor_bandwidth'][:-4]} = {d['floor_gbs']:.1f} GB/s")
+        for row in d.get("onnx_kv_sweep", []):
+            lines.append(f"onnx decoder step at KV {row['kv_len']}: {row['ms_per_step']:.2f} ms, floor "
+                         f"{row['floor_ms']:.2f} ms, {row['x_floor']:.2f}x")
     return "\n".join(lines)
 
 

@@ -122,8 +122,11 @@ def test_stream_triad_small():
     from bench_bandwidth import stream
 
     r = stream(mib=8, reps=1, threads=2)
-    for k in ("numpy_triad_1t_gbs", "numpy_triad_2t_gbs", "numpy_read_1t_gbs", "triad_gbs"):
+    for k in ("numpy_triad_1t_gbs", "numpy_triad_2t_gbs", "numpy_read_1t_gbs", "torch_triad_1t_gbs",
+              "torch_triad_2t_gbs", "triad_1t_gbs", "triad_2t_gbs"):
         assert r[k] > 0
+    for t in (1, 2):  # the floor's bandwidth at t threads is the faster of the two triads at t threads
+        assert r[f"triad_{t}t_gbs"] == max(r[f"numpy_triad_{t}t_gbs"], r[f"torch_triad_{t}t_gbs"])
 
 
 def test_shape_only_preset_stays_shape_only_on_cpu():
