@@ -222,30 +222,22 @@ def kv_sweep(be, lengths: list[int], weight_bytes: int, gbs: float, reps: int) -
 
     bb, rng, rows = be.bb, np.random.default_rng(0), []
     for L in lengths:
-        cache = be.new_cache()
-        cache.reserve(L + 1)
-        cache.write({n.replace("past_", "new_"): rng.standard_normal(a.shape[:2] + (L,) + a.shape[3:], np.float32)
-                     for n, a in cache.arrays.items()}, 0, L)
+        cache = {k: rng.standard_normal(a.shape[:2] + (L,) + a.shape[3:], dtype=np.float32)
+                 for k, a in be.new_cache().items()}
         x = be.embed([bb["eos_ids"][0]], None)
         pos = np.full((3, 1, 1) if bb["mrope"] else (1, 1), L, dtype=np.int64)
         masks = index.decode_masks(np.ones((1, L + 1), dtype=np.int64), bb["sliding_window"])
-
-        def step():
-            be._run(x, pos, cache, masks, L)
-            cache.length = L  # the same column again next time
-
-        step()
+        be._run(x, pos, cache, masks)  # warm-up
         times = []
         for _ in range(reps):
             t = time.perf_counter()
             for _ in range(10):
-                step()
+                be._run(x, pos, cache, masks)  # the same cache each time: every step reads L columns
             times.append((time.perf_counter() - t) / 10 * 1e3)
         kv = _kv_bytes(bb["n_layers"], bb["n_kv_heads"], bb["head_dim"], L)
         floor = (weight_bytes + kv) / (gbs * 1e9) * 1e3
         ms = statistics.median(times)
-        rows.append(dict(kv_len=L, cap=cache.cap, kv_bytes=kv, ms_per_step=ms, ms_runs=times, floor_ms=floor,
-                         x_floor=ms / floor))
+        rows.append(dict(kv_len=L, kv_bytes=kv, ms_per_step=ms, ms_runs=times, floor_ms=floor, x_floor=ms / floor))
     return rows
 
 

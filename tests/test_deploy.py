@@ -24,7 +24,6 @@ from edgevr.export import sequence_section
 from edgevr.sequence import build_plan
 
 ROOT = Path(__file__).resolve().parents[1]
-PROMPT = "Where should the robot go?"
 
 
 def images():
@@ -179,84 +178,6 @@ def test_the_deploy_runtime_refuses_a_video_in_one_line():
     video = Video([random_image(i, (84, 56)) for i in range(4)])
     with pytest.raises(EdgevrError, match="the onnx backend takes no video input"):
         eng.answer(video, "What happens?", "loop", max_new_tokens=2)
-
-
-def test_kv_buffers_grow_in_steps_keeping_their_columns():
-    from edgevr.deploy.engine import KV_GROW, KVBuffers
-
-    kv = KVBuffers.empty(n_layers=2, kv_heads=3, head_dim=4)
-    assert kv.cap == 0 and kv.length == 0 and len(kv.arrays) == 4
-    kv.reserve(5)
-    assert kv.cap == KV_GROW
-    first = {n.replace("past_", "new_"): np.random.rand(1, 3, 5, 4).astype(np.float32) for n in kv.arrays}
-    kv.write(first, 0, 5)
-    kept = dict(kv.arrays)
-    kv.reserve(KV_GROW)  # fits: nothing moves
-    assert all(kv.arrays[n] is kept[n] for n in kept)
-    kv.reserve(KV_GROW + 1)  # one copy into a buffer KV_GROW columns larger
-    assert kv.cap == 2 * KV_GROW and kv.length == 5
-    for n, a in kv.arrays.items():
-        np.testing.assert_array_equal(a[:, :, :5], first[n.replace("past_", "new_")])
-        assert not a[:, :, 5:].any()  # unused columns are zeros: finite under the mask's zero weights
-
-
-def test_kv_buffer_masks_put_the_new_columns_after_the_buffer():
-    from edgevr import index
-    from edgevr.deploy.engine import KVBuffers
-
-    kv = KVBuffers.empty(1, 1, 2)
-    kv.reserve(9)
-    start, q = 6, 3
-    m = index.causal_mask(start, q, start + q)  # (1, 1, q, 9): columns 0..5 the past, 6..8 the new tokens
-    (b,) = kv.masks((m,), start)
-    assert b.shape == (1, 1, q, kv.cap + q)
-    np.testing.assert_array_equal(b[..., :start], m[..., :start])
-    assert not b[..., start:kv.cap].any()  # buffer columns not (yet) written are never attended
-    np.testing.assert_array_equal(b[..., kv.cap:], m[..., start:])
-
-
-def test_decoding_writes_the_kv_buffers_in_place_and_forks_are_independent():
-    dep = DeployEngine(artifact("tiny-qwen2.5-vl"))
-    be = dep.backend
-    img, steps = random_image(7, (100, 75)), []
-    orig_step = be.step
-
-    def step(seq, tokens, cache):  # each decode step: the same buffers, one more column
-        before = (dict(cache.arrays), cache.length)
-        out = orig_step(seq, tokens, cache)
-        steps.append((all(cache.arrays[n] is a for n, a in before[0].items()), cache.length - before[1]))
-        return out
-
-    be.step = step
-    dep.answer(img, PROMPT, mode="loop", max_new_tokens=4)
-    assert steps and all(same and grew == 1 for same, grew in steps)  # 4 tokens, well inside one KV_GROW
-    kv = be.new_cache()
-    kv.reserve(3)
-    kv.write({n.replace("past_", "new_"): np.ones((1,) + a.shape[1:2] + (3,) + a.shape[3:], np.float32)
-              for n, a in kv.arrays.items()}, 0, 3)
-    fork = be.fork(kv)
-    next(iter(fork.arrays.values()))[:] = 7.0
-    assert all((a[:, :, :3] == 1).all() for a in kv.arrays.values()) and fork.length == 3
-
-
-@pytest.mark.parametrize("name", TINY)
-def test_decoding_across_kv_buffer_growth_matches_torch(name, monkeypatch):
-    """KV_GROW set to 8: the buffers grow (one copy each time) several times in pass 1, pass 2 and decoding; every
-    step's logits still equal the torch backend's."""
-    from edgevr.deploy import engine as deploy_engine
-    from edgevr.driver import Call
-
-    monkeypatch.setattr(deploy_engine, "KV_GROW", 8)
-    _, _, eng = models(name)
-    dep = DeployEngine(artifact(name))
-    img = random_image(3, (90, 60))
-    first = dep.answer(img, PROMPT, mode="loop", max_new_tokens=1).tokens
-    call = Call("loop", max_new_tokens=21, keep_logits=True, force_tokens=(first * 21)[:21])
-    got = dep.driver.answer_batch([img], [PROMPT], call)[0]
-    with torch.no_grad():
-        ref = eng.driver.answer_batch([img], [PROMPT], call)[0]
-    assert got.tokens == ref.tokens and len(got.logits) == 21
-    assert max(np.abs(g - r.numpy()).max() for g, r in zip(got.logits, ref.logits)) < 1e-4
 
 
 def test_cli_run_with_the_onnx_backend(tmp_path, capsys):

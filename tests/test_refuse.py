@@ -156,8 +156,6 @@ ARTIFACT_ROWS = [
     ("reasoner dims", resealed(_set("reasoner.llm_width", 32)), "reasoner.llm_width 32 does not match"),
     ("reasoner dropped", resealed(_set("reasoner", None)), "manifest field reasoner is missing"),
     ("version a string", resealed(_set("version", "1")), "manifest version '1' is not supported"),
-    ("version 1 (whole-cache decoder)", resealed(_set("version", 1)), "manifest version 1 comes from an older edgevr"),
-    ("version 3", resealed(_set("version", 3)), "manifest version 3 is not supported by this edgevr"),
     ("file role", resealed(_set("files.evil", "tokenizer.json")), "files.evil is not a file role"),
     ("bad sha256", resealed(lambda m: m["sha256"].update({"tokenizer.json": "zz"})), "64-digit hex"),
     ("not an object", lambda a: (a / "manifest.json").write_text("[1, 2]"), "not an edgevr artifact manifest"),

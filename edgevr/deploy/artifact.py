@@ -24,7 +24,7 @@ from edgevr.errors import EdgevrError
 from edgevr.sequence import ABLATIONS, ORDERS
 
 FORMAT = "edgevr-artifact"
-MANIFEST_VERSION = 2  # 2: the decoder reads KV buffers and returns only the new columns (1 returned the whole cache)
+MANIFEST_VERSION = 1
 KINDS = ("qwen2_5_vl", "gemma3", "llava_ov_1_5")
 REQUIRED_FILES = ("vision", "decoder", "embed", "tokenizer", "chat_template")
 OPTIONAL_FILES = ("preprocessor", "reasoner")
@@ -201,9 +201,6 @@ def validate_manifest(m, root: Path | None = None, require_passed: bool = True,
     if isinstance(version, bool) or not isinstance(version, int) or version > MANIFEST_VERSION or version < 1:
         raise EdgevrError(f"{where}: manifest version {version!r} is not supported by this edgevr "
                           f"(it reads version {MANIFEST_VERSION}); re-export it or upgrade edgevr")
-    if version < MANIFEST_VERSION:
-        raise EdgevrError(f"{where}: manifest version {version} comes from an older edgevr whose decoder graph "
-                          f"returns the whole KV cache; re-export it (`edgevr export`)")
     bb = s.obj(s.get(m, "backbone", ""), "backbone")
     kind = bb.get("kind")
     if kind not in KINDS:

@@ -20,52 +20,6 @@ from edgevr.result import Result
 from edgevr.sequence import Video
 
 ATTENTION_KEYS = ("mrope", "bidirectional_images", "sliding_window", "merge_size")
-KV_GROW = 256  # KV buffers grow this many columns at a time: one copy per 256 tokens, <= 255 unused columns read
-
-
-class KVBuffers:
-    """The decoder's KV cache: per layer K and V buffers (1, kv_heads, cap, head_dim) in host memory whose first
-    `length` columns hold the sequence. The decoder graph reads the whole buffers (its masks switch the unused
-    columns off) and returns only the new columns, which are written here in place: no step copies the cache."""
-
-    def __init__(self, arrays: dict, length: int = 0):
-        self.arrays, self.length = arrays, length
-
-    @classmethod
-    def empty(cls, n_layers: int, kv_heads: int, head_dim: int) -> "KVBuffers":
-        shape = (1, kv_heads, 0, head_dim)
-        return cls({f"past_{kv}_{i}": np.zeros(shape, dtype=np.float32)
-                    for i in range(n_layers) for kv in ("key", "value")})
-
-    @property
-    def cap(self) -> int:
-        return next(iter(self.arrays.values())).shape[2]
-
-    def reserve(self, stop: int) -> None:
-        if stop <= self.cap:
-            return
-        cap = -(-stop // KV_GROW) * KV_GROW
-        for name, a in self.arrays.items():
-            b = np.zeros(a.shape[:2] + (cap, a.shape[3]), dtype=np.float32)  # zeros: unused columns stay finite
-            b[:, :, :self.length] = a[:, :, :self.length]
-            self.arrays[name] = b
-
-    def write(self, new: dict, start: int, stop: int) -> None:
-        for name, a in self.arrays.items():
-            a[:, :, start:stop] = new[name.replace("past_", "new_")]
-        self.length = stop
-
-    def fork(self) -> "KVBuffers":
-        return KVBuffers({k: a.copy() for k, a in self.arrays.items()}, self.length)
-
-    def masks(self, masks: tuple, start: int) -> tuple:
-        """(B, 1, q, start + q) masks over the sequence's columns -> (B, 1, q, cap + q) over (buffer, new)."""
-        out = []
-        for m in masks:
-            b = np.zeros(m.shape[:3] + (self.cap + m.shape[3] - start,), dtype=bool)
-            b[..., :start], b[..., self.cap:] = m[..., :start], m[..., start:]
-            out.append(b)
-        return tuple(out)
 
 
 def providers_for(device: str) -> list[str]:
@@ -81,8 +35,8 @@ def providers_for(device: str) -> list[str]:
 
 
 class Graph:
-    """One ONNX session. On CUDA, inputs/outputs go through I/O binding (the KV buffers are host memory there too:
-    each step uploads them)."""
+    """One ONNX session. On CUDA, inputs/outputs go through I/O binding and the outputs named in
+    `device_outputs` (the KV cache) stay on the GPU as OrtValues between calls."""
 
     def __init__(self, path: Path, providers: list[str], threads: int = 0):
         opts = ort.SessionOptions()
@@ -100,7 +54,7 @@ class Graph:
         self.outputs = [o.name for o in self.sess.get_outputs()]
         self.cuda = self.sess.get_providers()[0] == "CUDAExecutionProvider"
 
-    def run(self, feeds: dict) -> dict:
+    def run(self, feeds: dict, device_outputs: tuple = ()) -> dict:
         unknown = set(feeds) - set(self.inputs)
         if unknown:
             raise EdgevrError(f"the graph takes no input {', '.join(sorted(unknown))} (artifact and runtime differ)")
@@ -108,11 +62,14 @@ class Graph:
             return dict(zip(self.outputs, self.sess.run(None, feeds)))
         io = self.sess.io_binding()
         for k, v in feeds.items():
-            io.bind_cpu_input(k, np.ascontiguousarray(v))
+            if isinstance(v, ort.OrtValue):
+                io.bind_ortvalue_input(k, v)
+            else:
+                io.bind_cpu_input(k, np.ascontiguousarray(v))
         for name in self.outputs:
-            io.bind_output(name, "cpu")
+            io.bind_output(name, "cuda" if name in device_outputs else "cpu")
         self.sess.run_with_iobinding(io)
-        return {n: v.numpy() for n, v in zip(self.outputs, io.get_outputs())}
+        return {n: (v if n in device_outputs else v.numpy()) for n, v in zip(self.outputs, io.get_outputs())}
 
 
 def softmax_max(logits: np.ndarray) -> float:
@@ -196,17 +153,19 @@ class OnnxBackend:
     def cat(self, embeds):
         return np.concatenate(embeds) if len(embeds) > 1 else embeds[0]
 
-    def new_cache(self) -> KVBuffers:
-        return KVBuffers.empty(self.n_layers, self.bb["n_kv_heads"], self.bb["head_dim"])
+    def new_cache(self) -> dict:
+        shape = (1, self.bb["n_kv_heads"], 0, self.bb["head_dim"])
+        return {f"past_{kv}_{i}": np.zeros(shape, dtype=np.float32)
+                for i in range(self.n_layers) for kv in ("key", "value")}
 
-    def fork(self, cache: KVBuffers) -> KVBuffers:
-        return cache.fork()
+    def fork(self, cache: dict) -> dict:
+        return dict(cache)  # the arrays are never written in place: each run returns new ones
 
     def prefill(self, seq, start, stop, image_embeds, cache):
         if cache is None:
             cache = self.new_cache()
         x = self.embed(seq.ids[0, start:stop], image_embeds)
-        logits, hidden = self._run(x, seq.positions[..., start:stop], cache, self._masks(seq, start, stop), start)
+        logits, hidden, cache = self._run(x, seq.positions[..., start:stop], cache, self._masks(seq, start, stop))
         return hidden, logits, cache
 
     def rows(self, hidden, b, rows):
@@ -217,8 +176,7 @@ class OnnxBackend:
 
     def step(self, seq, tokens, cache):
         masks = index.decode_masks(seq.mask, self.bb["sliding_window"])
-        logits, _ = self._run(self.embed(np.asarray(tokens), None), seq.positions[..., -1:], cache, masks,
-                              seq.mask.shape[1] - 1)
+        logits, _, cache = self._run(self.embed(np.asarray(tokens), None), seq.positions[..., -1:], cache, masks)
         return logits, cache
 
     def row_logits(self, logits, b):
@@ -231,20 +189,15 @@ class OnnxBackend:
                                      self.bb["sliding_window"] or stop)
         return (index.causal_mask(start, stop - start, stop),) * 2
 
-    def _run(self, x, pos, cache: KVBuffers, masks, start: int):
-        """Columns [start, start + q) of the sequence on top of cache (which holds [0, start)), extended in place."""
-        if start != cache.length:
-            raise EdgevrError(f"internal: a decoder call at column {start} on a cache of {cache.length} columns")
-        stop = start + x.shape[1]
-        cache.reserve(stop)
-        full, sliding = cache.masks(masks, start)
-        feeds = {"inputs_embeds": x, "position_ids": np.ascontiguousarray(pos), "attention_mask": full,
-                 **cache.arrays}
+    def _run(self, x, pos, cache, masks):
+        full, sliding = masks
+        names = [f"present_{kv}_{i}" for i in range(self.n_layers) for kv in ("key", "value")]
+        feeds = {"inputs_embeds": x, "position_ids": np.ascontiguousarray(pos), "attention_mask": full, **cache}
         if "sliding_mask" in self.decoder.inputs:
             feeds["sliding_mask"] = sliding
-        out = self.decoder.run(feeds)
-        cache.write(out, start, stop)
-        return out["logits"].astype(np.float32), out["hidden_states"]
+        out = self.decoder.run(feeds, device_outputs=tuple(names))
+        new = {n.replace("present_", "past_"): out[n] for n in names}
+        return out["logits"].astype(np.float32), out["hidden_states"], new
 
     def encode_one(self, px, hint: np.ndarray | None = None) -> np.ndarray:
         """Image embeddings (n_tokens, d), with `hint` (n_patches, vision_width) added at the patch embeddings."""

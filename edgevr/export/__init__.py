@@ -3,10 +3,8 @@
 vision.onnx   pixels (+ host-computed index tensors for Qwen's dynamic resolution) + an additive `hint` at the
               patch embeddings -> image embeddings at LLM width. Qwen/OneVision attention is rewritten as sdpa
               (Qwen's window blocks batched over host-computed padded windows), so one graph takes any grid.
-decoder.onnx  inputs_embeds, position ids ((3, 1, T) for M-RoPE), bool attention mask(s) over (buffer, new) columns,
-              the runtime's KV buffers -> last-token logits, final hidden states and the T new columns' K/V, which
-              the runtime writes into its buffers (the fast loop's pass-1 cache reuse, on ORT; no step copies the
-              cache).
+decoder.onnx  inputs_embeds, position ids ((3, 1, T) for M-RoPE), bool attention mask(s), past KV -> last-token
+              logits, final hidden states, present KV (the fast loop's pass-1 cache reuse, on ORT).
 embed_tokens.npy, reasoner.npz (the fused kernel's weights), tokenizer.json, chat_template.jinja,
 preprocessor_config.json and manifest.json (dims, sequence strings, quantisation, sha256 of every file and the
 validation report of the artifact against the torch loop).

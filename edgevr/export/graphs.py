@@ -1,5 +1,5 @@
-"""The ONNX graphs: the vision graph (the adapter's wrapper, bb.vision_graph()) and the decoder step with the KV
-buffers in and only the new columns' K/V out; both traced with torch.onnx."""
+"""The ONNX graphs: the vision graph (the adapter's wrapper, bb.vision_graph()) and the decoder step with past
+KV in and present KV out; both traced with torch.onnx."""
 
 from __future__ import annotations
 
@@ -17,38 +17,31 @@ from edgevr.export.config import ExportConfig
 
 
 class _GraphCache:
-    """Duck-typed transformers cache over the runtime's KV buffers: past K/V come in as (B, kv_heads, cap, head_dim)
-    graph inputs whose valid columns the masks mark; update() hands the attention both parts and keeps this call's
-    new K/V as graph outputs (the runtime writes them into its buffers), so no step copies the cache."""
+    """Duck-typed transformers cache: past K/V come in as graph inputs, the concatenation goes out."""
 
     def __init__(self, past):
-        self.past, self.new = past, [None] * len(past)
+        self.past, self.present = past, [None] * len(past)
 
     def update(self, k, v, layer_idx, *args, **kwargs):
         pk, pv = self.past[layer_idx]
-        self.new[layer_idx] = (k, v)
-        return (pk, k), (pv, v)
+        k, v = torch.cat([pk, k], dim=2), torch.cat([pv, v], dim=2)
+        self.present[layer_idx] = (k, v)
+        return k, v
 
     def get_seq_length(self, layer_idx=0):
         return self.past[0][0].shape[2]
 
 
 def _graph_attention(module, q, k, v, mask, scaling=None, **kwargs):
-    """The decoder graph's attention over the KV buffer (cap columns) and the new keys (t columns), never
-    concatenated (the scores are, being small). Query heads are taken one member of each K/V head's group at a
-    time: the products then have t rows, a matrix-vector product when decoding, which onnxruntime runs ~2x faster
-    than the grouped (groups*t)-row product, and nothing repeats K/V. `mask` (1, 1, t, cap + t) is the additive
-    mask Decoder builds once for all layers; ORT folds the K transposes into the MatMuls. Batch 1."""
-    (pk, k), (pv, v) = k, v
-    h, kvh, hd = int(q.shape[1]), int(k.shape[1]), int(q.shape[3])  # constants: reshapes need no shape subgraphs
-    cap, qg = pk.shape[2], q.reshape(1, kvh, h // kvh, -1, hd)
-    outs = []
-    for i in range(h // kvh):
-        qi = qg[:, :, i]  # (1, kv_heads, t, head_dim)
-        s = torch.cat([torch.matmul(qi, pk.transpose(2, 3)), torch.matmul(qi, k.transpose(2, 3))], dim=-1)
-        p = torch.softmax(s * scaling + mask, dim=-1)
-        outs.append(torch.matmul(p[..., :cap], pv) + torch.matmul(p[..., cap:], v))
-    return torch.stack(outs, dim=2).reshape(1, h, -1, hd).transpose(1, 2), None
+    """The decoder graph's attention: query heads grouped onto their K/V head by a reshape (no repeat_kv copies)
+    and the additive mask Decoder builds once for all layers; ORT folds the K transpose and the scale into the
+    first MatMul."""
+    b, h, t, hd = q.shape
+    kvh = k.shape[1]
+    s = torch.matmul(q.reshape(b, kvh, -1, hd), k.transpose(2, 3)) * scaling
+    s = s.reshape(b, kvh, h // kvh, t, -1) + mask[:, :, None]
+    o = torch.matmul(torch.softmax(s, dim=-1).reshape(b, kvh, h // kvh * t, -1), v)
+    return o.reshape(b, h, t, hd).transpose(1, 2), None
 
 
 @contextlib.contextmanager
@@ -76,7 +69,7 @@ class Decoder(nn.Module):
                  "sliding_attention": torch.where(sliding_mask, 0.0, neg)}
         hidden, _ = self.bb.llm(inputs_embeds, position_ids, masks, cache=cache, use_cache=True)
         logits = self.bb.logits(hidden[:, -1:])[:, 0]  # 3-D through lm_head: MatMul, not Gemm
-        return (logits, hidden, *[t for kv in cache.new for t in kv])
+        return (logits, hidden, *[t for kv in cache.present for t in kv])
 
 
 def kv_names(n_layers: int, prefix: str) -> list[str]:
@@ -145,11 +138,11 @@ def export_decoder(bb, path: Path, cfg: ExportConfig) -> None:
     mask = torch.ones(1, 1, T, S + T, dtype=torch.bool).tril(S)
     past = [torch.randn(1, nkv, S, hd) for _ in range(2 * n)]
     names = ["inputs_embeds", "position_ids", "attention_mask", "sliding_mask"] + kv_names(n, "past")
-    outs = ["logits", "hidden_states"] + kv_names(n, "new")
+    outs = ["logits", "hidden_states"] + kv_names(n, "present")
     dynamic = {"inputs_embeds": {1: "q"}, "position_ids": {pos.dim() - 1: "q"},
-               "attention_mask": {2: "q", 3: "cap_q"}, "sliding_mask": {2: "q", 3: "cap_q"},
+               "attention_mask": {2: "q", 3: "kv"}, "sliding_mask": {2: "q", 3: "kv"},
                "hidden_states": {1: "q"}}
-    dynamic.update({k: {2: "cap"} for k in kv_names(n, "past")})
-    dynamic.update({k: {2: "q"} for k in kv_names(n, "new")})
+    dynamic.update({k: {2: "past"} for k in kv_names(n, "past")})
+    dynamic.update({k: {2: "kv"} for k in kv_names(n, "present")})
     with graph_attention(bb):
         _export(Decoder(bb), (x, pos, mask, mask.clone(), *past), path, names, outs, dynamic, cfg)
