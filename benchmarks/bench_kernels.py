@@ -11,11 +11,12 @@ fp64 numpy reference on the CPU: the kernel's error must be <= 2x that of the sa
 precision (fp32, or bf16 rounding after every op). Exits 1 if parity fails.
 
   python benchmarks/bench_kernels.py [--device cpu|cuda] [--json PATH] [--shapes small,7b] [--no-compile]
-      [--dtypes fp32,bf16] [--reps N] [--baseline-so OLD_C.so]
+      [--dtypes fp32,bf16] [--int8] [--reps N] [--baseline-so OLD_C.so]
 
 CPU rows: edgevr._C (a PackedReasoner, numpy arrays: the deploy runtime's path), torch op
 (torch.ops.edgevr.reasoner_fused, by address), torch eager, numpy unfused (numpy matmuls + elementwise, fp32),
-optionally an older edgevr._C build; all interleaved round by round (the machine may be shared: compare rows of
+with --int8 edgevr._C on int8 weights (row scales; its error vs fp64 is the quantisation's), optionally an older
+edgevr._C build; all interleaved round by round (the machine may be shared: compare rows of
 one run, meta.ratios).
 """
 
@@ -149,7 +150,7 @@ def load_baseline(path):
     return mod
 
 
-def bench_cpu(shapes, use_compile, dtypes, reps_override=None, baseline=None):
+def bench_cpu(shapes, use_compile, dtypes, reps_override=None, baseline=None, int8=False):
     """Every implementation runs once per round, round after round (interleaved, the order rotated each round),
     so load on this shared machine hits all of them alike; each row is the median over the rounds, ratios are
     from the same run."""
@@ -183,6 +184,10 @@ def bench_cpu(shapes, use_compile, dtypes, reps_override=None, baseline=None):
             }
             if dtype == "fp32":
                 impls["numpy unfused"] = lambda: numpy_unfused(z, w, tok, slot, pe)
+                if int8:  # int8 matrices + row scales, fp32 elsewhere; its error vs fp64 is the quantisation's
+                    pack8 = kernels_np.PackedReasoner(dict(zip(KEYS, na[1:11])), int8=True)
+                    out8 = np.empty_like(out)
+                    impls["edgevr._C int8 weights"] = lambda: pack8.run(na[0], na[11], na[12], na[13], out8)
             if old is not None:
                 out_old = np.empty_like(out)
                 impls["edgevr._C (baseline build)"] = lambda: old.reasoner_fused_out(*na, out_old)
@@ -321,6 +326,7 @@ def main(argv=None):
     ap.add_argument("--shapes", default="small,7b")
     ap.add_argument("--no-compile", action="store_true", help="skip torch.compile (CPU)")
     ap.add_argument("--dtypes", default="fp32,bf16", help="CPU: comma-separated fp32,bf16")
+    ap.add_argument("--int8", action="store_true", help="CPU: also time the int8-weight pack beside fp32")
     ap.add_argument("--reps", type=int, help="rounds per shape (default: per shape)")
     ap.add_argument("--baseline-so", help="CPU: an older edgevr._C build to time alongside (before/after)")
     ap.add_argument("--json", help="write the results here")
@@ -331,7 +337,7 @@ def main(argv=None):
             ap.error(f"unknown shape {s!r}; choose from {', '.join(SHAPES)}")
     if a.device == "cpu":
         rows, meta = bench_cpu(shapes, not a.no_compile, [t for t in a.dtypes.split(",") if t], a.reps,
-                               a.baseline_so)
+                               a.baseline_so, a.int8)
     else:
         rows, meta = bench_cuda(shapes)
     meta.update(device=a.device, machine=_cpu_name(), cpus=_cpu_count(), loadavg_after=os.getloadavg(),

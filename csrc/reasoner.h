@@ -15,6 +15,9 @@
 //     (round to nearest even, as eager PyTorch does in bf16; exact in fp32). The GEMM outputs that stay
 //     inside an epilogue (the pre-activations, h2 wp^T + bp, and u) are not rounded;
 //   * out = round(patch_embeds + u): one rounding. out may alias patch_embeds.
+// int8 weights (CPU only): the five matrices are int8 with one fp32 scale per row (W[n, k] = q[n, k] * s[n]);
+// everything else is fp32 and follows the fp32 contract on the dequantised weights, which are widened to fp32
+// per (chunk, k block) just before the GEMM reads them.
 // GELU is the erf form: erf as PyTorch's vectorised CPU kernel evaluates it (Abramowitz-Stegun 7.1.26,
 // |error| <= 1.5e-7) on CPU, erff on CUDA.
 //
@@ -24,9 +27,9 @@
 #include <cstdint>
 #include <string>
 
-enum class DType : int { f32 = 0, bf16 = 1 };
+enum class DType : int { f32 = 0, bf16 = 1, i8w = 2 };  // i8w: int8 matrices + fp32 row scales, fp32 I/O
 
-// One reasoner's weights (torch nn.Linear layout), C-contiguous, all of `dtype`. Host pointers for the CPU
+// One reasoner's weights (torch nn.Linear layout), C-contiguous, all of `dtype` (i8w: matrices int8, biases fp32). Host pointers for the CPU
 // kernel, device pointers for the CUDA kernel. In no_mlp mode w1..bg are unused (may be null) and H = 0.
 struct ReasonerWeights {
   const void *w1 = nullptr, *b1 = nullptr;  // (H, d), (H,)
@@ -34,6 +37,8 @@ struct ReasonerWeights {
   const void *wp = nullptr, *bp = nullptr;  // (d, H), (d,)
   const void *wg = nullptr, *bg = nullptr;  // (d, d), (d,)
   const void *wu = nullptr, *bu = nullptr;  // (nV, d), (nV,)
+  // i8w only: the matrices' row scales, fp32: s1 (H,), s2 (H,), sp (d,), sg (d,), su (nV,)
+  const float *s1 = nullptr, *s2 = nullptr, *sp = nullptr, *sg = nullptr, *su = nullptr;
   int64_t d = 0, H = 0, nV = 0;
   DType dtype = DType::f32;
   bool no_mlp = false;

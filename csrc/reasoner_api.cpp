@@ -11,6 +11,7 @@
 #include <pybind11/numpy.h>
 #include <pybind11/pybind11.h>
 
+#include <cmath>
 #include <memory>
 #include <sstream>
 #include <string>
@@ -38,8 +39,11 @@ bool is_bf16(const py::array &a) {
   return a.itemsize() == 2 && (k == 'u' || k == 'i' || py::str(a.dtype()).cast<std::string>() == "bfloat16");
 }
 bool is_idx(const py::array &a) { return a.dtype().kind() == 'i' && (a.itemsize() == 4 || a.itemsize() == 8); }
+bool is_i8(const py::array &a) { return a.dtype().kind() == 'i' && a.itemsize() == 1; }
 std::string dtype_str(const py::array &a) { return py::str(a.dtype()).cast<std::string>(); }
 const char *dtype_name(DType t) { return t == DType::bf16 ? "bf16 bits (uint16/int16)" : "float32"; }
+// The I/O dtype of a pack: i8w packs take and give float32.
+DType io_dtype(DType t) { return t == DType::i8w ? DType::f32 : t; }
 
 std::string shape_str(const std::vector<int64_t> &s) {
   std::ostringstream o;
@@ -70,6 +74,17 @@ const void *check_float(const py::array &a, const char *name, const char *sym, c
   return a.data();
 }
 
+// An int8 matrix of shape `want`, C-contiguous (the weights of an i8w pack).
+const void *check_i8(const py::array &a, const char *name, const char *sym, const std::vector<int64_t> &want) {
+  if (shape_of(a) != want)
+    value_error(std::string(name) + " must have shape " + sym + " = " + shape_str(want) + ", got " +
+                shape_str(shape_of(a)));
+  if (!is_i8(a)) type_error(std::string(name) + " must be int8 like wu, got " + dtype_str(a));
+  if (!(a.flags() & py::array::c_style))
+    value_error(std::string(name) + " must be C-contiguous (use np.ascontiguousarray)");
+  return a.data();
+}
+
 // Indices must lie in [0, hi): checked on the host, so this only runs where the memory is host memory.
 template <class I>
 void check_range(const I *v, int64_t P, int64_t hi, const char *name, const char *hi_name) {
@@ -85,6 +100,8 @@ void check_range(const void *v, bool idx64, int64_t P, int64_t hi, const char *n
 
 // The pack: weights checked once. Shapes (nn.Linear layout): w1 (H, d), b1 (H,), w2 (H, H), b2 (H,),
 // wp (d, H), bp (d,), wg (d, d), bg (d,), wu (nV, d), bu (nV,); no_mlp: only wu, bu (w1..bg may be None).
+// int8 matrices (CPU only) come with `scales` = (s1 (H,), s2 (H,), sp (d,), sg (d,), su (nV,)), fp32, one per row
+// (no_mlp: only su is read; the others may be None); the biases are then fp32.
 struct Pack {
   ReasonerWeights w;
   std::vector<py::object> keep;  // the checked arrays (a CPU pack reads them in place)
@@ -109,24 +126,48 @@ struct Pack {
                                            const py::object &b2, const py::object &wp, const py::object &bp,
                                            const py::object &wg, const py::object &bg, const py::object &wu_o,
                                            const py::object &bu, bool no_mlp, const py::array *dtype_of,
-                                           const char *like) {
+                                           const char *like, const py::object &scales = py::none()) {
     auto pk = std::make_unique<Pack>();
     ReasonerWeights &w = pk->w;
     const py::array wu = as_array(wu_o, "wu");
     const py::array &src = dtype_of ? *dtype_of : wu;
-    if (!is_f32(src) && !is_bf16(src))
-      type_error(std::string(like) + " must be float32 or bf16 bits (uint16/int16), got " + dtype_str(src));
-    w.dtype = is_bf16(src) ? DType::bf16 : DType::f32;
+    const bool i8 = !dtype_of && is_i8(wu);
+    if (!i8 && !is_f32(src) && !is_bf16(src))
+      type_error(std::string(like) + " must be float32, bf16 bits (uint16/int16) or int8 (with scales), got " +
+                 dtype_str(src));
+    if (i8 != !scales.is_none())
+      value_error(i8 ? "int8 weights need scales=(s1, s2, sp, sg, su)" : "scales are for int8 weights only");
+#ifdef EDGEVR_WITH_CUDA
+    if (i8) type_error("int8 weights run on the CPU kernel only (edgevr._C)");
+#endif
+    w.dtype = i8 ? DType::i8w : is_bf16(src) ? DType::bf16 : DType::f32;
     w.no_mlp = no_mlp;
     if (wu.ndim() != 2) value_error("wu must have shape (n*V, d), got ndim " + std::to_string(wu.ndim()));
     w.nV = wu.shape(0), w.d = wu.shape(1);
     if (w.nV < 1 || w.d < 1) value_error("wu must have shape (n*V, d) with n*V >= 1 and d >= 1, got " +
                                          shape_str(shape_of(wu)));
     const int64_t d = w.d, nV = w.nV;
+    // matrices (int8 in an i8w pack) and biases (always the I/O dtype)
     const auto take = [&](const py::object &o, const char *name, const char *sym, std::vector<int64_t> shape,
-                          const void **dst) {
+                          const void **dst, bool matrix) {
       const py::array a = as_array(o, name);
-      *dst = check_float(a, name, sym, shape, w.dtype, like);
+      *dst = matrix && i8 ? check_i8(a, name, sym, shape) : check_float(a, name, sym, shape, io_dtype(w.dtype), like);
+      pk->keep.push_back(a);
+    };
+    py::tuple sc;
+    if (i8) {
+      if (!py::isinstance<py::tuple>(scales) && !py::isinstance<py::list>(scales))
+        type_error("scales must be a tuple (s1, s2, sp, sg, su)");
+      sc = py::tuple(scales);
+      if (sc.size() != 5) value_error("scales must be 5 arrays (s1, s2, sp, sg, su), got " + std::to_string(sc.size()));
+    }
+    const auto scale = [&](int i, const char *name, const char *sym, int64_t rows, const float **dst) {
+      const py::array a = as_array(sc[i], name);
+      *dst = static_cast<const float *>(check_float(a, name, sym, {rows}, DType::f32, "the biases"));
+      const float *v = *dst;
+      for (int64_t r = 0; r < rows; ++r)
+        if (!(std::isfinite(v[r]) && v[r] >= 0.0f))
+          value_error(std::string(name) + "[" + std::to_string(r) + "] must be finite and >= 0");
       pk->keep.push_back(a);
     };
     if (!no_mlp) {
@@ -136,17 +177,24 @@ struct Pack {
                     shape_str(shape_of(w1a)));
       w.H = w1a.shape(0);
       const int64_t H = w.H;
-      take(w1, "w1", "(H, d)", {H, d}, &w.w1);
-      take(b1, "b1", "(H,)", {H}, &w.b1);
-      take(w2, "w2", "(H, H)", {H, H}, &w.w2);
-      take(b2, "b2", "(H,)", {H}, &w.b2);
-      take(wp, "wp", "(d, H)", {d, H}, &w.wp);
-      take(bp, "bp", "(d,)", {d}, &w.bp);
-      take(wg, "wg", "(d, d)", {d, d}, &w.wg);
-      take(bg, "bg", "(d,)", {d}, &w.bg);
+      take(w1, "w1", "(H, d)", {H, d}, &w.w1, true);
+      take(b1, "b1", "(H,)", {H}, &w.b1, false);
+      take(w2, "w2", "(H, H)", {H, H}, &w.w2, true);
+      take(b2, "b2", "(H,)", {H}, &w.b2, false);
+      take(wp, "wp", "(d, H)", {d, H}, &w.wp, true);
+      take(bp, "bp", "(d,)", {d}, &w.bp, false);
+      take(wg, "wg", "(d, d)", {d, d}, &w.wg, true);
+      take(bg, "bg", "(d,)", {d}, &w.bg, false);
+      if (i8) {
+        scale(0, "s1", "(H,)", H, &w.s1);
+        scale(1, "s2", "(H,)", H, &w.s2);
+        scale(2, "sp", "(d,)", d, &w.sp);
+        scale(3, "sg", "(d,)", d, &w.sg);
+      }
     }
-    take(wu, "wu", "(n*V, d)", {nV, d}, &w.wu);
-    take(bu, "bu", "(n*V,)", {nV}, &w.bu);
+    take(wu, "wu", "(n*V, d)", {nV, d}, &w.wu, true);
+    take(bu, "bu", "(n*V,)", {nV}, &w.bu, false);
+    if (i8) scale(4, "su", "(n*V,)", nV, &w.su);
     return pk;
   }
 
@@ -213,11 +261,11 @@ struct Pack {
     ReasonerInputs in;
     in.T = z.shape(0), in.P = pe.shape(0), in.V = pe.shape(1);
     const int64_t n = slots(in.V);
-    in.z = check_float(z, "z", "(T, d)", {in.T, w.d}, w.dtype, like);
-    in.patch_embeds = check_float(pe, "patch_embeds", "(P, V)", {in.P, in.V}, w.dtype, like);
+    in.z = check_float(z, "z", "(T, d)", {in.T, w.d}, io_dtype(w.dtype), like);
+    in.patch_embeds = check_float(pe, "patch_embeds", "(P, V)", {in.P, in.V}, io_dtype(w.dtype), like);
     if (out_o.is_none()) out_o = py::array(pe.dtype(), std::vector<py::ssize_t>{py::ssize_t(in.P), py::ssize_t(in.V)});
     const py::array out = as_array(out_o, "out");
-    in.out = const_cast<void *>(check_float(out, "out", "(P, V)", {in.P, in.V}, w.dtype, like));
+    in.out = const_cast<void *>(check_float(out, "out", "(P, V)", {in.P, in.V}, io_dtype(w.dtype), like));
     if (!out.writeable()) value_error("out must be writeable");
     for (auto [a, name] : {std::pair{&tok, "patch_token"}, std::pair{&slot, "patch_slot"}}) {
       if (!is_idx(*a)) type_error(std::string(name) + " must be int32 or int64, got " + dtype_str(*a));
@@ -307,12 +355,12 @@ PYBIND11_MODULE(EDGEVR_MODULE, m) {
   py::class_<Pack>(m, "ReasonerPack",
                    "One reasoner's weights, checked once. CPU: the arrays are kept and read in place. CUDA: the "
                    "array constructor uploads them once; from_ptrs borrows device memory.")
-      .def(py::init([](WEIGHT_ARGS, bool no_mlp) {
-             auto pk = Pack::from_arrays(w1, b1, w2, b2, wp, bp, wg, bg, wu, bu, no_mlp, nullptr, "wu");
+      .def(py::init([](WEIGHT_ARGS, bool no_mlp, const py::object &scales) {
+             auto pk = Pack::from_arrays(w1, b1, w2, b2, wp, bp, wg, bg, wu, bu, no_mlp, nullptr, "wu", scales);
              pk->upload();
              return pk;
            }),
-           WEIGHT_NAMES, py::kw_only(), "no_mlp"_a = false)
+           WEIGHT_NAMES, py::kw_only(), "no_mlp"_a = false, "scales"_a = py::none())
       .def_static("from_ptrs", &Pack::from_ptrs, "w1"_a, "b1"_a, "w2"_a, "b2"_a, "wp"_a, "bp"_a, "wg"_a, "bg"_a,
                   "wu"_a, "bu"_a, py::kw_only(), "d"_a, "H"_a, "nV"_a, "bf16"_a, "no_mlp"_a = false,
                   "Borrow weights at these addresses (host for _C, device for _C_cuda; 0 for unused MLP weights "
@@ -329,6 +377,7 @@ PYBIND11_MODULE(EDGEVR_MODULE, m) {
       .def_property_readonly("H", [](const Pack &p) { return p.w.H; })
       .def_property_readonly("nV", [](const Pack &p) { return p.w.nV; })
       .def_property_readonly("bf16", [](const Pack &p) { return p.w.dtype == DType::bf16; })
+      .def_property_readonly("int8", [](const Pack &p) { return p.w.dtype == DType::i8w; })
       .def_property_readonly("no_mlp", [](const Pack &p) { return p.w.no_mlp; })
       .def_property_readonly("device_bytes", [](const Pack &p) {
         (void)p;

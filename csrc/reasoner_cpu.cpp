@@ -7,8 +7,8 @@
 //   r  = round(round(sigmoid(z wg^T + bg)) * (h2 wp^T + bp))   both GEMMs on the same chunk of (T, d): g is
 //                                                              never stored
 //   out[p] = round(patch_embeds[p] + (r wu^T + bu)[token, slot])  scatter from the chunk: u is never stored
-// round() is the contract's rounding to the I/O dtype (identity for fp32). bf16 weights are widened to fp32
-// per (chunk, 512-wide k block) just before OpenBLAS reads them. Elementwise math is branch-free so the
+// round() is the contract's rounding to the I/O dtype (identity for fp32). bf16 weights, and int8 weights times
+// their row scales, are widened to fp32 per (chunk, 512-wide k block) just before OpenBLAS reads them. Elementwise math is branch-free so the
 // compiler vectorises it; erf is the Abramowitz-Stegun 7.1.26 form PyTorch's vectorised CPU GELU uses.
 #include <dlfcn.h>
 #include <omp.h>
@@ -41,6 +41,7 @@ inline float bits_f(uint32_t u) { return __builtin_bit_cast(float, u); }
 inline uint32_t f_bits(float f) { return __builtin_bit_cast(uint32_t, f); }
 inline float to_f32(float x) { return x; }
 inline float to_f32(bf16 x) { return bits_f(uint32_t(x) << 16); }
+inline float to_f32(int8_t x) { return float(x); }
 // Round to nearest even bf16, as bits in the high half; NaN stays a (quiet) NaN.
 inline uint32_t bf16_hi(float v) {
   const uint32_t u = f_bits(v);
@@ -93,12 +94,13 @@ Chunks chunks(int64_t N) {
 
 constexpr int64_t KB = 512;  // k block for widening bf16 weights: nc x KB fp32 = 1 MiB at most
 
-// C (M, nc) = A (M, K; row stride lda) . B[n0 : n0+nc, :]^T with B (N, K) of W. `wide`: nc x KB scratch.
+// C (M, nc) = A (M, K; row stride lda) . B[n0 : n0+nc, :]^T with B (N, K) of W; int8 B: row n times scale[n].
+// `wide`: nc x KB scratch.
 template <class W>
-void product(int64_t M, int64_t K, const float *A, int64_t lda, const W *B, int64_t n0, int64_t nc, float *C,
-             float *wide) {
+void product(int64_t M, int64_t K, const float *A, int64_t lda, const W *B, const float *scale, int64_t n0,
+             int64_t nc, float *C, float *wide) {
   if constexpr (std::is_same_v<W, float>) {
-    (void)wide;
+    (void)wide, (void)scale;
     g_sgemm(kRowMajor, kNoTrans, kTrans, int(M), int(nc), int(K), 1.0f, A, int(lda), B + n0 * K, int(K), 0.0f, C,
             int(nc));
   } else {
@@ -107,8 +109,9 @@ void product(int64_t M, int64_t K, const float *A, int64_t lda, const W *B, int6
       for (int64_t j = 0; j < nc; ++j) {
         const W *src = B + (n0 + j) * K + k0;
         float *dst = wide + j * kb;
+        const float s = scale ? scale[n0 + j] : 1.0f;
 #pragma omp simd
-        for (int64_t k = 0; k < kb; ++k) dst[k] = to_f32(src[k]);
+        for (int64_t k = 0; k < kb; ++k) dst[k] = to_f32(src[k]) * s;
       }
       g_sgemm(kRowMajor, kNoTrans, kTrans, int(M), int(nc), int(kb), 1.0f, A + k0, int(lda), wide, int(kb),
               k0 == 0 ? 0.0f : 1.0f, C, int(nc));
@@ -116,19 +119,21 @@ void product(int64_t M, int64_t K, const float *A, int64_t lda, const W *B, int6
   }
 }
 
-template <class W>
+// W: the matrices' storage (float, bf16 or int8_t); IO: every other array's (float or bf16).
+template <class W, class IO>
 void forward(const ReasonerWeights &p, const ReasonerInputs &in, int nt) {
   const int64_t T = in.T, d = p.d, H = p.H, V = in.V, n = p.nV / in.V, nV = p.nV, P = in.P;
   const auto w = [](const void *ptr) { return static_cast<const W *>(ptr); };
+  const auto io = [](const void *ptr) { return static_cast<const IO *>(ptr); };
 
   // z as fp32 (read in place when it already is).
   std::vector<float> zbuf;
   const float *zf = nullptr;
-  if constexpr (std::is_same_v<W, float>) {
+  if constexpr (std::is_same_v<IO, float>) {
     zf = static_cast<const float *>(in.z);
   } else {
     zbuf.resize(size_t(T * d));
-    const W *z = w(in.z);
+    const IO *z = io(in.z);
     for (int64_t i = 0; i < T * d; ++i) zbuf[i] = to_f32(z[i]);
     zf = zbuf.data();
   }
@@ -150,8 +155,8 @@ void forward(const ReasonerWeights &p, const ReasonerInputs &in, int nt) {
   const float *rin = p.no_mlp ? zf : r.data();
   const Chunks cH = chunks(H), cd = chunks(d), cu = chunks(nV);
   const int64_t maxw = std::max({p.no_mlp ? int64_t(0) : std::max(cH.width, cd.width), cu.width});
-  const W *pe = w(in.patch_embeds);
-  W *out = static_cast<W *>(in.out);
+  const IO *pe = io(in.patch_embeds);
+  IO *out = static_cast<IO *>(in.out);
 
 #pragma omp parallel num_threads(nt)
   {
@@ -161,55 +166,55 @@ void forward(const ReasonerWeights &p, const ReasonerInputs &in, int nt) {
 #pragma omp for schedule(static)
       for (int64_t c = 0; c < cH.count; ++c) {  // h1 = round(gelu(z w1^T + b1))
         const int64_t n0 = c * cH.width, nc = std::min(cH.width, H - n0);
-        product(T, d, zf, d, w(p.w1), n0, nc, c1.data(), wide.data());
-        const W *b = w(p.b1) + n0;
+        product(T, d, zf, d, w(p.w1), p.s1, n0, nc, c1.data(), wide.data());
+        const IO *b = io(p.b1) + n0;
         for (int64_t i = 0; i < T; ++i) {
           const float *src = c1.data() + i * nc;
           float *dst = h1.data() + i * H + n0;
 #pragma omp simd
-          for (int64_t j = 0; j < nc; ++j) dst[j] = round_io<W>(gelu(src[j] + to_f32(b[j])));
+          for (int64_t j = 0; j < nc; ++j) dst[j] = round_io<IO>(gelu(src[j] + to_f32(b[j])));
         }
       }
 #pragma omp for schedule(static)
       for (int64_t c = 0; c < cH.count; ++c) {  // h2 = round(h1 w2^T + b2)
         const int64_t n0 = c * cH.width, nc = std::min(cH.width, H - n0);
-        product(T, H, h1.data(), H, w(p.w2), n0, nc, c1.data(), wide.data());
-        const W *b = w(p.b2) + n0;
+        product(T, H, h1.data(), H, w(p.w2), p.s2, n0, nc, c1.data(), wide.data());
+        const IO *b = io(p.b2) + n0;
         for (int64_t i = 0; i < T; ++i) {
           const float *src = c1.data() + i * nc;
           float *dst = h2.data() + i * H + n0;
 #pragma omp simd
-          for (int64_t j = 0; j < nc; ++j) dst[j] = round_io<W>(src[j] + to_f32(b[j]));
+          for (int64_t j = 0; j < nc; ++j) dst[j] = round_io<IO>(src[j] + to_f32(b[j]));
         }
       }
 #pragma omp for schedule(static)
       for (int64_t c = 0; c < cd.count; ++c) {  // r = round(round(sigmoid(z wg^T + bg)) * (h2 wp^T + bp))
         const int64_t n0 = c * cd.width, nc = std::min(cd.width, d - n0);
-        product(T, d, zf, d, w(p.wg), n0, nc, c1.data(), wide.data());
-        product(T, H, h2.data(), H, w(p.wp), n0, nc, c2.data(), wide.data());
-        const W *bg = w(p.bg) + n0, *bp = w(p.bp) + n0;
+        product(T, d, zf, d, w(p.wg), p.sg, n0, nc, c1.data(), wide.data());
+        product(T, H, h2.data(), H, w(p.wp), p.sp, n0, nc, c2.data(), wide.data());
+        const IO *bg = io(p.bg) + n0, *bp = io(p.bp) + n0;
         for (int64_t i = 0; i < T; ++i) {
           const float *gs = c1.data() + i * nc, *ms = c2.data() + i * nc;
           float *dst = r.data() + i * d + n0;
 #pragma omp simd
           for (int64_t j = 0; j < nc; ++j)
-            dst[j] = round_io<W>(round_io<W>(sigmoid(gs[j] + to_f32(bg[j]))) * (ms[j] + to_f32(bp[j])));
+            dst[j] = round_io<IO>(round_io<IO>(sigmoid(gs[j] + to_f32(bg[j]))) * (ms[j] + to_f32(bp[j])));
         }
       }
     }
 #pragma omp for schedule(static)
     for (int64_t c = 0; c < cu.count; ++c) {  // out[p] = round(pe[p] + (r wu^T + bu)[token, slot])
       const int64_t n0 = c * cu.width, nc = std::min(cu.width, nV - n0);
-      product(T, d, rin, d, w(p.wu), n0, nc, c1.data(), wide.data());
-      const W *bu = w(p.bu) + n0;
+      product(T, d, rin, d, w(p.wu), p.su, n0, nc, c1.data(), wide.data());
+      const IO *bu = io(p.bu) + n0;
       for (int64_t i = 0; i < T; ++i) {
         const float *u = c1.data() + i * nc;
         for (int64_t j = 0; j < nc;) {  // a run of columns inside one slot: (slot, c .. c + len)
           const int64_t col = n0 + j, q = i * n + col / V, c0 = col % V, len = std::min(nc - j, V - c0);
           for (int64_t s = start[q]; s < start[q + 1]; ++s) {
             const int64_t off = order[s] * V + c0;
-            const W *src = pe + off;
-            W *dst = out + off;
+            const IO *src = pe + off;
+            IO *dst = out + off;
 #pragma omp simd
             for (int64_t jj = 0; jj < len; ++jj) store(dst + jj, to_f32(src[jj]) + (u[j + jj] + to_f32(bu[j + jj])));
           }
@@ -244,6 +249,7 @@ void reasoner_forward_cpu(const ReasonerWeights &w, const ReasonerInputs &in, in
   if (!g_sgemm) throw std::runtime_error("edgevr._C: OpenBLAS is not loaded (the scipy-openblas32 package)");
   if (in.P == 0) return;
   const int nt = num_threads > 0 ? num_threads : omp_get_max_threads();
-  if (w.dtype == DType::bf16) forward<bf16>(w, in, nt);
-  else forward<float>(w, in, nt);
+  if (w.dtype == DType::bf16) forward<bf16, bf16>(w, in, nt);
+  else if (w.dtype == DType::i8w) forward<int8_t, float>(w, in, nt);
+  else forward<float, float>(w, in, nt);
 }

@@ -8,6 +8,9 @@ Weights are checked (and on CUDA uploaded) once per reasoner with :class:`Packed
 
     pack = PackedReasoner(weights, device="cpu", no_mlp=False)
     out = pack.run(z, patch_token, patch_slot, patch_embeds, out=None, num_threads=0)
+
+``PackedReasoner(fp32 weights, int8=True)`` (CPU) keeps the five matrices as int8 with one fp32 scale per row
+(symmetric, max |w| / 127): a quarter of the bytes; z, biases and the output stay fp32.
 """
 
 from __future__ import annotations
@@ -43,6 +46,17 @@ HAVE_C = not C_ERROR
 HAVE_CUDA = _C_cuda is not None
 MLP_KEYS = ("w1", "b1", "w2", "b2", "wp", "bp", "wg", "bg")
 WEIGHT_KEYS = MLP_KEYS + ("wu", "bu")
+MATRIX_KEYS = ("w1", "w2", "wp", "wg", "wu")  # int8 packs: each with a row scale, in this order
+
+
+def quantize_rows(w):
+    """Symmetric int8 per row: (q, s) with w ~= q * s[:, None], s = max |row| / 127 (0 for an all-zero row)."""
+    import numpy as np
+
+    w = np.asarray(w, dtype=np.float32)
+    s = np.abs(w).max(axis=1) / 127.0
+    q = np.rint(w / np.where(s > 0, s, 1.0)[:, None])
+    return np.clip(q, -127, 127).astype(np.int8), s.astype(np.float32)
 
 
 def _module(device: str):
@@ -65,15 +79,24 @@ class PackedReasoner:
     bu (n*V) in torch Linear layout -- the MLP weights may be absent when no_mlp.
     """
 
-    def __init__(self, weights: dict, device: str = "cpu", no_mlp: bool = False):
+    def __init__(self, weights: dict, device: str = "cpu", no_mlp: bool = False, int8: bool = False):
+        if int8 and device != "cpu":
+            raise EdgevrError("int8 reasoner weights run on the CPU kernel only")
         mod = _module(device)
-        mlp = [None if no_mlp else weights.get(k) for k in MLP_KEYS]
-        self.device, self.no_mlp = device, no_mlp
-        self.native = mod.ReasonerPack(*mlp, weights.get("wu"), weights.get("bu"), no_mlp=no_mlp)
+        w = dict(weights)
+        scales = None
+        if int8:
+            q = {k: quantize_rows(w[k]) for k in MATRIX_KEYS if w.get(k) is not None and not (no_mlp and k != "wu")}
+            w.update({k: v[0] for k, v in q.items()})
+            scales = tuple(q[k][1] if k in q else None for k in MATRIX_KEYS)
+        mlp = [None if no_mlp else w.get(k) for k in MLP_KEYS]
+        self.device, self.no_mlp, self._arrays = device, no_mlp, w  # int8: the pack reads these arrays in place
+        self.native = mod.ReasonerPack(*mlp, w.get("wu"), w.get("bu"), no_mlp=no_mlp, scales=scales)
 
     @property
     def shape(self) -> dict:
-        return dict(d=self.native.d, H=self.native.H, nV=self.native.nV, bf16=self.native.bf16)
+        return dict(d=self.native.d, H=self.native.H, nV=self.native.nV, bf16=self.native.bf16,
+                    int8=self.native.int8)
 
     def run(self, z, patch_token, patch_slot, patch_embeds, out=None, num_threads: int = 0):
         """patch_embeds + the reasoner's hint for tokens z (T, d) at patches (patch_token, patch_slot) (P,),

@@ -113,6 +113,66 @@ def test_parity_vs_fp64(case, dtype):
         assert op.dtype == dtype and max_err(op, want) <= bound
 
 
+def test_quantize_rows_is_symmetric_per_row():
+    w = np.array([[0.5, -1.0, 0.25], [0.0, 0.0, 0.0], [3.0, 1.0, -2.0]], dtype=np.float32)
+    q, s = kernels_np.quantize_rows(w)
+    assert q.dtype == np.int8 and s.dtype == np.float32 and q.shape == w.shape
+    np.testing.assert_allclose(s, [1 / 127, 0.0, 3 / 127], rtol=1e-6)  # an all-zero row gets scale 0
+    assert np.abs(q).max() == 127 and (q[1] == 0).all()
+    assert np.abs(q * s[:, None] - w).max() <= s.max() / 2 + 1e-7  # round to nearest
+
+
+@pytest.mark.parametrize("case", CASES, ids=[f"{c[4]}-d{c[2]}-T{c[0] * c[1]}{'-nomlp' if c[6] else ''}" for c in CASES])
+def test_int8_weights_equal_fp64_on_the_dequantised_weights(case):
+    """int8 matrices times their row scales, everything else fp32: within the fp32 bound of the fp64 reference run
+    on the dequantised weights; against the fp32 weights the error is the quantisation's (reported by
+    benchmarks/bench_kernels.py), a few percent of the hint here."""
+    gh, gw, d, V, layout, H, no_mlp = case
+    args, _ = make_case(gh, gw, d, V, layout, H, seed=3)
+    z, *w, tok, slot, pe = np_args(args)
+    weights = dict(zip(KEYS, w))
+    pack = kernels_np.PackedReasoner(weights, no_mlp=no_mlp, int8=True)
+    assert pack.shape["int8"]
+    got = torch.from_numpy(pack.run(z, tok, slot, pe))
+    deq = dict(weights)
+    for k in kernels_np.MATRIX_KEYS:
+        q, s = kernels_np.quantize_rows(weights[k])
+        deq[k] = q.astype(np.float32) * s[:, None]
+    dargs = [args[0]] + [torch.from_numpy(deq[k]) for k in KEYS] + args[-3:]
+    want = ref64(dargs, no_mlp)
+    torch_err = max_err(kernels.reasoner_reference(*dargs, no_mlp=no_mlp), want)
+    bound = 2 * max(torch_err, 2 * torch.finfo(torch.float32).eps * want.abs().max().item())
+    assert max_err(got, want) <= bound, (max_err(got, want), torch_err)
+    fp32 = ref64(args, no_mlp)
+    hint = (fp32 - args[-1].double()).abs().max().item()
+    assert 0 < max_err(got, fp32) < 0.05 * hint  # quantised: not the fp32 answer, but close to it
+
+
+def test_int8_pack_refusals():
+    args, _ = make_case(2, 2, 16, 8, seed=1)
+    z, *w, tok, slot, pe = np_args(args)
+    weights = dict(zip(KEYS, w))
+    q = {k: kernels_np.quantize_rows(weights[k]) for k in kernels_np.MATRIX_KEYS}
+    i8 = {**weights, **{k: v[0] for k, v in q.items()}}
+    scales = tuple(q[k][1] for k in kernels_np.MATRIX_KEYS)
+    mlp = [i8[k] for k in kernels_np.MLP_KEYS]
+    Pack = kernels_np._C.ReasonerPack
+    with pytest.raises(ValueError, match="int8 weights need scales"):
+        Pack(*mlp, i8["wu"], i8["bu"])
+    with pytest.raises(ValueError, match="scales are for int8 weights only"):
+        Pack(*[weights[k] for k in kernels_np.MLP_KEYS], weights["wu"], weights["bu"], scales=scales)
+    with pytest.raises(ValueError, match=r"su must have shape \(n\*V,\)"):
+        Pack(*mlp, i8["wu"], i8["bu"], scales=scales[:4] + (scales[4][:-1],))
+    with pytest.raises(ValueError, match=r"s2\[0\] must be finite and >= 0"):
+        Pack(*mlp, i8["wu"], i8["bu"], scales=(scales[0], np.full_like(scales[1], np.nan)) + scales[2:])
+    with pytest.raises(TypeError, match="w2 must be int8 like wu"):
+        Pack(*[weights["w2"] if k == "w2" else i8[k] for k in kernels_np.MLP_KEYS], i8["wu"], i8["bu"], scales=scales)
+    with pytest.raises(TypeError, match="b1 must be float32"):
+        Pack(*[i8["w1"], i8["w1"][:, 0].copy()] + mlp[2:], i8["wu"], i8["bu"], scales=scales)
+    with pytest.raises(EdgevrError, match="int8 reasoner weights run on the CPU kernel only"):
+        kernels_np.PackedReasoner(weights, device="cuda", int8=True)
+
+
 def test_int32_indices_and_threads_are_deterministic():
     args, _ = make_case(4, 5, 48, 32)
     base = run_np(args, False)
@@ -212,7 +272,7 @@ def test_packed_reasoner_is_made_once_and_reused(dtype, monkeypatch):
     z, *w, tok, slot, pe = np_args(args)
     weights = dict(zip(KEYS, w))
     pack = kernels_np.PackedReasoner(weights)
-    assert made == [1] and pack.shape == dict(d=48, H=96, nV=128, bf16=dtype == torch.bfloat16)
+    assert made == [1] and pack.shape == dict(d=48, H=96, nV=128, bf16=dtype == torch.bfloat16, int8=False)
     first = pack.run(z, tok, slot, pe)
     second = kernels_np.reasoner_fused_np(z, pack, tok, slot, pe, num_threads=1)
     assert made == [1], "the pack must be reused, not rebuilt per call"
