@@ -16,8 +16,8 @@ precision (fp32, or bf16 rounding after every op). Exits 1 if parity fails.
 CPU rows: edgevr._C (a PackedReasoner, numpy arrays: the deploy runtime's path), torch op
 (torch.ops.edgevr.reasoner_fused, by address), torch eager, numpy unfused (numpy matmuls + elementwise, fp32),
 with --int8 edgevr._C on int8 weights (row scales; its error vs fp64 is the quantisation's), optionally an older
-edgevr._C build; all interleaved round by round (the machine may be shared: compare rows of
-one run, meta.ratios).
+edgevr._C build; all interleaved round by round, with a COOLDOWN_S pause before each timed call (so no thread pool
+is still spinning from the previous one; the machine may be shared: compare rows of one run, meta.ratios).
 """
 
 from __future__ import annotations
@@ -43,6 +43,9 @@ SHAPES = {  # name: (T, d, n, V, reps)
     "7b": (299, 3584, 4, 1280, 3),
 }
 KEYS = ("w1", "b1", "w2", "b2", "wp", "bp", "wg", "bg", "wu", "bu")
+# Before each timed call: the previous implementation's thread pool (numpy's OpenBLAS, torch's OpenMP) busy-waits for
+# a while after its work and would take the cores from the next one (measured: 2x on the 20 ms small-preset shape).
+COOLDOWN_S = 0.2
 
 
 def flops(T, d, n, V):
@@ -205,6 +208,7 @@ def bench_cpu(shapes, use_compile, dtypes, reps_override=None, baseline=None, in
             for i in range(reps):  # rotate the order each round: no row always follows the same neighbour
                 for impl in order[i % len(order):] + order[:i % len(order)]:
                     fn = impls[impl]
+                    time.sleep(COOLDOWN_S)
                     t0 = time.perf_counter()
                     fn()
                     times[impl].append(time.perf_counter() - t0)
@@ -220,7 +224,7 @@ def bench_cpu(shapes, use_compile, dtypes, reps_override=None, baseline=None, in
                 if k != "edgevr._C"}))
     return rows, {"roofline": "torch.matmul fp32 2048^3", "roofline_gflops": roof, "torch": torch.__version__,
                   "threads": torch.get_num_threads(), "blas": kernels_np._C.blas_config(), "ratios": ratios,
-                  "timing": "interleaved rounds, median per implementation"}
+                  "timing": f"interleaved rounds, {COOLDOWN_S} s pause before each call, median per implementation"}
 
 
 def bench_cuda(shapes):
