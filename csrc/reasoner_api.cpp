@@ -44,6 +44,7 @@ std::string dtype_str(const py::array &a) { return py::str(a.dtype()).cast<std::
 const char *dtype_name(DType t) { return t == DType::bf16 ? "bf16 bits (uint16/int16)" : "float32"; }
 // The I/O dtype of a pack: i8w packs take and give float32.
 DType io_dtype(DType t) { return t == DType::i8w ? DType::f32 : t; }
+constexpr const char *kInt8Io = "the I/O of an int8-weight pack";
 
 std::string shape_str(const std::vector<int64_t> &s) {
   std::ostringstream o;
@@ -151,7 +152,8 @@ struct Pack {
     const auto take = [&](const py::object &o, const char *name, const char *sym, std::vector<int64_t> shape,
                           const void **dst, bool matrix) {
       const py::array a = as_array(o, name);
-      *dst = matrix && i8 ? check_i8(a, name, sym, shape) : check_float(a, name, sym, shape, io_dtype(w.dtype), like);
+      *dst = matrix && i8 ? check_i8(a, name, sym, shape)
+                          : check_float(a, name, sym, shape, io_dtype(w.dtype), i8 ? kInt8Io : like);
       pk->keep.push_back(a);
     };
     py::tuple sc;
@@ -297,7 +299,7 @@ struct Pack {
 
   py::object run(const py::object &z, const py::object &tok, const py::object &slot, const py::object &pe,
                  py::object out, int num_threads) const {
-    const ReasonerInputs in = check_inputs(z, tok, slot, pe, out, "the weights");
+    const ReasonerInputs in = check_inputs(z, tok, slot, pe, out, w.dtype == DType::i8w ? kInt8Io : "the weights");
     run_checked(in, num_threads);
     return out;
   }

@@ -167,8 +167,11 @@ def test_int8_pack_refusals():
         Pack(*mlp, i8["wu"], i8["bu"], scales=(scales[0], np.full_like(scales[1], np.nan)) + scales[2:])
     with pytest.raises(TypeError, match="w2 must be int8 like wu"):
         Pack(*[weights["w2"] if k == "w2" else i8[k] for k in kernels_np.MLP_KEYS], i8["wu"], i8["bu"], scales=scales)
-    with pytest.raises(TypeError, match="b1 must be float32"):
+    with pytest.raises(TypeError, match="b1 must be float32 like the I/O of an int8-weight pack, got int8"):
         Pack(*[i8["w1"], i8["w1"][:, 0].copy()] + mlp[2:], i8["wu"], i8["bu"], scales=scales)
+    pack = Pack(*mlp, i8["wu"], i8["bu"], scales=scales)
+    with pytest.raises(TypeError, match="z must be float32 like the I/O of an int8-weight pack"):
+        pack.run(z.astype(np.float64), tok, slot, pe)
     with pytest.raises(EdgevrError, match="int8 reasoner weights run on the CPU kernel only"):
         kernels_np.PackedReasoner(weights, device="cuda", int8=True)
 
