@@ -29,8 +29,9 @@
 
 enum class DType : int { f32 = 0, bf16 = 1, i8w = 2 };  // i8w: int8 matrices + fp32 row scales, fp32 I/O
 
-// One reasoner's weights (torch nn.Linear layout), C-contiguous, all of `dtype` (i8w: matrices int8, biases fp32). Host pointers for the CPU
-// kernel, device pointers for the CUDA kernel. In no_mlp mode w1..bg are unused (may be null) and H = 0.
+// One reasoner's weights (torch nn.Linear layout), C-contiguous, all of `dtype` (i8w: matrices int8, biases
+// fp32). Host pointers for the CPU kernel, device pointers for the CUDA kernel. In no_mlp mode w1..bg are unused
+// (may be null) and H = 0.
 struct ReasonerWeights {
   const void *w1 = nullptr, *b1 = nullptr;  // (H, d), (H,)
   const void *w2 = nullptr, *b2 = nullptr;  // (H, H), (H,)

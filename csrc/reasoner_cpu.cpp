@@ -8,8 +8,9 @@
 //                                                              never stored
 //   out[p] = round(patch_embeds[p] + (r wu^T + bu)[token, slot])  scatter from the chunk: u is never stored
 // round() is the contract's rounding to the I/O dtype (identity for fp32). bf16 weights, and int8 weights times
-// their row scales, are widened to fp32 per (chunk, 512-wide k block) just before OpenBLAS reads them. Elementwise math is branch-free so the
-// compiler vectorises it; erf is the Abramowitz-Stegun 7.1.26 form PyTorch's vectorised CPU GELU uses.
+// their row scales, are widened to fp32 per (chunk, 512-wide k block) just before OpenBLAS reads them.
+// Elementwise math is branch-free so the compiler vectorises it; erf is the Abramowitz-Stegun 7.1.26 form
+// PyTorch's vectorised CPU GELU uses.
 #include <dlfcn.h>
 #include <omp.h>
 
@@ -92,7 +93,7 @@ Chunks chunks(int64_t N) {
   return {width, cdiv(N, width)};
 }
 
-constexpr int64_t KB = 512;  // k block for widening bf16 weights: nc x KB fp32 = 1 MiB at most
+constexpr int64_t KB = 512;  // k block for widening bf16/int8 weights: nc x KB fp32 = 1 MiB at most
 
 // C (M, nc) = A (M, K; row stride lda) . B[n0 : n0+nc, :]^T with B (N, K) of W; int8 B: row n times scale[n].
 // `wide`: nc x KB scratch.

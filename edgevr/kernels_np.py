@@ -90,7 +90,7 @@ class PackedReasoner:
             w.update({k: v[0] for k, v in q.items()})
             scales = tuple(q[k][1] if k in q else None for k in MATRIX_KEYS)
         mlp = [None if no_mlp else w.get(k) for k in MLP_KEYS]
-        self.device, self.no_mlp, self._arrays = device, no_mlp, w  # int8: the pack reads these arrays in place
+        self.device, self.no_mlp = device, no_mlp  # the native pack holds the arrays it reads (int8 ones too)
         self.native = mod.ReasonerPack(*mlp, w.get("wu"), w.get("bu"), no_mlp=no_mlp, scales=scales)
 
     @property

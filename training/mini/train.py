@@ -816,18 +816,21 @@ def package(out: Path, model_dir: Path, reasoners: dict, training: dict) -> Path
     return dest
 
 
+def read_walls(out: Path) -> dict:
+    f = out / "walls.json"
+    return json.loads(f.read_text()) if f.is_file() else {}
+
+
 def add_wall(out: Path, key: str, seconds: float) -> None:
     """Adds a stage's wall to OUT/walls.json: each stage's time summed over the invocations that ran it (a resumed
     run keeps what the earlier ones spent)."""
-    f = out / "walls.json"
-    walls = json.loads(f.read_text()) if f.is_file() else {}
+    walls = read_walls(out)
     walls[key] = round(walls.get(key, 0.0) + seconds, 1)
-    f.write_text(json.dumps(walls, indent=1) + "\n")
+    (out / "walls.json").write_text(json.dumps(walls, indent=1) + "\n")
 
 
 def wall_summary(out: Path, this_invocation: float) -> dict:
-    f = out / "walls.json"
-    walls = json.loads(f.read_text()) if f.is_file() else {}
+    walls = read_walls(out)
     return walls | {"total_s": round(sum(walls.values()), 1), "this_invocation_s": round(this_invocation, 1)}
 
 
