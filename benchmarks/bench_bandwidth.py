@@ -157,7 +157,7 @@ def decode_bench(args, bw: dict) -> dict:
     from edgevr.driver import layout
 
     im = [bb.preprocess(frame)]
-    L0 = layout(eng.backend, [im], [eng.driver.plan(im, PROMPT, baseline=False)], pass2=True).ids.shape[1]
+    L0 = layout(eng.backend, [im], [eng.driver.plan(im, PROMPT, baseline=False)], pass2=True)[1].ids.shape[1]
     runners, info = {}, {}
     engines = {"torch": eng}
     if "torch-dynamic" in args.backends:  # before/after: transformers' DynamicCache (a torch.cat per token)

@@ -57,24 +57,28 @@ def cmd_run(args) -> int:
         raise EdgevrError("--backend onnx takes no video input (the deploy runtime runs images)")
     if args.backend == "onnx":
         from edgevr.deploy import load_manifest, run_artifact
+        from edgevr.deploy.artifact import artifact_layout
 
         res = run_artifact(args.artifact, image, args.prompt, mode=args.mode, tau=args.tau,
-                           max_new_tokens=args.max_new_tokens)
+                           max_new_tokens=args.max_new_tokens, pass2_layout=args.pass2_layout)
         manifest = load_manifest(args.artifact)
         model, reasoner = args.artifact, "artifact"
         args.order, args.ablation = manifest.get("order", args.order), manifest.get("ablation", args.ablation)
+        args.pass2_layout = artifact_layout(manifest)
     else:
         from edgevr.eval.engines import check_new_tokens
         from edgevr.runtime import Engine
 
+        args.pass2_layout = args.pass2_layout or "user_turn"
         eng = Engine.load(args.model, reasoner=args.reasoner, dtype=args.dtype, order=args.order,
-                          ablation=args.ablation, quant=args.quant, seed=args.seed)
+                          ablation=args.ablation, quant=args.quant, seed=args.seed, pass2_layout=args.pass2_layout)
         check_new_tokens(eng, args.max_new_tokens)
         res = eng.answer(image, args.prompt, mode=args.mode, tau=args.tau, max_new_tokens=args.max_new_tokens)
         model, reasoner = args.model, args.reasoner
     if args.json:
         print(json.dumps(dict(answer=res.answer, tokens=res.tokens, mode=res.mode, model=model, reasoner=reasoner,
-                              order=args.order, ablation=args.ablation, images=0 if args.video else len(frames),
+                              order=args.order, pass2_layout=args.pass2_layout, ablation=args.ablation,
+                              images=0 if args.video else len(frames),
                               **({"video_frames": len(frames)} if args.video else {}),
                               skipped_pass2=res.skipped_pass2,
                               first_token_prob=res.first_token_prob,

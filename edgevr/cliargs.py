@@ -40,7 +40,7 @@ import typing
 from dataclasses import MISSING, dataclass, field, fields
 from pathlib import Path
 
-from edgevr.constants import ABLATIONS, DEFAULT_MODEL, DTYPES, ORDERS, TORCH_QUANTS
+from edgevr.constants import ABLATIONS, DEFAULT_MODEL, DTYPES, ORDERS, PASS2_LAYOUTS, TORCH_QUANTS
 from edgevr.errors import EdgevrError
 
 
@@ -281,6 +281,9 @@ class ModelArgs:
         "a trained reasoner directory, random:SEED (seeded, non-zero hint), init, none, or auto (a shipped model's "
         "trained reasoner, random:0 for a random preset; a checkpoint needs an explicit choice)"))
     order: str = field(default="image_first", metadata=arg(choices=ORDERS))
+    pass2_layout: str | None = field(default=None, metadata=arg(
+        "pass 2's layout: user_turn (both images in the user turn, the paper's) or suffix (the re-encoded image "
+        "after the assistant cue); default user_turn, or an artifact's own for --backend onnx", choices=PASS2_LAYOUTS))
     ablation: str | None = field(default=None, metadata=arg(choices=ABLATIONS))
     dtype: str = field(default="fp32", metadata=arg(choices=DTYPES))
     quant: str = field(default="none", metadata=arg(

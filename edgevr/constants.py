@@ -1,10 +1,10 @@
 """Names shared by the CLI, the runtimes, the trainer and the evaluation, defined once.
 
-The modes, orders and ablations belong to the sequence contract (edgevr.sequence) and are re-exported here;
+The modes, orders, pass-2 layouts and ablations belong to the sequence contract (edgevr.sequence) and are re-exported here;
 the navigation step sizes belong to the simulator (edgevr.navsim.STEP_M, TURN_DEG). Torch-free.
 """
 
-from edgevr.sequence import ABLATIONS, MODES, ORDERS
+from edgevr.sequence import ABLATIONS, MODES, ORDERS, PASS2_LAYOUTS
 
 # The model of run/eval/serve/Session/dora without --model: the trained model shipped in edgevr/models/
 # (edgevr.presets.SHIPPED, training/mini/README.md), with its own trained reasoner (--reasoner auto).
@@ -20,5 +20,5 @@ ACTIONS = ("stay", "forward", "left", "right")  # navigation: the simulator's st
 TASK_METRICS = {"intentions": "accuracy", "mementos": "mean_judge_score", "navigation": "mean_final_distance"}
 TASKS = tuple(TASK_METRICS)
 
-__all__ = ["ABLATIONS", "ACTIONS", "BACKENDS", "DEFAULT_MODEL", "DTYPES", "MODES", "ORDERS", "TASKS", "TASK_METRICS",
-           "TORCH_QUANTS"]
+__all__ = ["ABLATIONS", "ACTIONS", "BACKENDS", "DEFAULT_MODEL", "DTYPES", "MODES", "ORDERS", "PASS2_LAYOUTS", "TASKS",
+           "TASK_METRICS", "TORCH_QUANTS"]

@@ -27,7 +27,7 @@ import numpy as np
 from PIL import Image
 
 from edgevr.cliargs import NONNEG, SEED, TOKENS, UNIT, Range
-from edgevr.constants import ABLATIONS, BACKENDS, DEFAULT_MODEL, DTYPES, MODES, ORDERS, TORCH_QUANTS
+from edgevr.constants import ABLATIONS, BACKENDS, DEFAULT_MODEL, DTYPES, MODES, ORDERS, PASS2_LAYOUTS, TORCH_QUANTS
 from edgevr.errors import EdgevrError
 
 RAW = ("bgr8", "rgb8")
@@ -49,6 +49,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--reasoner", default=_env("REASONER", "auto"),
                    help="a trained reasoner directory, random:SEED, init, none, or auto (the shipped model's own)")
     p.add_argument("--order", default=_env("ORDER", "image_first"), choices=ORDERS)
+    p.add_argument("--pass2-layout", default=_env("PASS2_LAYOUT"), choices=PASS2_LAYOUTS,
+                   help="user_turn (default) or suffix; an artifact's own for --backend onnx")
     p.add_argument("--ablation", default=_env("ABLATION"), choices=ABLATIONS)
     p.add_argument("--dtype", default=_env("DTYPE", "fp32"), choices=DTYPES)
     p.add_argument("--quant", default=_env("QUANT", "none"), choices=TORCH_QUANTS)
@@ -180,6 +182,7 @@ def run(args) -> int:
 
     session = Session.load(args.model, reasoner=args.reasoner, backend=args.backend, artifact=args.artifact,
                            dtype=args.dtype, order=args.order, ablation=args.ablation, quant=args.quant, seed=args.seed,
+                           pass2_layout=args.pass2_layout,
                            device=args.device, cache_mb=args.cache_mb, threads=args.threads)
     node = Node()
     fn = FrameNode(session, lambda o, v, m: node.send_output(o, v, m), args.mode, args.tau, args.max_new_tokens,

@@ -1,10 +1,11 @@
 """The two-pass loop, written once, over a small backend protocol (torch-free).
 
 preprocess -> encode the originals once -> pass-1 prefill -> adaptive decision -> z at the image tokens ->
-reasoner + hint -> re-encode -> pass-2 suffix prefill on pass 1's cache (or the whole pass 2 for
-`no_original`) -> greedy decode. `edgevr.runtime.TorchBackend` and `edgevr.deploy.engine.OnnxBackend` implement
+reasoner + hint -> re-encode -> pass-2 suffix prefill on pass 1's cache (its shared prefix; or the whole pass 2
+for `no_original`) -> greedy decode. `edgevr.runtime.TorchBackend` and `edgevr.deploy.engine.OnnxBackend` implement
 the protocol; the naive reference (edgevr.loop.run_naive) stays an independent oracle on transformers' own
-forward/generate. Batches of B samples are left-padded per segment: [pad][pass 1][pad][suffix].
+forward/generate. Batches of B samples are left-padded per segment: [pad][pass 1][pad][suffix], pass 2 masking pass 1's
+columns past its shared prefix.
 """
 
 from __future__ import annotations
@@ -19,22 +20,20 @@ from edgevr import index
 from edgevr.errors import EdgevrError
 from edgevr.framecache import FrameCache, image_digest, sizeof
 from edgevr.result import Result, Stopwatch
-from edgevr.sequence import MODES, ORIGINAL, REENCODED, Plan, build_plan, frames  # noqa: F401
+from edgevr.sequence import MODES, ORIGINAL, REENCODED, Plan, build_plan, check_layout, frames  # noqa: F401
 
 FAST_MODES = ("baseline", "loop", "adaptive")
 
 
 @dataclass
 class Seq:
-    """The token layout of a batch; pass 1 is the first L1 columns. Grows by one column per decode step."""
+    """The token layout of a batch; the first L1 columns come from pass 1 (all of them in pass 1; pass 2's shared
+    prefix in pass 2). Grows by one column per decode step."""
 
     ids: np.ndarray  # (B, L) int64
-    mask: np.ndarray  # (B, L) 1 = real token
+    mask: np.ndarray  # (B, L) 1 = a token of this pass
     positions: np.ndarray  # (B, L) or (3, B, L)
     L1: int
-
-    def head(self, n: int) -> "Seq":
-        return Seq(self.ids[:, :n], self.mask[:, :n], self.positions[..., :n], min(self.L1, n))
 
 
 class Backend(Protocol):
@@ -56,6 +55,7 @@ class Backend(Protocol):
     def cat(self, embeds: list) -> Any: ...
     def new_cache(self) -> Any: ...
     def fork(self, cache) -> Any: ...  # an independent copy the next prefill may extend
+    def crop(self, cache, n: int) -> Any: ...  # the cache of its first n columns
     def lora(self, on: bool) -> contextlib.AbstractContextManager: ...
     # columns [start, stop) of seq on top of cache (None: keep no cache) -> (hidden, last-column logits, cache)
     def prefill(self, seq: Seq, start: int, stop: int, image_embeds, cache) -> tuple: ...
@@ -85,18 +85,27 @@ def pad_left(rows: list[list[int]], pad: int) -> tuple[np.ndarray, np.ndarray]:
     return ids, mask
 
 
-def layout(be: Backend, imgs: list[list], plans: list[Plan], pass2: bool) -> Seq:
-    """pass 1 alone, or pass 1 + the pass-2 suffix (prefix reuse), or pass 2 alone (no_original).
-    imgs[b] are sample b's k images, in the order of their spans."""
+def layout(be: Backend, imgs: list[list], plans: list[Plan], pass2: bool) -> tuple[Seq, Seq | None]:
+    """(pass 1, pass 2 or None). Pass 2 (prefix reuse) is pass 1's first P columns + the suffix pass2_ids[reuse:],
+    P the widest row's shared prefix (a narrower row masks off its pass-1 columns past its own; with one row there
+    are none), its L1 = P; pass 2 alone (no_original) is pass 1's columns. imgs[b] are sample b's k images, in the
+    order of their spans; pass 2's spans are the k, then k more."""
     ids1, m1 = pad_left([p.pass1_ids for p in plans], be.pad_id)
-    spans = [list(row) for row in imgs]
-    if pass2 and plans[0].prefix_reuse:
-        ids_s, m_s = pad_left([p.suffix_ids for p in plans], be.pad_id)
-        ids, mask = np.concatenate([ids1, ids_s], 1), np.concatenate([m1, m_s], 1)
-        spans = [list(row) * 2 for row in imgs]
-    else:
-        ids, mask = ids1, m1
-    return Seq(ids, mask, be.positions(ids, mask, [im for row in spans for im in row]), ids1.shape[1])
+    L1 = ids1.shape[1]
+    seq1 = Seq(ids1, m1, be.positions(ids1, m1, [im for row in imgs for im in row]), L1)
+    if not pass2:
+        return seq1, None
+    if not plans[0].prefix_reuse:
+        return seq1, seq1
+    ends = [L1 - len(p.pass1_ids) + p.reuse for p in plans]
+    P = max(ends)
+    shared = m1[:, :P].copy()
+    for b, end in enumerate(ends):
+        shared[b, end:] = 0
+    ids_s, m_s = pad_left([p.suffix_ids for p in plans], be.pad_id)
+    ids, mask = np.concatenate([ids1[:, :P], ids_s], 1), np.concatenate([shared, m_s], 1)
+    pos = be.positions(ids, mask, [im for row in imgs for im in list(row) * 2])
+    return seq1, Seq(ids, mask, np.concatenate([seq1.positions[..., :P], pos[..., P:]], -1), P)
 
 
 def as_frames(images) -> list[list]:
@@ -109,12 +118,14 @@ class Driver:
     frame cache (edgevr.framecache.FrameCache)."""
 
     def __init__(self, backend: Backend, order: str = "image_first", ablation: str | None = None,
-                 frame_cache: FrameCache | None = None):
+                 frame_cache: FrameCache | None = None, pass2_layout: str = "user_turn"):
         self.be, self.order, self.ablation, self.frame_cache = backend, order, ablation, frame_cache
+        self.pass2_layout = check_layout(pass2_layout)
 
     def plan(self, imgs, prompt: str, baseline: bool) -> Plan:
         abl = None if self.ablation == "no_mlp" else self.ablation  # no_mlp is a property of the reasoner
-        return build_plan(self.be.text, prompt, imgs, order=self.order, ablation=abl, baseline=baseline)
+        return build_plan(self.be.text, prompt, imgs, order=self.order, ablation=abl, baseline=baseline,
+                          pass2_layout=self.pass2_layout)
 
     def answer_batch(self, images, prompts, call: Call) -> list[Result]:
         """images[b]: sample b's image, or its k images (every sample of a batch has the same k)."""
@@ -175,53 +186,62 @@ class Driver:
         be, B = self.be, len(plans)
         pass2_possible = call.mode != "baseline" and plans[0].pass2_ids is not None
         with sw("layout"):
-            seq = layout(be, imgs, plans, pass2_possible)
+            seq, seq2 = layout(be, imgs, plans, pass2_possible)
         with sw("vision"):
             h_v, hit = self._encode(imgs, digests)
         key, k = self._prefix_key(plans, digests, seq)
         entry = self.frame_cache.get(key) if key is not None else None
         hit = hit or entry is not None
         need_z = pass2_possible and plans[0].needs_reasoner
-        logits, cache, z, entry = self._pass1(seq, h_v, need_z, key, k, entry, sw)
-        _, probs = be.host(logits)
+        # pass 2 continues pass 1's cache at its shared prefix: pass 1 stops there, and computes its own question /
+        # answer cue after it only where its logits are needed (adaptive's decision)
+        shared = seq2.L1 if pass2_possible and plans[0].prefix_reuse else seq.L1
+        logits, cache, z, entry = self._pass1(seq, h_v, need_z, key, k, entry, sw, shared)
         run_pass2 = pass2_possible and call.mode in ("loop", "adaptive")
-        if call.mode == "adaptive" and all(p > call.tau for p in probs):
-            run_pass2 = False
+        if call.mode == "adaptive":
+            if shared < seq.L1:
+                with sw("pass1"), be.lora(False):
+                    _, logits, cache = be.prefill(seq, shared, seq.L1, None, cache)
+            _, probs = be.host(logits)
+            if all(p > call.tau for p in probs):
+                run_pass2 = False
+            elif shared < seq.L1:
+                cache = be.crop(cache, shared)
         with be.lora(False):  # pass 2 and decoding are the plain model's
             if run_pass2:
                 with sw("reasoner+reencode"):
                     second = be.cat([e for b in range(B) for e in
                                      self._second(imgs[b], h_v[b], z[b] if z else None, plans[b], entry, key)])
                 with sw("pass2"):
+                    seq = seq2
                     if plans[0].prefix_reuse:
                         _, logits, cache = be.prefill(seq, seq.L1, seq.ids.shape[1], second, cache)
                     else:  # no_original: the re-encoded images replace the originals, nothing to reuse
                         _, logits, cache = be.prefill(seq, 0, seq.ids.shape[1], second, be.new_cache())
-            else:
-                seq = seq.head(seq.L1)
+            _, probs = be.host(logits)
             tokens, kept = self._greedy(logits, cache, seq, call, sw)
         return [Result(tokens[b], be.text.decode(tokens[b]), call.mode, dict(sw.ms), skipped_pass2=not run_pass2,
                        first_token_prob=probs[b], spans=list(sw.spans), cache_hit=hit,
                        logits=[be.row_logits(x, b) for x in kept[:len(tokens[b])]] if call.keep_logits else None)
                 for b in range(B)]
 
-    def _pass1(self, seq: Seq, h_v: list[list], need_z: bool, key, k: int, entry, sw: Stopwatch):
-        """Pass-1 prefill -> (last logits, the plain model's cache, z[b][i] per sample and image or None,
-        frame-cache entry)."""
-        be, B, L1 = self.be, seq.ids.shape[0], seq.L1
+    def _pass1(self, seq: Seq, h_v: list[list], need_z: bool, key, k: int, entry, sw: Stopwatch, stop: int):
+        """Pass-1 prefill of columns [0, stop) -> (last logits or None, the plain model's cache, z[b][i] per sample
+        and image or None, frame-cache entry)."""
+        be, B = self.be, seq.ids.shape[0]
         h_all = be.cat([h for row in h_v for h in row])
         n_img = len(h_v[0])
-        z = None
+        z = logits = None
         if be.has_lora:
             if need_z:  # pass 1 with the adapters only yields z: its K/V are not pass 2's
                 with sw("pass1"), be.lora(True):
-                    hidden1, _, _ = be.prefill(seq, 0, L1, h_all, None)
+                    hidden1, _, _ = be.prefill(seq, 0, stop, h_all, None)
                 z = [self._z(hidden1, seq, b, 0, n_img) for b in range(B)]
             with sw("pass1_no_lora"), be.lora(False):
-                _, logits, cache = be.prefill(seq, 0, L1, h_all, be.new_cache())
+                _, logits, cache = be.prefill(seq, 0, stop, h_all, be.new_cache())
         elif key is None:
             with sw("pass1"):
-                hidden1, logits, cache = be.prefill(seq, 0, L1, h_all, be.new_cache())
+                hidden1, logits, cache = be.prefill(seq, 0, stop, h_all, be.new_cache())
             z = [self._z(hidden1, seq, b, 0, n_img) for b in range(B)] if need_z else None
         else:  # two chunks, split where the frame cache takes over: a hit and a miss compute the same thing
             with sw("pass1"):
@@ -231,7 +251,8 @@ class Driver:
                     self.frame_cache.put(key, entry)
                 else:
                     cache = be.fork(entry["cache"])
-                _, logits, cache = be.prefill(seq, k, L1, h_all, cache)
+                if stop > k:
+                    _, logits, cache = be.prefill(seq, k, stop, None, cache)
             z = [entry["z"]]
         return logits, cache, z, entry
 

@@ -95,8 +95,9 @@ def next_positions(positions: np.ndarray, step: int) -> np.ndarray:
 # --- masks -------------------------------------------------------------------------------------------------------
 def gemma_masks(ids: np.ndarray, mask: np.ndarray | None, q_len: int, image_token: int,
                 window: int) -> tuple[np.ndarray, np.ndarray]:
-    """Gemma 3's attention for the last q_len tokens of (B, L) ids: causal OR same image block, padding keys
-    off (a pad query still sees itself, so no row is empty), and the sliding window for the local layers.
+    """Gemma 3's attention for the last q_len tokens of (B, L) ids: causal OR same image block, masked keys
+    off (padding, or pass 1's columns outside pass 2; a masked query still sees itself, so no row is empty), and
+    the sliding window for the local layers, over positions (columns a mask switches off do not count).
     Built from the whole sequence's image blocks, never a chunk's. Two bool (B, 1, q_len, L) masks."""
     B, L = ids.shape
     block = image_blocks(ids, image_token)
@@ -106,22 +107,27 @@ def gemma_masks(ids: np.ndarray, mask: np.ndarray | None, q_len: int, image_toke
     full = causal[None] | ((bq == block[:, None, :]) & (bq > 0))
     if mask is not None:
         full = (full & mask.astype(bool)[:, None, :]) | (k[None, :] == q[:, None])[None]
-    sliding = full & (q[:, None] - k[None, :] < window)[None]
+    pos = linear_positions(np.ones((B, L), dtype=np.int64) if mask is None else mask)
+    sliding = full & (pos[:, L - q_len:, None] - pos[:, None, :] < window)
     return full[:, None], sliding[:, None]
 
 
 def decode_masks(mask: np.ndarray, window: int | None) -> tuple[np.ndarray, np.ndarray]:
-    """The row a newly generated (text) token attends with, for (B, L) padding masks that already include it:
-    every real key (causal is implied: it is the last position), and the sliding window's last `window` keys.
-    Equal to gemma_masks(..., q_len=1) for a text query, at O(L) instead of O(L^2)."""
+    """The row a newly generated (text) token attends with, for (B, L) masks that already include it: every
+    key of the pass (causal is implied: it is the last position), and the sliding window's last `window`
+    positions. Equal to gemma_masks(..., q_len=1) for a text query, at O(L) instead of O(L^2)."""
     full = mask.astype(bool)[:, None, None, :]
     if window is None:
         return full, full
-    L = mask.shape[1]
-    return full, full & (np.arange(L) > L - 1 - window)[None, None, None, :]
+    pos = linear_positions(mask)
+    return full, full & (pos[:, -1:] - pos < window)[:, None, None, :]
 
 
-def causal_mask(start: int, q_len: int, total: int) -> np.ndarray:
-    """(1, 1, q_len, total): query start+i sees keys 0..start+i."""
+def causal_mask(start: int, q_len: int, total: int, mask: np.ndarray | None = None) -> np.ndarray:
+    """(1, 1, q_len, total), or (B, 1, q_len, total) with the keys a (B, total) mask switches off: query start+i
+    sees keys 0..start+i (and always itself)."""
     q = np.arange(start, start + q_len)[:, None]
-    return (np.arange(total)[None, :] <= q)[None, None]
+    causal = (np.arange(total)[None, :] <= q)[None, None]
+    if mask is None:
+        return causal
+    return (causal & mask.astype(bool)[:, None, None, :]) | (np.arange(total)[None, :] == q)[None, None]

@@ -49,10 +49,11 @@ def reencode(bb, reasoner, image, z: torch.Tensor, stats: dict | None = None) ->
         return bb.encode([image])
 
 
-def prepare(bb, images, prompt: str, order: str, ablation: str | None, baseline: bool):
+def prepare(bb, images, prompt: str, order: str, ablation: str | None, baseline: bool,
+            pass2_layout: str = "user_turn"):
     """(preprocessed image(s), plan) for one image or a list of k."""
     imgs = [bb.preprocess(im) for im in frames(images)]
-    plan = build_plan(bb, prompt, imgs, order=order, ablation=ablation, baseline=baseline)
+    plan = build_plan(bb, prompt, imgs, order=order, ablation=ablation, baseline=baseline, pass2_layout=pass2_layout)
     return (imgs if isinstance(images, (list, tuple)) else imgs[0]), plan
 
 

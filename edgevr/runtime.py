@@ -130,6 +130,10 @@ class TorchBackend:
     def fork(self, cache):
         return copy.deepcopy(cache)
 
+    def crop(self, cache, n):
+        cache.crop(n - cache.get_seq_length())  # a negative count: the columns stay allocated
+        return cache
+
     def prefill(self, seq, start, stop, image_embeds, cache):
         bb = self.bb
         ids = seq.ids[:, :stop]
@@ -159,11 +163,11 @@ class TorchBackend:
 
 class Engine:
     def __init__(self, bb, reasoner=None, order: str = "image_first", ablation: str | None = None,
-                 keep_logits: bool = False, frame_cache: FrameCache | None = None):
+                 keep_logits: bool = False, frame_cache: FrameCache | None = None, pass2_layout: str = "user_turn"):
         self.bb, self.reasoner, self.order, self.ablation = bb, reasoner, order, ablation
-        self.keep_logits = keep_logits
+        self.keep_logits, self.pass2_layout = keep_logits, pass2_layout
         self.backend = TorchBackend(bb, reasoner)
-        self.driver = Driver(self.backend, order, ablation, frame_cache)
+        self.driver = Driver(self.backend, order, ablation, frame_cache, pass2_layout)
 
     @property
     def frame_cache(self) -> FrameCache | None:
@@ -172,14 +176,15 @@ class Engine:
     @classmethod
     def load(cls, model: str, reasoner: str | None = "auto", dtype: str = "fp32", order="image_first",
              ablation=None, quant: str = "none", seed: int = 0, device: str = "cpu",
-             frame_cache: FrameCache | None = None) -> "Engine":
+             frame_cache: FrameCache | None = None, pass2_layout: str = "user_turn") -> "Engine":
         from edgevr.backbones import load_backbone
         from edgevr.reasoner import resolve_reasoner
 
         bb = load_backbone(model, dtype=dtype, seed=seed, quant=quant, device=device)
         spec = None if ablation == "duplicate_image" else reasoner
         r = resolve_reasoner(spec, bb, no_mlp=ablation == "no_mlp", order=order)
-        return cls(bb, r.to(bb.device) if r is not None else None, order, ablation, frame_cache=frame_cache)
+        return cls(bb, r.to(bb.device) if r is not None else None, order, ablation, frame_cache=frame_cache,
+                   pass2_layout=pass2_layout)
 
     def answer(self, image, prompt: str, mode: str = "loop", tau: float = 0.9, max_new_tokens: int = 32,
                **kw) -> Result:
@@ -192,7 +197,8 @@ class Engine:
             raise EdgevrError(f"unknown mode {mode!r}; use one of {', '.join(MODES)}")
         if mode == "naive":
             abl = None if self.ablation == "no_mlp" else self.ablation
-            return [run_naive(self.bb, self.reasoner, *prepare(self.bb, im, p, self.order, abl, False),
-                              max_new_tokens) for im, p in zip(images, prompts)]
+            return [run_naive(self.bb, self.reasoner,
+                              *prepare(self.bb, im, p, self.order, abl, False, self.pass2_layout), max_new_tokens)
+                    for im, p in zip(images, prompts)]
         call = Call(mode, tau, max_new_tokens, self.keep_logits, on_token=on_token, should_stop=should_stop)
         return self.driver.answer_batch(images, prompts, call)

@@ -2,10 +2,21 @@
 
 pass 1 = the plain model's prompt: the chat template over [image_1 .. image_k, question] (image_first) or
          [question, image_1 .. image_k] (prompt_first), ending with the generation prompt.
-pass 2 = pass 1 + [k more image spans] + ANSWER_CUE, token for token, so pass 1's KV cache is an exact prefix of
-         pass 2. The k new spans hold the re-encoded images, in order (or, for `duplicate_image`, the k originals
-         again). `no_original` is the one layout that breaks the prefix: pass 2 is pass 1's tokens with the k
-         re-encoded images in its k image spans.
+pass 2, by the pass-2 layout:
+  user_turn (the paper's, the default): the chat template over [image_1 .. image_k, image'_1 .. image'_k,
+         question] (image_first) or [question, image_1 .. image_k, image'_1 .. image'_k] (prompt_first): both
+         images in the user turn, then the generation prompt. All originals come before all re-encodings, so pass
+         2 shares pass 1's tokens (and positions) up to the end of the last original span (in prompt_first,
+         the question too): that much of pass 1's KV cache serves pass 2 exactly, and only the re-encoded spans
+         and the text after them are new. Interleaving (image_1, image'_1, image_2, ...) would end the shared
+         prefix at the first re-encoding.
+  suffix: pass 1 + [k more image spans] + ANSWER_CUE, token for token: the second images come after the
+         assistant cue, and all of pass 1 is the shared prefix (kept for comparison).
+Plan.reuse is the shared prefix's length (the longest common prefix of the two token lists): the fast loop keeps
+pass 1's cache, masks pass 1's columns from `reuse` on out of pass 2 (they are pass 1's own question/cue) and
+prefills pass2_ids[reuse:] on top. The k new spans hold the re-encoded images, in order (or, for
+`duplicate_image`, the k originals again). `no_original` is the one layout that shares nothing: pass 2 is pass
+1's tokens with the k re-encoded images in its k image spans (in both layouts).
 Each image i is re-encoded with the hint from z_i, the LLM's last-layer states at pass 1's span i.
 
 A Video (Qwen2.5-VL only) is one entry of the k: T frames of one size in one span, merged in temporal patches
@@ -27,7 +38,8 @@ from edgevr.errors import EdgevrError
 MODES = ("baseline", "naive", "loop", "adaptive")
 ORDERS = ("image_first", "prompt_first")
 ABLATIONS = ("duplicate_image", "no_original", "no_mlp")
-ANSWER_CUE = "\n"
+PASS2_LAYOUTS = ("user_turn", "suffix")
+ANSWER_CUE = "\n"  # what ends the suffix layout's pass 2
 ORIGINAL, REENCODED = "original", "reencoded"
 
 
@@ -54,11 +66,15 @@ class Plan:
     pass2_ids: list[int] | None  # None for the baseline (one pass)
     pass2_images: list[str]  # what fills each image span of pass 2, in order (k or 2k entries)
     needs_reasoner: bool
-    prefix_reuse: bool  # pass2_ids[:len(pass1_ids)] == pass1_ids and pass 1's images are unchanged
+    reuse: int  # pass2_ids[:reuse] == pass1_ids[:reuse] with the same images: pass 1's cache there serves pass 2
+
+    @property
+    def prefix_reuse(self) -> bool:
+        return self.reuse > 0
 
     @property
     def suffix_ids(self) -> list[int]:
-        return self.pass2_ids[len(self.pass1_ids):]
+        return self.pass2_ids[self.reuse:]
 
 
 def frames(images) -> list:
@@ -106,8 +122,23 @@ def _prompt_ids(bb, prompt: str, images: list, order: str) -> list[int]:
     return bb.encode_text(head) + bb.encode_user_text(text) + bb.encode_text(tail)
 
 
+def common_prefix(a: list[int], b: list[int]) -> int:
+    n = 0
+    for x, y in zip(a, b):
+        if x != y:
+            break
+        n += 1
+    return n
+
+
+def check_layout(pass2_layout: str) -> str:
+    if pass2_layout not in PASS2_LAYOUTS:
+        raise EdgevrError(f"unknown pass-2 layout {pass2_layout!r}; use one of {', '.join(PASS2_LAYOUTS)}")
+    return pass2_layout
+
+
 def build_plan(bb, prompt: str, images, order: str = "image_first", ablation: str | None = None,
-               baseline: bool = False) -> Plan:
+               baseline: bool = False, pass2_layout: str = "user_turn") -> Plan:
     """`bb` is the text side of a model: chat_prompt, placeholder, image_span, encode_text, encode_user_text
     (special tokens as plain text) and max_positions (the torch Backbone, or the deploy runtime's Text). `images`: one image or a list of k, each
     needing only `.n_tokens`."""
@@ -122,18 +153,23 @@ def build_plan(bb, prompt: str, images, order: str = "image_first", ablation: st
         raise EdgevrError(f"unknown order {order!r}; use one of {', '.join(ORDERS)}")
     if ablation is not None and ablation not in ABLATIONS:
         raise EdgevrError(f"unknown ablation {ablation!r}; use one of {', '.join(ABLATIONS)}")
+    check_layout(pass2_layout)
     pass1 = _prompt_ids(bb, prompt, images, order)
-    suffix = bb.encode_text("".join(bb.image_span(im.n_tokens) for im in images) + ANSWER_CUE)
+    if pass2_layout == "suffix":
+        pass2 = pass1 + bb.encode_text("".join(bb.image_span(im.n_tokens) for im in images) + ANSWER_CUE)
+    else:
+        pass2 = _prompt_ids(bb, prompt, images + images, order)
     limit = bb.max_positions
-    if limit is not None and len(pass1) + len(suffix) > limit:
+    if limit is not None and len(pass2) > limit:
         what = "the image" if len(images) == 1 else f"{len(images)} images"
         raise EdgevrError(f"the prompt is too long: {len(pass1)} tokens with {what}, the model's context is "
-                          f"{limit} and the loop needs room for {len(suffix)} more (the re-encoded images)")
+                          f"{limit} and the loop needs room for {len(pass2) - len(pass1)} more (the re-encoded "
+                          f"images)")
     if baseline:
-        return Plan(pass1, None, [], needs_reasoner=False, prefix_reuse=True)
+        return Plan(pass1, None, [], needs_reasoner=False, reuse=len(pass1))
     k = len(images)
     if ablation == "no_original":
-        return Plan(pass1, list(pass1), [REENCODED] * k, needs_reasoner=True, prefix_reuse=False)
+        return Plan(pass1, list(pass1), [REENCODED] * k, needs_reasoner=True, reuse=0)
     second = ORIGINAL if ablation == "duplicate_image" else REENCODED
-    return Plan(pass1, pass1 + suffix, [ORIGINAL] * k + [second] * k, needs_reasoner=second == REENCODED,
-                prefix_reuse=True)
+    return Plan(pass1, pass2, [ORIGINAL] * k + [second] * k, needs_reasoner=second == REENCODED,
+                reuse=common_prefix(pass1, pass2))

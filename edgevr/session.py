@@ -224,7 +224,8 @@ class Session:
     def load(cls, model: str = DEFAULT_MODEL, reasoner: str | None = "auto", backend: str = "torch",
              artifact: str | None = None, dtype: str = "fp32", order: str = "image_first", ablation: str | None = None,
              quant: str = "none", seed: int = 0, device: str = "cpu", cache_mb: float = 0, max_batch: int = 1,
-             batch_wait_ms: float = 5.0, max_queue: int = 64, warmup: bool = True, threads: int = 0) -> "Session":
+             batch_wait_ms: float = 5.0, max_queue: int = 64, warmup: bool = True, threads: int = 0,
+             pass2_layout: str | None = None) -> "Session":
         """Load a preset / checkpoint (torch) or an export artifact (onnx) once, and warm it up.
         threads > 0: the engine's intra-op threads (torch: process-wide torch.set_num_threads)."""
         fc = _frame_cache(cache_mb)
@@ -233,7 +234,7 @@ class Session:
                 raise EdgevrError("--backend onnx needs --artifact DIR (make one with `edgevr export`)")
             from edgevr.deploy import DeployEngine
 
-            engine = DeployEngine(artifact, device=device, threads=threads, frame_cache=fc)
+            engine = DeployEngine(artifact, device=device, threads=threads, frame_cache=fc, pass2_layout=pass2_layout)
             model_id = Path(artifact).name or str(artifact)
         elif backend == "torch":
             import torch
@@ -243,7 +244,7 @@ class Session:
             if threads:
                 torch.set_num_threads(threads)
             engine = Engine.load(model, reasoner=reasoner, dtype=dtype, order=order, ablation=ablation, quant=quant,
-                                 seed=seed, device=device, frame_cache=fc)
+                                 seed=seed, device=device, frame_cache=fc, pass2_layout=pass2_layout or "user_turn")
             model_id = Path(model).name if Path(model).is_dir() else model
         else:
             raise EdgevrError(f"unknown backend {backend!r}; use torch or onnx")

@@ -13,22 +13,25 @@ atexit.register(shutil.rmtree, ROOT, True)
 
 
 @functools.cache
-def models(name: str, order: str = "image_first", ablation: str | None = None):
+def models(name: str, order: str = "image_first", ablation: str | None = None, pass2_layout: str = "user_turn"):
     """(backbone, reasoner, torch Engine) with keep_logits, the reference the artifacts are checked against."""
     from edgevr.reasoner import resolve_reasoner
     from edgevr.runtime import Engine
 
     bb = tiny_backbone(name)
     reasoner = resolve_reasoner("random:0", bb)
-    return bb, reasoner, Engine(bb, reasoner, order=order, ablation=ablation, keep_logits=True)
+    return bb, reasoner, Engine(bb, reasoner, order=order, ablation=ablation, keep_logits=True,
+                                pass2_layout=pass2_layout)
 
 
 @functools.cache
-def artifact(name: str, quant: str = "none", order: str = "image_first", ablation: str | None = None) -> Path:
+def artifact(name: str, quant: str = "none", order: str = "image_first", ablation: str | None = None,
+             pass2_layout: str = "user_turn") -> Path:
     from edgevr.export import ExportConfig, export_artifact
 
-    bb, reasoner, _ = models(name, order, ablation)
-    out = ROOT / f"{name}-{quant}-{order}-{ablation}"
+    bb, reasoner, _ = models(name, order, ablation, pass2_layout)
+    out = ROOT / f"{name}-{quant}-{order}-{ablation}-{pass2_layout}"
     export_artifact(ExportConfig(model=name, out=str(out), quant=quant, order=order, ablation=ablation,
-                                 fixture_tokens=6), bb=bb, reasoner=reasoner, progress=False)
+                                 pass2_layout=pass2_layout, fixture_tokens=6), bb=bb, reasoner=reasoner,
+                    progress=False)
     return out

@@ -9,7 +9,7 @@ from conftest import TINY, random_image, tiny_backbone
 from edgevr.errors import EdgevrError
 from edgevr.loop import image_states, prepare, reencode, two_pass_loss
 from edgevr.reasoner import VisualReasoner, check_compatible, load_reasoner, resolve_reasoner
-from edgevr.sequence import ORDERS
+from edgevr.sequence import ANSWER_CUE, ORDERS, PASS2_LAYOUTS
 
 
 @pytest.mark.parametrize("name", TINY)
@@ -79,19 +79,31 @@ def test_one_step_trains_only_reasoner_and_lora_through_the_frozen_encoder(name)
 
 @pytest.mark.parametrize("name", TINY)
 @pytest.mark.parametrize("order", ORDERS)
-def test_pass2_starts_with_pass1_ids_and_positions(name, order):
+@pytest.mark.parametrize("pass2_layout", PASS2_LAYOUTS)
+def test_pass2_shares_pass1_up_to_the_last_original_image(name, order, pass2_layout):
+    from edgevr import index
     from edgevr.driver import layout
     from edgevr.runtime import Engine
 
     bb = tiny_backbone(name)
-    img, plan = prepare(bb, random_image(4), "Which person wants help?", order, None, False)
-    assert plan.pass2_ids[:len(plan.pass1_ids)] == plan.pass1_ids
-    assert plan.suffix_ids.count(bb.image_token_id) == img.n_tokens
-    assert plan.pass1_ids.count(bb.image_token_id) == img.n_tokens
-    ids1, ids2 = np.array([plan.pass1_ids]), np.array([plan.pass2_ids])
+    img, plan = prepare(bb, random_image(4), "Which person wants help?", order, None, False, pass2_layout)
+    p1, p2, n = plan.pass1_ids, plan.pass2_ids, plan.reuse
+    end1 = index.span_end(np.array(p1), bb.image_token_id, 0)  # one past pass 1's (last) original span
+    assert p2[:n] == p1[:n] and p1[n:n + 1] != p2[n:n + 1]  # the longest common prefix
+    assert p1.count(bb.image_token_id) == img.n_tokens and p2.count(bb.image_token_id) == 2 * img.n_tokens
+    if pass2_layout == "suffix":  # the second image after the assistant cue: all of pass 1 is shared
+        assert n == len(p1) and p2[n:] == bb.encode_text(bb.image_span(img.n_tokens) + ANSWER_CUE)
+    else:  # both images in the user turn: pass 2 is pass 1 with a second span right after the original
+        assert end1 <= n < end1 + len(bb.encode_text(bb.image_span(img.n_tokens)))
+        assert p2[-(len(p1) - end1):] == p1[end1:]  # the question (image_first) and the assistant cue follow
+    ids1, ids2 = np.array([p1]), np.array([p2])
     pos1, pos2 = bb.positions(ids1, np.ones_like(ids1), [img]), bb.positions(ids2, np.ones_like(ids2), [img, img])
-    assert np.array_equal(pos2[..., :ids1.shape[1]], pos1)
-    assert np.array_equal(layout(Engine(bb).backend, [[img]], [plan], pass2=True).positions, pos2)
+    assert np.array_equal(pos2[..., :n], pos1[..., :n])
+    # the driver's pass 2: pass 1's shared prefix (its cache), then the suffix; pass 2 token for token and position
+    # for position
+    seq1, seq2 = layout(Engine(bb).backend, [[img]], [plan], pass2=True)
+    assert np.array_equal(seq1.ids, ids1) and np.array_equal(seq1.positions, pos1)
+    assert seq2.L1 == n and seq2.mask.all() and seq2.ids[0].tolist() == p2 and np.array_equal(seq2.positions, pos2)
     # pass 1 is exactly the plain model's prompt
     base = prepare(bb, random_image(4), "Which person wants help?", order, None, True)[1]
     assert base.pass1_ids == plan.pass1_ids and base.pass2_ids is None
@@ -200,4 +212,22 @@ def test_image_states_are_the_last_layer_states_at_image_tokens():
     ids2 = torch.tensor([plan.pass2_ids])
     fake = torch.arange(ids2.shape[1], dtype=torch.float)[:, None].expand(-1, 3)
     second = image_states(bb, fake, ids2[0], image_index=1)[:, 0].long().tolist()
-    assert second == [i for i in range(len(plan.pass1_ids), ids2.shape[1]) if plan.pass2_ids[i] == bb.image_token_id]
+    assert second == [i for i in range(plan.reuse, ids2.shape[1]) if plan.pass2_ids[i] == bb.image_token_id]
+
+
+@pytest.mark.parametrize("name", TINY)
+@pytest.mark.parametrize("pass2_layout", PASS2_LAYOUTS)
+def test_the_trainers_pass2_is_the_loops(name, pass2_layout):
+    """two_pass_loss on the loop's own greedy answer is the loop's negative log-likelihood of it: the trainer reads
+    the same sequence contract as the runtime, in either layout."""
+    from edgevr.runtime import Engine
+
+    bb = tiny_backbone(name)
+    r = resolve_reasoner("random:4", bb).eval()
+    eng = Engine(bb, r, keep_logits=True, pass2_layout=pass2_layout)
+    got = eng.answer(random_image(6), "Who is waiting?", "loop", max_new_tokens=5)
+    img, plan = prepare(bb, random_image(6), "Who is waiting?", "image_first", None, False, pass2_layout)
+    with torch.no_grad():
+        loss, stats = two_pass_loss(bb, r, [img], [plan], [got.tokens], reduction="sum")
+    nll = -sum(float(torch.log_softmax(x.double(), -1)[t]) for x, t in zip(got.logits, got.tokens))
+    assert stats["n_tokens"] == len(got.tokens) and float(loss) == pytest.approx(nll, abs=1e-3)

@@ -55,6 +55,34 @@ def test_other_layouts_export_and_match():
         eng.answer(img, PROMPT, max_new_tokens=5).tokens
 
 
+def test_the_manifest_records_the_pass2_layout_and_a_run_must_match_it(capsys):
+    from edgevr.deploy.artifact import artifact_layout
+    from edgevr.errors import EdgevrError
+
+    art = artifact("tiny-qwen2.5-vl", pass2_layout="suffix")
+    m = json.loads((art / "manifest.json").read_text())
+    assert m["pass2_layout"] == "suffix" and m["validation"]["exact_tokens"]
+    assert json.loads((artifact("tiny-qwen2.5-vl") / "manifest.json").read_text())["pass2_layout"] == "user_turn"
+    _, _, eng = models("tiny-qwen2.5-vl", pass2_layout="suffix")
+    img = random_image(3, (80, 120))
+    got = DeployEngine(art).answer(img, PROMPT, max_new_tokens=5)
+    assert got.tokens == eng.answer(img, PROMPT, max_new_tokens=5).tokens
+    assert DeployEngine(art, pass2_layout="suffix").pass2_layout == "suffix"
+    with pytest.raises(EdgevrError, match="exported for pass-2 layout suffix, not user_turn"):
+        DeployEngine(art, pass2_layout="user_turn")
+    assert artifact_layout({}) == "suffix"  # a manifest from before the field: the layout it was made for
+    path = art.parent / "f.png"
+    img.save(path)
+    rc = main(["run", "--backend", "onnx", "--artifact", str(art), "--image", str(path), "--prompt", PROMPT,
+               "--pass2-layout", "user_turn"])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert rc == 2 and len(err) == 1 and "pass-2 layout suffix" in err[0]
+    assert main(["run", "--backend", "onnx", "--artifact", str(art), "--image", str(path), "--prompt", PROMPT,
+                 "--max-new-tokens", "5", "--json"]) == 0
+    out = json.loads(capsys.readouterr().out)
+    assert out["pass2_layout"] == "suffix" and out["tokens"] == got.tokens
+
+
 @pytest.mark.parametrize("quant", ["int8", "int4"])
 @pytest.mark.parametrize("name", TINY)
 def test_quantised_artifacts_run_within_their_thresholds(name, quant):

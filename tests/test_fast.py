@@ -1,5 +1,6 @@
 """The fast loop is exact: the same greedy tokens as the reference loop (two full passes through the
-transformers model), logits within 1e-4, for every backbone, both orders, the ablations, batches, LoRA."""
+transformers model), logits within 1e-4, for every backbone, both orders, both pass-2 layouts, the ablations,
+batches, LoRA."""
 
 import pytest
 import torch
@@ -7,7 +8,7 @@ from conftest import TINY, random_image, tiny_backbone
 
 from edgevr.reasoner import resolve_reasoner
 from edgevr.runtime import Engine
-from edgevr.sequence import ORDERS
+from edgevr.sequence import ORDERS, PASS2_LAYOUTS
 
 PROMPTS = ["What is the person on the left doing?", "Is anyone waiting?", "Describe the scene in detail, please."]
 
@@ -21,9 +22,10 @@ def _close(a, b):
 
 @pytest.mark.parametrize("name", TINY)
 @pytest.mark.parametrize("order", ORDERS)
-def test_loop_equals_naive(name, order):
+@pytest.mark.parametrize("pass2_layout", PASS2_LAYOUTS)
+def test_loop_equals_naive(name, order, pass2_layout):
     bb = tiny_backbone(name)
-    eng = Engine(bb, resolve_reasoner("random:7", bb), order=order, keep_logits=True)
+    eng = Engine(bb, resolve_reasoner("random:7", bb), order=order, keep_logits=True, pass2_layout=pass2_layout)
     for seed, prompt in enumerate(PROMPTS):
         img = random_image(seed, size=(80 + 30 * seed, 60 + 20 * seed))
         _close(eng.answer(img, prompt, "loop", max_new_tokens=6), eng.answer(img, prompt, "naive", max_new_tokens=6))
@@ -31,10 +33,12 @@ def test_loop_equals_naive(name, order):
 
 @pytest.mark.parametrize("name", TINY)
 @pytest.mark.parametrize("ablation", ["duplicate_image", "no_original", "no_mlp"])
-def test_ablations_equal_naive(name, ablation):
+@pytest.mark.parametrize("pass2_layout", PASS2_LAYOUTS)
+def test_ablations_equal_naive(name, ablation, pass2_layout):
     bb = tiny_backbone(name)
     eng = Engine(bb, resolve_reasoner(None if ablation == "duplicate_image" else "random:3", bb,
-                                      no_mlp=ablation == "no_mlp"), ablation=ablation, keep_logits=True)
+                                      no_mlp=ablation == "no_mlp"), ablation=ablation, keep_logits=True,
+                 pass2_layout=pass2_layout)
     img = random_image(11)
     _close(eng.answer(img, PROMPTS[0], "loop", max_new_tokens=5), eng.answer(img, PROMPTS[0], "naive", max_new_tokens=5))
 
@@ -52,13 +56,16 @@ def test_baseline_equals_transformers_generate(name):
 
 
 @pytest.mark.parametrize("name", TINY)
-def test_batch_equals_one_by_one(name):
+@pytest.mark.parametrize("order", ORDERS)
+def test_batch_equals_one_by_one_and_naive(name, order):
+    """Rows whose shared prefixes end at different columns (prompt_first: the questions differ in length)."""
     bb = tiny_backbone(name)
-    eng = Engine(bb, resolve_reasoner("random:2", bb), keep_logits=True)
+    eng = Engine(bb, resolve_reasoner("random:2", bb), order=order, keep_logits=True)
     imgs = [random_image(s) for s in range(3)]
     batch = eng.answer_batch(imgs, PROMPTS, "loop", max_new_tokens=5)
     for img, prompt, b in zip(imgs, PROMPTS, batch):
         _close(b, eng.answer(img, prompt, "loop", max_new_tokens=5))
+        _close(b, eng.answer(img, prompt, "naive", max_new_tokens=5))
 
 
 def test_adaptive_tau_extremes():

@@ -84,14 +84,25 @@ def test_span_rows_and_end():
 @pytest.mark.parametrize("name", ["tiny-qwen2.5-vl", "tiny-gemma3", "tiny-llava-ov-1.5"])
 @pytest.mark.parametrize("order", ORDERS)
 def test_pass2_positions_start_with_pass1s(name, order):
+    """A left-padded batch: pass 2 is pass 1's first columns up to the widest row's shared prefix (a narrower row
+    masks off its pass-1 columns past its own) + the suffix, and each row's real columns are that row's pass 2
+    alone, positions included."""
     from edgevr.runtime import TorchBackend
 
     bb = tiny_backbone(name)
     be = TorchBackend(bb)
     imgs, plans = _plans(bb, [(120, 90), (90, 60)], order)
     rows = [[im] for im in imgs]
-    one, two = layout(be, rows, plans, pass2=False), layout(be, rows, plans, pass2=True)
-    assert np.array_equal(two.ids[:, :two.L1], one.ids) and np.array_equal(two.positions[..., :two.L1], one.positions)
+    (one, none), (first, two) = layout(be, rows, plans, pass2=False), layout(be, rows, plans, pass2=True)
+    assert none is None and np.array_equal(first.ids, one.ids) and np.array_equal(first.mask, one.mask)
+    P = two.L1
+    assert P == max(one.ids.shape[1] - len(p.pass1_ids) + p.reuse for p in plans)
+    assert np.array_equal(two.ids[:, :P], one.ids[:, :P]) and np.array_equal(two.positions[..., :P], one.positions[..., :P])
+    for b, (im, plan) in enumerate(zip(imgs, plans)):
+        ids = np.array([plan.pass2_ids])
+        on = two.mask[b].astype(bool)
+        assert two.ids[b, on].tolist() == plan.pass2_ids
+        assert np.array_equal(two.positions[..., b, on], be.positions(ids, np.ones_like(ids), [im, im])[..., 0, :])
 
 
 def test_next_position_is_one_past_the_largest_on_every_axis():

@@ -1,9 +1,10 @@
 """Several images per prompt: pass 1 holds k image spans, each image is re-encoded with the hint from its own
-span's states, pass 2 appends the k re-encoded spans; the fast loop equals the naive reference (greedy tokens,
+span's states, pass 2 holds the k originals then the k re-encoded spans; the fast loop equals the naive reference (greedy tokens,
 logits within 1e-4) for k = 2 and 4 on every backbone, both orders, each ablation, batches and LoRA."""
 
 import json
 
+import numpy as np
 import pytest
 import torch
 from conftest import TINY, random_image, tiny_backbone
@@ -48,11 +49,18 @@ def test_k_image_layout_and_one_z_per_span():
     bb = tiny_backbone("tiny-qwen2.5-vl")
     from edgevr.loop import image_states, prepare
 
+    from edgevr import index
+
     imgs, plan = prepare(bb, _frames(2), PROMPT, "image_first", None, False)
     assert plan.pass2_images == ["original", "original", "reencoded", "reencoded"]
     assert plan.pass1_ids.count(bb.image_token_id) == sum(im.n_tokens for im in imgs)
     assert plan.suffix_ids.count(bb.image_token_id) == sum(im.n_tokens for im in imgs)
-    assert plan.pass2_ids[:len(plan.pass1_ids)] == plan.pass1_ids
+    # all originals, then all re-encodings, then the question: pass 1 is shared through its last original span
+    p1, p2 = np.array(plan.pass1_ids), np.array(plan.pass2_ids)
+    spans = [len(index.span_rows(p2, bb.image_token_id, i)) for i in range(4)]
+    assert spans == [im.n_tokens for im in imgs] * 2 and index.image_blocks(p2, bb.image_token_id).max() == 4
+    assert index.span_end(p1, bb.image_token_id, 1) <= plan.reuse < index.span_rows(p2, bb.image_token_id, 2)[0]
+    assert plan.pass2_ids[:plan.reuse] == plan.pass1_ids[:plan.reuse]
     ids = torch.tensor([plan.pass1_ids])
     with torch.no_grad():
         out = bb.model(**bb.hf_inputs(ids, imgs), output_hidden_states=True)

@@ -6,7 +6,7 @@ import json
 
 from edgevr.benchlib.common import STAGES, BenchConfig
 from edgevr.cliargs import NONNEG, NONNEG_INT, POSITIVE, POSITIVE_INT, TOKENS, UNIT, Range, out_file, size_text
-from edgevr.constants import BACKENDS, DTYPES, MODES
+from edgevr.constants import BACKENDS, DTYPES, MODES, PASS2_LAYOUTS
 from edgevr.errors import EdgevrError
 
 
@@ -136,6 +136,8 @@ def add_parser(sub) -> None:
     p.add_argument("--image-size", default="640x360", type=size_text)
     p.add_argument("--batch-size", type=Range(int, 1, 1024), default=1)
     p.add_argument("--images", type=Range(int, 1, 64), default=1, help="images per prompt (frames of one scene, in order)")
+    p.add_argument("--pass2-layout", default=None, choices=PASS2_LAYOUTS,
+                   help="pass 2's layout (default: user_turn; an artifact's own for --backend onnx)")
     p.add_argument("--dtype", default="fp32", choices=DTYPES)
     p.add_argument("--device", default="cpu", choices=["cpu", "cuda"])
     p.add_argument("--warmup", type=NONNEG_INT, default=1, help="warm-up calls per mode before the rounds")
@@ -215,7 +217,7 @@ def cmd_bench(args) -> int:
                       target=args.target / 100, max_seconds=args.max_seconds, reference=reference,
                       max_new_tokens=args.max_new_tokens, tau=args.tau, backend=args.backend, artifact=args.artifact,
                       memory=args.memory, noise_window_s=args.noise_window, threads=args.threads,
-                      flops=not args.no_flops,
+                      flops=not args.no_flops, pass2_layout=args.pass2_layout,
                       hf_generate=not args.no_hf_generate)
     command = getattr(args, "command_line", "edgevr bench")
     if args.flops_only:

@@ -43,6 +43,7 @@ class BenchConfig:
     flops: bool = True
     hf_generate: bool = True
     images: int = 1  # images per prompt
+    pass2_layout: str | None = None  # None: user_turn (torch), the artifact's own (onnx)
 
 
 def frames(n: int, size: tuple, seed: int = 0):

@@ -190,7 +190,7 @@ def _rss_mb() -> float | None:
 
 def count_flops_shapes(name: str, modes: list[str], image_size: tuple, max_new_tokens: int, tau: float,
                        reasoner: str = "random:0", batch_size: int = 1, progress: bool = False,
-                       images: int = 1) -> dict:
+                       images: int = 1, pass2_layout: str = "user_turn") -> dict:
     """FLOPs per call of each mode at a preset's full shapes (see the module docstring), by mode."""
     from edgevr.reasoner import resolve_reasoner
     from edgevr.runtime import Engine
@@ -200,7 +200,7 @@ def count_flops_shapes(name: str, modes: list[str], image_size: tuple, max_new_t
                            file=sys.stderr, flush=True)) if progress else (lambda s: None)
     register_cpu_attention_flops()
     bb = shape_backbone(name)
-    eng = Engine(bb, resolve_reasoner(reasoner, bb))
+    eng = Engine(bb, resolve_reasoner(reasoner, bb), pass2_layout=pass2_layout)
     _LAST_BUILD.update(mb=real_param_bytes(bb.model) / 2**20, on_meta=all(
         q.device.type == "meta" for lst in _module_lists(bb.model) for m in lst for q in m.parameters()),
                        layers=sum(len(lst) for lst in _module_lists(bb.model)))
@@ -235,7 +235,8 @@ def flops_report(cfg, command: str) -> dict:
         r = VisualReasoner(ReasonerConfig(kind, tc.hidden_size, vc.hidden_size, ADAPTERS[kind].slots))
     t = time.perf_counter()
     flops = count_flops_shapes(cfg.model, cfg.modes, cfg.image_size, cfg.max_new_tokens, cfg.tau, cfg.reasoner,
-                               batch_size=cfg.batch_size, progress=True, images=cfg.images)
+                               batch_size=cfg.batch_size, progress=True, images=cfg.images,
+                               pass2_layout=cfg.pass2_layout or "user_turn")
     from dataclasses import asdict
 
     report = dict(schema_version=SCHEMA_VERSION, kind="flops", model=cfg.model, command=command,

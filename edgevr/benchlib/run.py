@@ -34,7 +34,7 @@ def make_runners(cfg, modes: list[str]):
 
         if cfg.batch_size != 1:
             raise EdgevrError("--backend onnx benchmarks one sample at a time: use --batch-size 1")
-        dep = DeployEngine(cfg.artifact, threads=cfg.threads)
+        dep = DeployEngine(cfg.artifact, threads=cfg.threads, pass2_layout=cfg.pass2_layout)
         runners = {m: (lambda m=m: [dep.answer(images[0], prompts[0], mode=m, **kw)]) for m in modes
                    if m != "naive"}  # naive is the transformers oracle: torch only
         return runners, dict(engine=dep, params=getattr(dep, "params", {}), images=images, prompts=prompts)
@@ -44,7 +44,8 @@ def make_runners(cfg, modes: list[str]):
 
     if cfg.threads:
         torch.set_num_threads(cfg.threads)
-    eng = Engine.load(cfg.model, reasoner=cfg.reasoner, dtype=cfg.dtype, device=cfg.device)
+    eng = Engine.load(cfg.model, reasoner=cfg.reasoner, dtype=cfg.dtype, device=cfg.device,
+                      pass2_layout=cfg.pass2_layout or "user_turn")
     runners = {m: (lambda m=m: eng.answer_batch(images, prompts, mode=m, **kw)) for m in modes if m in
                ("baseline", "naive", "loop", "adaptive")}
     if "hf_generate" in modes:

@@ -21,7 +21,7 @@ import tempfile
 from pathlib import Path, PurePosixPath
 
 from edgevr.errors import EdgevrError
-from edgevr.sequence import ABLATIONS, ORDERS
+from edgevr.sequence import ABLATIONS, ORDERS, PASS2_LAYOUTS
 
 FORMAT = "edgevr-artifact"
 MANIFEST_VERSION = 1
@@ -228,6 +228,7 @@ def validate_manifest(m, root: Path | None = None, require_passed: bool = True,
         s.int_(bb["params"], "backbone.params", lo=0, hi=None)
 
     order = s.enum(s.get(m, "order", ""), "order", ORDERS)
+    s.enum(m.get("pass2_layout", LEGACY_LAYOUT), "pass2_layout", PASS2_LAYOUTS)
     ablation = s.enum(s.get(m, "ablation", ""), "ablation", ABLATIONS, null=True)
 
     files = s.obj(s.get(m, "files", ""), "files")
@@ -349,6 +350,18 @@ def read_json(path: Path, what: str):
         raise EdgevrError(f"{what} is not valid JSON ({' '.join(str(e).split())})") from None
     except OSError as e:
         raise EdgevrError(f"{what} cannot be read ({e.strerror or e})") from None
+
+
+LEGACY_LAYOUT = "suffix"  # the pass-2 layout of every artifact exported before the manifest recorded one
+
+
+def artifact_layout(manifest: dict, wanted: str | None = None) -> str:
+    """The artifact's pass-2 layout; `wanted` (a run's explicit choice) must be it."""
+    have = manifest.get("pass2_layout", LEGACY_LAYOUT)
+    if wanted is not None and wanted != have:
+        raise EdgevrError(f"the artifact was exported for pass-2 layout {have}, not {wanted}; re-export it with "
+                          f"--pass2-layout {wanted} or leave the flag out")
+    return have
 
 
 def load_manifest(artifact: str | Path, backbone: str | None = None, check_hashes: bool = True,

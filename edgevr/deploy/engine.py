@@ -10,7 +10,7 @@ import numpy as np
 import onnxruntime as ort
 
 from edgevr import index
-from edgevr.deploy.artifact import load_manifest
+from edgevr.deploy.artifact import artifact_layout, load_manifest
 from edgevr.deploy.preprocess import build_processor
 from edgevr.deploy.text import Text
 from edgevr.driver import FAST_MODES, Call, Driver
@@ -161,6 +161,14 @@ class OnnxBackend:
     def fork(self, cache: dict) -> dict:
         return dict(cache)  # the arrays are never written in place: each run returns new ones
 
+    def crop(self, cache: dict, n: int) -> dict:
+        def head(v):
+            if isinstance(v, np.ndarray):
+                return v[:, :, :n]
+            return ort.OrtValue.ortvalue_from_numpy(np.ascontiguousarray(v.numpy()[:, :, :n]), "cuda", 0)
+
+        return {k: head(v) for k, v in cache.items()}
+
     def prefill(self, seq, start, stop, image_embeds, cache):
         if cache is None:
             cache = self.new_cache()
@@ -187,7 +195,8 @@ class OnnxBackend:
         if self.bb["bidirectional_images"]:
             return index.gemma_masks(seq.ids[:, :stop], seq.mask[:, :stop], stop - start, self.image_token_id,
                                      self.bb["sliding_window"] or stop)
-        return (index.causal_mask(start, stop - start, stop),) * 2
+        m = seq.mask[:, :stop]
+        return (index.causal_mask(start, stop - start, stop, None if m.all() else m),) * 2
 
     def _run(self, x, pos, cache, masks):
         full, sliding = masks
@@ -245,11 +254,13 @@ class DeployEngine:
 
     def __init__(self, artifact: str | Path, device: str = "auto", threads: int = 0, keep_logits: bool = False,
                  check_hashes: bool = True, backbone: str | None = None, kernel_threads: int = 0,
-                 frame_cache: FrameCache | None = None):
+                 frame_cache: FrameCache | None = None, pass2_layout: str | None = None):
+        """pass2_layout: None (the artifact's) or an explicit choice, which must be the artifact's."""
         self.backend = be = OnnxBackend(artifact, device, threads, check_hashes, backbone, kernel_threads)
         self.manifest, self.proc, self.keep_logits = be.manifest, be.proc, keep_logits
         self.order, self.ablation = self.manifest.get("order", "image_first"), self.manifest.get("ablation")
-        self.driver = Driver(be, self.order, self.ablation, frame_cache)
+        self.pass2_layout = artifact_layout(self.manifest, pass2_layout)
+        self.driver = Driver(be, self.order, self.ablation, frame_cache, self.pass2_layout)
         self.encode, self.hint = be.encode_one, be.hint
 
     @property
@@ -282,8 +293,8 @@ def _have_cuda_kernel() -> bool:
 
 
 def run_artifact(artifact, image, prompt: str, mode: str = "loop", tau: float = 0.9, max_new_tokens: int = 32,
-                 device: str = "auto") -> Result:
+                 device: str = "auto", pass2_layout: str | None = None) -> Result:
     if artifact is None:
         raise EdgevrError("--backend onnx needs --artifact DIR (make one with `edgevr export`)")
-    return DeployEngine(artifact, device=device).answer(image, prompt, mode=mode, tau=tau,
-                                                        max_new_tokens=max_new_tokens)
+    return DeployEngine(artifact, device=device, pass2_layout=pass2_layout).answer(
+        image, prompt, mode=mode, tau=tau, max_new_tokens=max_new_tokens)

@@ -69,7 +69,8 @@ class Text:
         return self.seq["placeholder"]
 
     def plan(self, prompt: str, n_tokens, order: str = "image_first", ablation: str | None = None,
-             baseline: bool = False) -> Plan:
+             baseline: bool = False, pass2_layout: str = "user_turn") -> Plan:
         """n_tokens: one image's token count, or a list of k."""
         counts = n_tokens if isinstance(n_tokens, (list, tuple)) else [n_tokens]
-        return build_plan(self, prompt, [SimpleNamespace(n_tokens=n) for n in counts], order, ablation, baseline)
+        return build_plan(self, prompt, [SimpleNamespace(n_tokens=n) for n in counts], order, ablation, baseline,
+                          pass2_layout)

@@ -64,5 +64,6 @@ RESUMABLE = {"out", "limit", "skip_bad", "episodes"}
 def default_out(cfg: EvalConfig) -> str:
     name = Path(cfg.model).name if cfg.backend == "torch" else Path(cfg.artifact or "artifact").name
     parts = [name, cfg.mode] + ([cfg.order] if cfg.order != "image_first" else []) + (
-        [cfg.ablation] if cfg.ablation else []) + ([f"history{cfg.history}"] if cfg.history > 1 else [])
+        [cfg.ablation] if cfg.ablation else []) + ([f"history{cfg.history}"] if cfg.history > 1 else []) + (
+        ["suffix"] if cfg.pass2_layout == "suffix" else [])
     return str(Path("runs") / cfg.task / "-".join(parts))

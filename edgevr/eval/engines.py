@@ -17,12 +17,14 @@ def torch_engine(cfg: EvalConfig, bb=None):
         bb = load_backbone(cfg.model, dtype=cfg.dtype, seed=cfg.seed, quant=cfg.quant)
     spec = cfg.reasoner if cfg.uses_reasoner else None
     return Engine(bb, resolve_reasoner(spec, bb, no_mlp=cfg.ablation == "no_mlp", order=cfg.order), cfg.order,
-                  cfg.ablation)
+                  cfg.ablation, pass2_layout=cfg.pass2_layout or "user_turn")
 
 
 def adopt_artifact_layout(cfg: EvalConfig) -> None:
-    """An artifact has its order and ablation built in: the run takes them (and refuses other explicit ones)."""
+    """An artifact has its order, pass-2 layout and ablation built in: the run takes them (and refuses other
+    explicit ones)."""
     from edgevr.deploy import load_manifest
+    from edgevr.deploy.artifact import artifact_layout
 
     m = load_manifest(cfg.artifact, check_hashes=False)
     order, ablation = m.get("order", "image_first"), m.get("ablation")
@@ -30,6 +32,7 @@ def adopt_artifact_layout(cfg: EvalConfig) -> None:
         raise EdgevrError(f"{cfg.artifact} was exported with order {order}, ablation {ablation}; re-export it for "
                           f"order {cfg.order}, ablation {cfg.ablation}")
     cfg.order, cfg.ablation = order, ablation
+    cfg.pass2_layout = artifact_layout(m, cfg.pass2_layout)
 
 
 def check_new_tokens(engine, n: int) -> None:

@@ -13,6 +13,8 @@ def add_parser(sub) -> None:
     p.add_argument("--model", default="tiny-qwen2.5-vl", help="a preset name or a local checkpoint directory")
     p.add_argument("--reasoner", default="auto", help="a trained reasoner directory, random:SEED, or auto (random:0 for a random preset only)")
     p.add_argument("--order", default="image_first", choices=["image_first", "prompt_first"])
+    p.add_argument("--pass2-layout", default="user_turn", choices=["user_turn", "suffix"],
+                   help="pass 2's layout, recorded in the manifest (the deploy runtime runs it)")
     p.add_argument("--ablation", default=None, choices=["duplicate_image", "no_original", "no_mlp"])
     p.add_argument("--seed", type=SEED, default=0, help="weight seed of a preset")
     p.add_argument("--out", required=True, type=out_dir, help="artifact directory to write")
@@ -49,7 +51,8 @@ def cmd_export(args) -> int:
                        int4_block=args.int4_block, int4_sym=args.int4_sym, hqq=args.hqq, int8_method=args.int8_method,
                        int8_weight_type=args.int8_weight_type,
                        vision_quant=args.vision_quant, accuracy_level=args.accuracy_level, opset=args.opset,
-                       exporter=args.exporter, order=args.order, ablation=args.ablation, seed=args.seed,
+                       exporter=args.exporter, order=args.order, pass2_layout=args.pass2_layout,
+                       ablation=args.ablation, seed=args.seed,
                        max_dlogits=args.max_dlogits, max_rel_dlogits=args.max_rel_dlogits,
                        min_agreement=args.min_agreement, max_image_rel=args.max_image_rel,
                        fixture_tokens=args.fixture_tokens, force=args.force)

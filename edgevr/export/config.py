@@ -77,6 +77,7 @@ class ExportConfig:
     opset: int = 17
     exporter: str = "torchscript"
     order: str = "image_first"
+    pass2_layout: str = "user_turn"
     ablation: str | None = None
     seed: int = 0
     max_dlogits: float | None = None  # None: the GATES default for the quantisation

@@ -81,7 +81,8 @@ def validate(bb, reasoner, root: Path, cfg: ExportConfig, fixtures=None) -> dict
     from edgevr.runtime import Engine
 
     fixtures = fixture_cases(cfg.model) if fixtures is None else fixtures
-    eng = Engine(bb, reasoner, order=cfg.order, ablation=cfg.ablation, keep_logits=True)
+    eng = Engine(bb, reasoner, order=cfg.order, ablation=cfg.ablation, keep_logits=True,
+                 pass2_layout=cfg.pass2_layout)
     dep = DeployEngine(root, device="cpu", keep_logits=True, check_hashes=False)
     rep = dict(fixtures=len(fixtures), tokens=cfg.fixture_tokens, max_dlogits=0.0, max_rel_dlogits=0.0,
                token_agreement=0.0, exact_tokens=True, image_embeds_rel=0.0, reencoded_rel=0.0, cases=[])
@@ -101,7 +102,7 @@ def validate(bb, reasoner, root: Path, cfg: ExportConfig, fixtures=None) -> dict
             e_rel = _rel(ob.encode([px])[0], h_ref[0].numpy())
             r_rel = 0.0
             if reasoner is not None:
-                seq = layout(tb, [[im]], [eng.driver.plan([im], prompt, baseline=True)], pass2=False)
+                seq, _ = layout(tb, [[im]], [eng.driver.plan([im], prompt, baseline=True)], pass2=False)
                 hidden, _, _ = tb.prefill(seq, 0, seq.L1, tb.cat(h_ref), None)
                 z = eng.driver._z(hidden, seq, 0, 0, 1)[0]
                 r_rel = _rel(ob.reencode(px, z.numpy()), tb.reencode(im, z).numpy())

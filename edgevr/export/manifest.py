@@ -57,7 +57,8 @@ def manifest(bb, reasoner, cfg: ExportConfig, sizes: dict) -> dict:
     import edgevr
 
     return dict(format=FORMAT, version=MANIFEST_VERSION, edgevr_version=edgevr.__version__,
-                backbone=backbone_section(bb), order=cfg.order, ablation=cfg.ablation,
+                backbone=backbone_section(bb), order=cfg.order, pass2_layout=cfg.pass2_layout,
+                ablation=cfg.ablation,
                 reasoner=dict(asdict(reasoner.cfg)) if reasoner is not None else None,
                 sequence=sequence_section(bb), preprocess=bb.preprocess_section(), files=files,
                 opset=cfg.opset if cfg.exporter == "torchscript" else max(cfg.opset, 18), exporter=cfg.exporter,

@@ -108,6 +108,7 @@ def cmd_serve(args) -> int:
     def load() -> Session:
         return Session.load(args.model, reasoner=args.reasoner, backend=args.backend, artifact=args.artifact,
                             dtype=args.dtype, order=args.order, ablation=args.ablation, quant=args.quant,
+                            pass2_layout=args.pass2_layout,
                             seed=args.seed, device=args.device, cache_mb=args.cache_mb, max_batch=args.max_batch,
                             batch_wait_ms=args.batch_wait_ms, max_queue=args.max_queue, warmup=not args.no_warmup,
                             threads=args.threads)

@@ -6,7 +6,7 @@ from dataclasses import dataclass, field
 
 from edgevr.cliargs import (BIG, DROPOUT, NONNEG, NONNEG_INT, POSITIVE, POSITIVE_INT, SEED, TOKENS, UNIT, Range, arg,
                             out_dir, size_text)
-from edgevr.constants import DTYPES, ORDERS
+from edgevr.constants import DTYPES, ORDERS, PASS2_LAYOUTS
 
 
 def _f(default, help: str | None = None, type=None, choices=None):
@@ -32,6 +32,8 @@ class TrainConfig:
     image_height: int = _f(360, "frames resized to this height, aspect kept (0 = as stored)", Range(int, 0, 8192))
     max_answer_tokens: int = _f(256, type=TOKENS)
     order: str = _f("image_first", choices=ORDERS)
+    pass2_layout: str = _f("user_turn", "pass 2's layout: both images in the user turn, or the re-encoded one "
+                           "after the assistant cue (suffix)", choices=PASS2_LAYOUTS)
     dtype: str = _f("fp32", "backbone weights; the reasoner's master weights are always fp32", choices=DTYPES)
     amp: str = _f("auto", "auto (bf16 autocast on GPUs that support it), bf16 or off", choices=("auto", "bf16", "off"))
     reasoner_dropout: float = _f(0.1, type=DROPOUT)

@@ -32,14 +32,14 @@ def baseline_plan(plan: Plan) -> Plan:
     """The plain model as a Plan two_pass_loss understands: 'pass 2' is pass 1 with the original image(s)."""
     k = len(plan.pass2_images) // 2 if plan.prefix_reuse else len(plan.pass2_images)
     return Plan(plan.pass1_ids, list(plan.pass1_ids), [ORIGINAL] * max(k, 1), needs_reasoner=False,
-                prefix_reuse=True)
+                reuse=len(plan.pass1_ids))
 
 
 def duplicate_plan(plan: Plan) -> Plan:
     """The duplicate_image ablation's plan of a loop plan: pass 2's layout with the original image(s) in every span
     (what the untrained loop sees: its zero unmerger adds no hint)."""
     return Plan(plan.pass1_ids, plan.pass2_ids, [ORIGINAL] * len(plan.pass2_images), needs_reasoner=False,
-                prefix_reuse=True)
+                reuse=plan.reuse)
 
 
 class Examples:
@@ -72,7 +72,7 @@ class Examples:
                 x.tensors = {k: v.to(self.device) for k, v in x.tensors.items()}
                 xs.append(x)
             x = xs[0] if len(xs) == 1 else xs
-            plan = build_plan(self.bb, r.prompt, xs, order=self.cfg.order)
+            plan = build_plan(self.bb, r.prompt, xs, order=self.cfg.order, pass2_layout=self.cfg.pass2_layout)
             if len(self._cache) >= self.cache_size:
                 self._cache.pop(next(iter(self._cache)))
             self._cache[i] = (x, plan)
