@@ -9,8 +9,10 @@ import json
 import os
 import sys
 import warnings
+from pathlib import Path
 
-from edgevr.cliargs import TOKENS, UNIT, Parser, add_model_args
+from edgevr.cliargs import TOKENS, UNIT, Parser, add_max_pixels, add_model_args, apply_max_pixels
+from edgevr.constants import DEFAULT_MODEL, SHIPPED_ARTIFACT
 from edgevr.errors import EdgevrError
 
 # Sub-command -> the module that adds it with add_parser(subparsers). Only the chosen command's module is
@@ -33,15 +35,19 @@ def add_run_parser(sub) -> None:
     p.add_argument("--mode", default="loop", choices=["baseline", "naive", "loop", "adaptive"])
     p.add_argument("--tau", type=UNIT, default=0.9, help="adaptive: answer from pass 1 when p(first token) >= tau")
     p.add_argument("--max-new-tokens", type=TOKENS, default=32)
-    p.add_argument("--backend", default="torch", choices=["torch", "onnx"])
-    p.add_argument("--artifact", default=None, help="artifact directory for --backend onnx")
+    p.add_argument("--backend", default=None, choices=["torch", "onnx"],
+                   help="default: torch where it is installed, else onnx (the base install)")
+    p.add_argument("--artifact", default=None,
+                   help="artifact directory for --backend onnx (default: the shipped model's int8 artifact)")
     p.add_argument("--json", action="store_true", help="print one JSON object")
+    add_max_pixels(p)
     p.set_defaults(func=cmd_run)
 
 
 def cmd_run(args) -> int:
     from edgevr.datasets import load_image
 
+    apply_max_pixels(args)
     if bool(args.image) == bool(args.video):
         raise EdgevrError("pass --image FILE (repeatable) or --video FRAME (repeatable), not both" if args.image
                           else "pass --image FILE or --video FRAME")
@@ -53,12 +59,23 @@ def cmd_run(args) -> int:
         image = Video(frames, fps=args.fps)
     if not args.prompt.strip():
         raise EdgevrError("the prompt is empty")
+    if args.backend is None:
+        args.backend = default_backend()
+    if args.backend == "onnx" and args.artifact is None and args.model == DEFAULT_MODEL:
+        args.artifact, args.model = str(shipped_artifact()), DEFAULT_MODEL
+        print(f"edgevr: the onnx backend answers with the shipped {DEFAULT_MODEL} int8 artifact ({args.artifact})",
+              file=sys.stderr)
     if args.backend == "onnx" and args.video:
         raise EdgevrError("--backend onnx takes no video input (the deploy runtime runs images)")
     if args.backend == "onnx":
         from edgevr.deploy import load_manifest, run_artifact
-        from edgevr.deploy.artifact import artifact_layout
+        from edgevr.deploy.artifact import artifact_layout, refuse_torch_flags
 
+        if args.artifact is None:
+            raise EdgevrError("--backend onnx needs --artifact DIR (make one with `edgevr export`)")
+        refuse_torch_flags(load_manifest(args.artifact, check_hashes=False), model=args.model, reasoner=args.reasoner,
+                           dtype=args.dtype, quant=args.quant, seed=args.seed, order=args.order,
+                           ablation=args.ablation)
         res = run_artifact(args.artifact, image, args.prompt, mode=args.mode, tau=args.tau,
                            max_new_tokens=args.max_new_tokens, pass2_layout=args.pass2_layout)
         manifest = load_manifest(args.artifact)
@@ -70,11 +87,13 @@ def cmd_run(args) -> int:
         from edgevr.runtime import Engine
 
         args.pass2_layout = args.pass2_layout or "user_turn"
-        eng = Engine.load(args.model, reasoner=args.reasoner, dtype=args.dtype, order=args.order,
-                          ablation=args.ablation, quant=args.quant, seed=args.seed, pass2_layout=args.pass2_layout)
+        baseline = args.mode == "baseline"  # the plain model runs no reasoner: none is resolved or demanded
+        eng = Engine.load(args.model, reasoner=None if baseline else args.reasoner, dtype=args.dtype,
+                          order=args.order, ablation=args.ablation, quant=args.quant, seed=args.seed,
+                          pass2_layout=args.pass2_layout)
         check_new_tokens(eng, args.max_new_tokens)
         res = eng.answer(image, args.prompt, mode=args.mode, tau=args.tau, max_new_tokens=args.max_new_tokens)
-        model, reasoner = args.model, args.reasoner
+        model, reasoner = args.model, getattr(getattr(eng, "reasoner", None), "source", None)
     if args.json:
         print(json.dumps(dict(answer=res.answer, tokens=res.tokens, mode=res.mode, model=model, reasoner=reasoner,
                               order=args.order, pass2_layout=args.pass2_layout, ablation=args.ablation,
@@ -86,6 +105,19 @@ def cmd_run(args) -> int:
     else:
         print(printable(res.answer))
     return 0
+
+
+def default_backend() -> str:
+    """torch where it is installed, else the torch-free onnx runtime (the base install)."""
+    return "torch" if importlib.util.find_spec("torch") is not None else "onnx"
+
+
+def shipped_artifact() -> Path:
+    d = Path(__file__).resolve().parent / "models" / DEFAULT_MODEL / SHIPPED_ARTIFACT
+    if not (d / "manifest.json").is_file():
+        raise EdgevrError(f"this install lacks the shipped artifact {d}; pass --artifact DIR (make one with "
+                          f"`edgevr export`)")
+    return d
 
 
 def build_parser(argv: list[str] | None = None) -> argparse.ArgumentParser:

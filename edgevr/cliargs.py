@@ -294,3 +294,16 @@ class ModelArgs:
 
 def add_model_args(p: argparse.ArgumentParser, only=None) -> None:
     add_fields(p, ModelArgs, only=only)
+
+
+def add_max_pixels(p: argparse.ArgumentParser, default=None) -> None:
+    """--max-pixels: the image gate's pixel cap (edgevr.datasets.MAX_PIXELS, 40 MP) for this process."""
+    p.add_argument("--max-pixels", type=Range(int, 1, 1 << 40), default=default,
+                   help="refuse input images with more pixels than this (default 40000000)")
+
+
+def apply_max_pixels(args) -> None:
+    if getattr(args, "max_pixels", None):
+        from edgevr import datasets
+
+        datasets.MAX_PIXELS = int(args.max_pixels)

@@ -284,6 +284,22 @@ def _to_rgb(img: Image.Image) -> Image.Image:
 
 
 MAX_ASPECT = 200  # Qwen2-VL's smart_resize (and ours in edgevr.deploy) refuses longer/shorter side ratios above this
+# The most pixels an input image may have, checked from its header before it is decoded (PIL's own bomb limit is
+# 179 MP, which costs seconds and hundreds of MB to decode): 40 MP is a 8000x5000 photo. Raised with --max-pixels.
+MAX_PIXELS = 40_000_000
+
+
+def check_size(w, h, what: str = "image") -> None:
+    """The one image gate on a size, for every entry (files, bytes, data URLs, arrays, dora frames, PIL images):
+    both sides >= 1, at most MAX_ASPECT:1, at most MAX_PIXELS pixels."""
+    if min(w, h) < 1:
+        raise EdgevrError(f"{what}: image has no pixels ({w}x{h})")
+    if max(w, h) / min(w, h) > MAX_ASPECT:
+        raise EdgevrError(f"{what}: {w}x{h} image has an extreme aspect ratio ({max(w, h) / min(w, h):.0f}:1, "
+                          f"at most {MAX_ASPECT}:1); crop or pad it")
+    if w * h > MAX_PIXELS:
+        raise EdgevrError(f"{what}: {w}x{h} image has {w * h / 1e6:.1f} MP, more than the {MAX_PIXELS / 1e6:g} MP "
+                          f"limit (--max-pixels raises it)")
 
 
 def _exif_upright(im: Image.Image, path) -> Image.Image:
@@ -323,6 +339,7 @@ def decode_image(source, what: str, max_side: int = MAX_SIDE) -> Image.Image:
     Undecodable data and extreme aspect ratios (above MAX_ASPECT:1) raise a one-line EdgevrError."""
     try:
         with Image.open(source()) as probe:
+            check_size(*probe.size, what)  # from the header, before any pixel is decoded
             probe.verify()
         with Image.open(source()) as im:
             im.load()
@@ -338,11 +355,7 @@ def decode_image(source, what: str, max_side: int = MAX_SIDE) -> Image.Image:
         msg = " ".join(str(e).split()) or type(e).__name__
         raise EdgevrError(f"{what}: cannot read image: {msg}") from None
     w, h = img.size
-    if min(w, h) < 1:
-        raise EdgevrError(f"{what}: image has no pixels ({w}x{h})")
-    if max(w, h) / min(w, h) > MAX_ASPECT:
-        raise EdgevrError(f"{what}: {w}x{h} image has an extreme aspect ratio ({max(w, h) / min(w, h):.0f}:1, "
-                          f"at most {MAX_ASPECT}:1); crop or pad it")
+    check_size(w, h, what)  # EXIF may have turned it
     if max(w, h) > max_side:
         scale = max_side / max(w, h)
         new = (max(1, round(w * scale)), max(1, round(h * scale)))

@@ -26,8 +26,8 @@ import time
 import numpy as np
 from PIL import Image
 
-from edgevr.cliargs import NONNEG, SEED, TOKENS, UNIT, Range
-from edgevr.constants import ABLATIONS, BACKENDS, DEFAULT_MODEL, DTYPES, MODES, ORDERS, PASS2_LAYOUTS, TORCH_QUANTS
+from edgevr.cliargs import NONNEG, SEED, TOKENS, UNIT, Range, add_max_pixels, apply_max_pixels
+from edgevr.constants import ABLATIONS, BACKENDS, DEFAULT_CACHE_MB, DEFAULT_MODEL, DTYPES, MODES, ORDERS, PASS2_LAYOUTS, TORCH_QUANTS
 from edgevr.errors import EdgevrError
 
 RAW = ("bgr8", "rgb8")
@@ -63,9 +63,11 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--max-new-tokens", type=TOKENS, default=_env("MAX_NEW_TOKENS", "32"))
     p.add_argument("--question", default=_env("QUESTION", None, "DEFAULT_QUESTION"),
                    help="answer every new frame with this question when none is pending")
-    p.add_argument("--cache-mb", type=NONNEG, default=_env("CACHE_MB", "0"))
+    p.add_argument("--cache-mb", type=NONNEG, default=_env("CACHE_MB", str(DEFAULT_CACHE_MB)),
+                   help=f"frame cache size in MiB (default {DEFAULT_CACHE_MB}; 0 disables)")
     p.add_argument("--threads", type=Range(int, 0, 4096), default=_env("THREADS", "0"))
     p.add_argument("--output", default=_env("OUTPUT", "text"), help="the output id answers go to")
+    add_max_pixels(p, default=_env("MAX_PIXELS"))
 
 
 def add_parser(sub) -> None:
@@ -79,13 +81,19 @@ def decode_frame(value, metadata: dict) -> Image.Image:
     """A dora image input (flat UInt8 Arrow array + width/height/encoding metadata) as an RGB PIL image."""
     from edgevr.session import decode_image_bytes
 
+    from edgevr.datasets import check_size
+
     enc = str(metadata.get("encoding", "")).lower()
+    kind = str(getattr(value, "type", "uint8"))
+    if kind != "uint8":  # float pixels cast to bytes would be answered as a black frame
+        raise EdgevrError(f"a frame must be a flat UInt8 array, got {kind}")
     arr = np.asarray(value.to_numpy(zero_copy_only=False), dtype=np.uint8)
     if enc in RAW:
         try:
             w, h = int(metadata["width"]), int(metadata["height"])
-        except (KeyError, TypeError, ValueError):
+        except (KeyError, TypeError, ValueError, OverflowError):
             raise EdgevrError(f"a {enc} frame needs integer width and height metadata") from None
+        check_size(w, h, f"a {enc} frame")
         if arr.size != w * h * 3:
             raise EdgevrError(f"a {w}x{h} {enc} frame needs {w * h * 3} bytes, got {arr.size}")
         px = arr.reshape(h, w, 3)
@@ -180,11 +188,17 @@ def run(args) -> int:
         raise EdgevrError('edgevr dora-node needs the dora extra: pip install -e ".[dora]"') from None
     from edgevr.session import Session
 
+    apply_max_pixels(args)
     session = Session.load(args.model, reasoner=args.reasoner, backend=args.backend, artifact=args.artifact,
                            dtype=args.dtype, order=args.order, ablation=args.ablation, quant=args.quant, seed=args.seed,
                            pass2_layout=args.pass2_layout,
                            device=args.device, cache_mb=args.cache_mb, threads=args.threads)
-    node = Node()
+    try:
+        node = Node()
+    except Exception as e:  # dora's own error types: outside a dataflow there is no daemon to register with
+        session.close()
+        raise EdgevrError("edgevr dora-node runs as a node of a dora dataflow (`dora run dataflow.yml`), not on its "
+                          f"own: {' '.join(str(e).split())[:200]}") from None
     fn = FrameNode(session, lambda o, v, m: node.send_output(o, v, m), args.mode, args.tau, args.max_new_tokens,
                    args.question, args.output)
     try:

@@ -20,7 +20,8 @@ from edgevr import index
 from edgevr.errors import EdgevrError
 from edgevr.framecache import FrameCache, image_digest, sizeof
 from edgevr.result import Result, Stopwatch
-from edgevr.sequence import MODES, ORIGINAL, REENCODED, Plan, build_plan, check_layout, frames  # noqa: F401
+from edgevr.sequence import (MODES, ORIGINAL, REENCODED, Plan, build_plan, check_context, check_layout,  # noqa: F401
+                             frames)
 
 FAST_MODES = ("baseline", "loop", "adaptive")
 
@@ -146,6 +147,9 @@ class Driver:
             plans = [self.plan(im, p, baseline=call.mode == "baseline") for im, p in zip(imgs, prompts)]
         if len({tuple(p.pass2_images) for p in plans}) > 1 or len({len(f) for f in frames}) > 1:
             raise EdgevrError("all samples of a batch must use the same sequence layout (and number of images)")
+        n_new = call.max_new_tokens if call.force_tokens is None else len(call.force_tokens)
+        for p in plans:
+            check_context(p, n_new, self.be.text.max_positions, pass2=call.mode != "baseline")
         if call.mode != "baseline" and plans[0].needs_reasoner and not self.be.has_reasoner():
             raise EdgevrError("this mode needs a reasoner: pass --reasoner DIR or random:SEED")
         return self._run(imgs, plans, digests, call, sw)

@@ -286,4 +286,5 @@ def resolve_reasoner(spec: str | None, bb, no_mlp: bool | None = None,
 
             check_adapter_dir(lora)
             bb.add_lora(path=str(lora))
+    r.source = spec  # what it resolved to: a directory, random:SEED or init
     return r.eval()

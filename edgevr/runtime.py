@@ -15,7 +15,7 @@ from edgevr.errors import EdgevrError
 from edgevr.framecache import FrameCache
 from edgevr.loop import prepare, reencode, run_naive
 from edgevr.result import Result
-from edgevr.sequence import MODES
+from edgevr.sequence import MODES, check_context
 
 __all__ = ["Engine", "KVCache", "TorchBackend", "MODES"]
 
@@ -197,8 +197,10 @@ class Engine:
             raise EdgevrError(f"unknown mode {mode!r}; use one of {', '.join(MODES)}")
         if mode == "naive":
             abl = None if self.ablation == "no_mlp" else self.ablation
-            return [run_naive(self.bb, self.reasoner,
-                              *prepare(self.bb, im, p, self.order, abl, False, self.pass2_layout), max_new_tokens)
-                    for im, p in zip(images, prompts)]
+            prepared = [prepare(self.bb, im, p, self.order, abl, False, self.pass2_layout)
+                        for im, p in zip(images, prompts)]
+            for _, plan in prepared:
+                check_context(plan, max_new_tokens, self.bb.max_positions, pass2=True)
+            return [run_naive(self.bb, self.reasoner, im, plan, max_new_tokens) for im, plan in prepared]
         call = Call(mode, tau, max_new_tokens, self.keep_logits, on_token=on_token, should_stop=should_stop)
         return self.driver.answer_batch(images, prompts, call)

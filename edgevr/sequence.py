@@ -122,6 +122,18 @@ def _prompt_ids(bb, prompt: str, images: list, order: str) -> list[int]:
     return bb.encode_text(head) + bb.encode_user_text(text) + bb.encode_text(tail)
 
 
+def check_context(plan: Plan, max_new_tokens: int, limit: int | None, pass2: bool) -> None:
+    """The longest pass this call runs (pass 2 where it may run) + the answer must fit the model's context."""
+    if limit is None:
+        return
+    n = len(plan.pass2_ids) if pass2 and plan.pass2_ids is not None else len(plan.pass1_ids)
+    if n + max_new_tokens > limit:
+        what = "pass 2 (the prompt with its images twice)" if pass2 and plan.pass2_ids is not None else "the prompt"
+        raise EdgevrError(f"the request does not fit the model's context: {what} is {n} tokens and "
+                          f"{max_new_tokens} new tokens make {n + max_new_tokens} > {limit}; shorten the prompt or "
+                          f"ask for fewer tokens")
+
+
 def common_prefix(a: list[int], b: list[int]) -> int:
     n = 0
     for x, y in zip(a, b):

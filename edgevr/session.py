@@ -54,6 +54,9 @@ class RequestTimeout(EdgevrError):
     """The request did not finish within its timeout; its generation was stopped."""
 
 
+MAX_PROMPT_BYTES = 256 * 1024  # a question to a robot is a few hundred bytes; refused above this before the queue
+
+
 class SessionClosed(EdgevrError):
     """The session is closing or closed and takes no new requests."""
 
@@ -67,10 +70,12 @@ def decode_image_bytes(data: bytes, what: str = "image") -> Image.Image:
 
 
 def to_image(x) -> Image.Image:
-    """PIL image, encoded bytes, an (H, W, 3) uint8 array (RGB) or a file path -> an RGB PIL image."""
-    from edgevr.datasets import _to_rgb, load_image
+    """PIL image, encoded bytes, an (H, W, 3) uint8 array (RGB) or a file path -> an RGB PIL image, through the
+    one image gate (edgevr.datasets.check_size)."""
+    from edgevr.datasets import _to_rgb, check_size, load_image
 
     if isinstance(x, Image.Image):
+        check_size(*x.size)
         return _to_rgb(x)
     if isinstance(x, (bytes, bytearray, memoryview)):
         return decode_image_bytes(bytes(x))
@@ -79,7 +84,10 @@ def to_image(x) -> Image.Image:
     if hasattr(x, "shape") and hasattr(x, "dtype"):
         if len(x.shape) != 3 or x.shape[2] != 3 or str(x.dtype) != "uint8":
             raise EdgevrError(f"an image array must be (H, W, 3) uint8 RGB, got {tuple(x.shape)} {x.dtype}")
-        return Image.fromarray(x, "RGB")
+        check_size(x.shape[1], x.shape[0], "image array")
+        import numpy as np
+
+        return Image.fromarray(np.ascontiguousarray(x), "RGB")
     raise EdgevrError(f"cannot use a {type(x).__name__} as an image")
 
 
@@ -191,9 +199,15 @@ class Stream:
 # --- the session ----------------------------------------------------------------------------------------------
 class Session:
     def __init__(self, engine, backend: str = "torch", model_id: str = "edgevr", max_batch: int = 1,
-                 batch_wait_ms: float = 5.0, max_queue: int = 64, frame_cache=None, warmup: bool = True):
+                 batch_wait_ms: float = 5.0, max_queue: int = 64, frame_cache=None, warmup: bool = True,
+                 max_prompt_bytes: int = MAX_PROMPT_BYTES, max_prompt_tokens: int | None = None):
+        """max_prompt_bytes / max_prompt_tokens (None: the model's context): a longer question is refused in the
+        caller's thread, before the queue (a request is tokenized and checked there, never on the engine's)."""
         if max_batch < 1 or max_queue < 0 or batch_wait_ms < 0:
             raise EdgevrError("max_batch must be >= 1, max_queue and batch_wait_ms >= 0")
+        if max_prompt_bytes < 1 or (max_prompt_tokens is not None and max_prompt_tokens < 1):
+            raise EdgevrError("max_prompt_bytes and max_prompt_tokens must be >= 1")
+        self.max_prompt_bytes, self.max_prompt_tokens = max_prompt_bytes, max_prompt_tokens
         self.engine, self.backend, self.model_id = engine, backend, model_id
         self.max_batch = max_batch if backend == "torch" and hasattr(engine, "answer_batch") else 1
         self.batch_wait_ms, self.max_queue, self.frame_cache = batch_wait_ms, max_queue, frame_cache
@@ -225,14 +239,19 @@ class Session:
              artifact: str | None = None, dtype: str = "fp32", order: str = "image_first", ablation: str | None = None,
              quant: str = "none", seed: int = 0, device: str = "cpu", cache_mb: float = 0, max_batch: int = 1,
              batch_wait_ms: float = 5.0, max_queue: int = 64, warmup: bool = True, threads: int = 0,
-             pass2_layout: str | None = None) -> "Session":
+             pass2_layout: str | None = None, max_prompt_bytes: int = MAX_PROMPT_BYTES,
+             max_prompt_tokens: int | None = None) -> "Session":
         """Load a preset / checkpoint (torch) or an export artifact (onnx) once, and warm it up.
         threads > 0: the engine's intra-op threads (torch: process-wide torch.set_num_threads)."""
         fc = _frame_cache(cache_mb)
         if backend == "onnx":
             if artifact is None:
                 raise EdgevrError("--backend onnx needs --artifact DIR (make one with `edgevr export`)")
-            from edgevr.deploy import DeployEngine
+            from edgevr.deploy import DeployEngine, load_manifest
+            from edgevr.deploy.artifact import refuse_torch_flags
+
+            refuse_torch_flags(load_manifest(artifact, check_hashes=False), model=model, reasoner=reasoner,
+                               dtype=dtype, quant=quant, seed=seed, order=order, ablation=ablation)
 
             engine = DeployEngine(artifact, device=device, threads=threads, frame_cache=fc, pass2_layout=pass2_layout)
             model_id = Path(artifact).name or str(artifact)
@@ -249,7 +268,8 @@ class Session:
         else:
             raise EdgevrError(f"unknown backend {backend!r}; use torch or onnx")
         return cls(engine, backend=backend, model_id=model_id, max_batch=max_batch, batch_wait_ms=batch_wait_ms,
-                   max_queue=max_queue, frame_cache=fc, warmup=warmup)
+                   max_queue=max_queue, frame_cache=fc, warmup=warmup, max_prompt_bytes=max_prompt_bytes,
+                   max_prompt_tokens=max_prompt_tokens)
 
     # --- public ---------------------------------------------------------------------------------------------
     def warmup(self) -> None:
@@ -272,7 +292,12 @@ class Session:
             raise EdgevrError(f"tau must be a number in [0, 1], got {tau!r}")
         if not isinstance(max_new_tokens, int) or isinstance(max_new_tokens, bool) or max_new_tokens < 1:
             raise EdgevrError(f"max_new_tokens must be a positive integer, got {max_new_tokens!r}")
+        n_bytes = len(prompt.encode("utf-8", "surrogatepass"))
+        if n_bytes > self.max_prompt_bytes:
+            raise EdgevrError(f"the prompt is {n_bytes} bytes, more than this server's limit of "
+                              f"{self.max_prompt_bytes} (--max-prompt-bytes)")
         job = Job(to_image(image), prompt, mode, float(tau), max_new_tokens, on_text, timeout)
+        job.prompt_tokens = self._count_prompt(job)  # tokenized and checked here: never on the engine's thread
         with self._cv:
             if self._closing:
                 raise SessionClosed("the session is shutting down")
@@ -408,30 +433,30 @@ class Session:
             return batch
 
     def _count_prompt(self, job: Job) -> int:
-        """Tokens of pass 1 (the plain prompt with its image span); also validates the prompt's length."""
+        """Tokens of pass 1 (the plain prompt with its image span), after the checks of its length: the question's
+        own tokens against max_prompt_tokens, and the passes + the answer against the model's context."""
+        from edgevr.sequence import check_context
+
+        text = self.driver.be.text
+        cap = self.max_prompt_tokens or text.max_positions
+        n = len(text.encode_user_text(job.prompt))
+        if cap is not None and n > cap:
+            raise EdgevrError(f"the prompt is {n} tokens, more than the limit of {cap}"
+                              + (" (--max-prompt-tokens)" if self.max_prompt_tokens else " (the model's context)"))
         size = job.image.size
         if size not in self._n_tokens:
             self._n_tokens[size] = self.driver.be.preprocess(job.image).n_tokens
         plan = self.driver.plan(SimpleNamespace(n_tokens=self._n_tokens[size]), job.prompt,
                                 baseline=job.mode == "baseline")
+        check_context(plan, job.max_new_tokens, text.max_positions, pass2=job.mode != "baseline")
         return len(plan.pass1_ids)
 
     def _execute(self, batch: list[Job]) -> None:
         t0 = time.perf_counter()
         live = []
-        for j in batch:
+        for j in batch:  # each was tokenized and checked when it was submitted
             j.t_start = t0
-            try:
-                j.prompt_tokens = self._count_prompt(j)
-                live.append(j)
-            except EdgevrError as e:
-                self.stats["errors"] += 1
-                j.future.set_exception(e)
-            except Exception as e:  # noqa: BLE001 - reported to the caller, never raised in the worker
-                self.stats["errors"] += 1
-                j.future.set_exception(e)
-        if not live:
-            return
+            live.append(j)
         try:
             results = self._call_engine(live)
         except Exception as e:  # noqa: BLE001

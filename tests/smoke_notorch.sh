@@ -41,7 +41,10 @@ expect 0 "usage:" "$EDGEVR" --help
 expect 2 "usage:" "$EDGEVR"
 expect 2 "usage:" "$PY" -m edgevr
 expect 0 "usage:" "$PY" -m edgevr --help
-expect 2 "edgevr[torch]" "$EDGEVR" run --image "$TMP/f.png" --prompt "Who waits?"
+# the base install answers out of the box: the onnx backend with the shipped model's int8 artifact
+expect 0 "the onnx backend answers with the shipped" "$EDGEVR" run --image "$TMP/f.png" --prompt "Who waits?" \
+  --max-new-tokens 4
+expect 2 "edgevr[torch]" "$EDGEVR" run --backend torch --image "$TMP/f.png" --prompt "Who waits?"
 expect 2 "edgevr[torch]" "$EDGEVR" export --out "$TMP/art"
 expect 2 "edgevr[torch]" "$EDGEVR" train --out "$TMP/run"
 expect 2 "edgevr[torch]" "$EDGEVR" sweep --help

@@ -41,6 +41,53 @@ def test_decode_frame_every_encoding():
         decode_frame(pa.array(px.ravel()), {**raw, "encoding": "yuv420"})
 
 
+RGB8 = {"encoding": "rgb8"}
+BAD_FRAMES = [  # (frame values, metadata, what the one log line says)
+    (np.zeros(0, np.uint8), {**RGB8, "width": 0, "height": 0}, "image has no pixels (0x0)"),
+    (np.zeros(3, np.uint8), {**RGB8, "width": -1, "height": -3}, "image has no pixels (-1x-3)"),
+    (np.zeros(15000, np.uint8), {**RGB8, "width": 5000, "height": 1}, "extreme aspect ratio"),
+    (np.zeros(30000 * 3, np.float32), {**RGB8, "width": 300, "height": 100}, "must be a flat UInt8 array, got float"),
+    (np.zeros(7000 * 7000 * 3 // 7000, np.uint8), {**RGB8, "width": 7000, "height": 7000}, "more than the 40 MP"),
+    (np.zeros(12, np.uint8), {**RGB8, "width": "wide", "height": 2}, "needs integer width and height"),
+    (np.frombuffer(b"not a png", np.uint8), {"encoding": "png"}, "cannot read image"),
+]
+
+
+@pytest.mark.parametrize("values, meta, needle", BAD_FRAMES, ids=[r[2][:24] for r in BAD_FRAMES])
+def test_a_bad_frame_is_one_log_line_and_the_node_keeps_serving(values, meta, needle):
+    from edgevr.session import Session
+
+    sent, logged = [], []
+    with Session.load("tiny-qwen2.5-vl", warmup=False) as s:
+        node = FrameNode(s, lambda o, v, m: sent.append(v.to_pylist()[0]), max_new_tokens=2, question=QUESTION,
+                         log=logged.append)
+        node.on_input("image", pa.array(values), meta)
+        node.step()
+        assert sent == [] and node.stats["bad_frames"] == 1 and len(logged) == 1 and needle in logged[0]
+        good = random_image(1, (48, 32))
+        node.on_input("image", pa.array(np.asarray(good).ravel()), {**RGB8, "width": 48, "height": 32})
+        node.step()
+        assert sent == [s.answer(good, QUESTION, max_new_tokens=2).answer]
+
+
+def test_arrays_and_pil_images_go_through_the_same_gate():
+    from edgevr.session import to_image
+
+    for x, needle in [(np.zeros((1, 5000, 3), np.uint8), "extreme aspect ratio"),
+                      (np.zeros((0, 4, 3), np.uint8), "no pixels"),
+                      (np.zeros((4, 4, 3), np.float32), "uint8 RGB, got"),
+                      (random_image(0, (1, 300)), "extreme aspect ratio")]:
+        with pytest.raises(EdgevrError, match=needle):
+            to_image(x)
+
+
+def test_the_node_outside_a_dataflow_says_so_in_one_line():
+    out = subprocess.run([sys.executable, "-m", "edgevr", "dora-node", "--model", "tiny-qwen2.5-vl"],
+                         capture_output=True, text=True, timeout=300, env={**os.environ, "HF_HUB_OFFLINE": "1"})
+    err = [x for x in out.stderr.strip().splitlines() if x.strip()]
+    assert out.returncode == 2 and len(err) == 1 and "runs as a node of a dora dataflow" in err[0], out.stderr
+
+
 def test_only_the_newest_frame_is_answered():
     from edgevr.session import Session
 

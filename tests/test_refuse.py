@@ -108,10 +108,32 @@ def _failed(m):
     m["validation"].update(passed=False, failures=["token agreement 0.500 < 0.900"])
 
 
+def rehashed(fn):
+    """Change the artifact's files and re-seal it (the exporter's own writer): only the load-time checks can catch it."""
+    def apply(a):
+        fn(a)
+        seal(a, json.loads((a / "manifest.json").read_text()))
+    return apply
+
+
+def _poison(name, key=None):
+    def fn(a):
+        if name.endswith(".npz"):
+            with np.load(a / name) as f:
+                arrays = {k: f[k].copy() for k in f.files}
+            arrays[key].flat[0] = np.nan
+            np.savez(a / name, **arrays)
+        else:
+            table = np.load(a / name)
+            table[3, 1] = np.inf
+            np.save(a / name, table)
+    return fn
+
+
 MODIFIED = "manifest.json does not match manifest.sha256"
 ARTIFACT_ROWS = [
     # issue 10 item 1: the manifest is covered by the integrity check
-    ("order", edit(_set("order", "prompt_first")), MODIFIED),
+    ("order", edit(lambda m: (_set("order", "prompt_first")(m), _set("reasoner.order", "prompt_first")(m))), MODIFIED),
     ("ablation", edit(_set("ablation", "no_original")), MODIFIED),
     ("image_mean", edit(_set("preprocess.image_mean", [0.0, 0.0, 0.0])), MODIFIED),
     ("span_prefix", edit(_set("sequence.span_prefix", "")), MODIFIED),
@@ -159,6 +181,16 @@ ARTIFACT_ROWS = [
     ("file role", resealed(_set("files.evil", "tokenizer.json")), "files.evil is not a file role"),
     ("bad sha256", resealed(lambda m: m["sha256"].update({"tokenizer.json": "zz"})), "64-digit hex"),
     ("not an object", lambda a: (a / "manifest.json").write_text("[1, 2]"), "not an edgevr artifact manifest"),
+    ("pass2_layout enum", resealed(_set("pass2_layout", "sideways")), "pass2_layout must be one of user_turn, suffix"),
+    ("pass2_layout edited", edit(_set("pass2_layout", "suffix")), MODIFIED),
+    # semantic checks at load (issue 24 item 6): a re-sealed artifact is still checked for what it holds
+    ("reasoner NaN", rehashed(_poison("reasoner.npz", "w1")), "reasoner.npz holds non-finite weights (NaN or inf) in w1"),
+    ("embeddings inf", rehashed(_poison("embed_tokens.npy")), "embed_tokens.npy holds non-finite embeddings"),
+    ("reasoner order", resealed(_set("reasoner.order", "prompt_first")),
+     "reasoner.order 'prompt_first' does not match the manifest's order 'image_first'"),
+    ("image token id", resealed(_set("backbone.image_token_id", 5)), "backbone.image_token_id 5 is not the tokenizer's"),
+    ("template raises", rehashed(lambda a: (a / "chat_template.jinja").write_text("{{ raise_exception('broken') }}")),
+     "chat_template.jinja does not render: TemplateError: broken"),
     # validation.passed must be true to run (issue 10 item 3, run side)
     ("gate failed", resealed(_failed), "failed its export validation (token agreement 0.500 < 0.900)"),
     ("no report", resealed(lambda m: m.pop("validation")), "has no validation report"),
@@ -299,6 +331,37 @@ def test_a_checkpoint_never_runs_with_an_implicit_random_reasoner(capsys, checkp
     code, _, err = cli(capsys, "run", "--model", str(checkpoint), "--image", str(frame), "--prompt", "Q?",
                        "--max-new-tokens", "2")
     assert code == 2 and "is a checkpoint: pass --reasoner DIR" in err and len(err.strip().splitlines()) == 1
+    # the plain model runs no reasoner, so it needs none (issue 24 item 8)
+    code, out, err = cli(capsys, "run", "--model", str(checkpoint), "--image", str(frame), "--prompt", "Q?",
+                         "--max-new-tokens", "2", "--mode", "baseline", "--json")
+    assert code == 0, err
+    assert json.loads(out)["reasoner"] is None
+
+
+def test_run_json_names_the_reasoner_it_resolved(capsys, frame):
+    code, out, err = cli(capsys, "run", "--model", "tiny-qwen2.5-vl", "--image", str(frame), "--prompt", "Q?",
+                         "--max-new-tokens", "2", "--json")
+    assert code == 0, err
+    assert json.loads(out)["reasoner"] == "random:0"  # auto, resolved for a random preset
+    code, out, err = cli(capsys, "run", "--image", str(frame), "--prompt", "Q?", "--max-new-tokens", "2", "--json")
+    assert code == 0, err
+    assert json.loads(out)["reasoner"].endswith("mini-social/reasoner")  # the shipped model's own
+
+
+@pytest.mark.parametrize("flags, names", [
+    (["--order", "prompt_first"], "--order"), (["--reasoner", "random:3"], "--reasoner"),
+    (["--dtype", "bf16"], "--dtype"), (["--model", "tiny-gemma3"], "--model"),
+    (["--quant", "torch-int8", "--seed", "4"], "--quant, --seed"), (["--ablation", "no_mlp"], "--ablation")])
+def test_the_onnx_backend_refuses_flags_it_cannot_honour(capsys, frame, flags, names):
+    art = artifact("tiny-qwen2.5-vl")
+    one_line_error(*cli(capsys, *RUN_ONNX(art, frame), *flags)[::2], f"{names} cannot apply to it")
+    code, out, err = cli(capsys, *RUN_ONNX(art, frame), "--order", "image_first", "--json")  # what it was made for
+    assert code == 0, err
+
+
+def RUN_ONNX(art, frame):
+    return ["run", "--backend", "onnx", "--artifact", str(art), "--image", str(frame), "--prompt", "Q?",
+            "--max-new-tokens", "2"]
 
 
 # --- reasoners and LoRA adapters -----------------------------------------------------------------------------------
@@ -542,7 +605,9 @@ def test_the_base_install_says_which_extra_a_command_needs(tmp_path, frame):
     cases = [
         (["--help"], 0, "(needs pip install 'edgevr[torch]')"),
         ([], 2, "usage:"),
-        (["run", "--image", str(frame), "--prompt", "Q?"], 2, "`edgevr run` needs torch"),
+        (["run", "--image", str(frame), "--prompt", "Q?", "--max-new-tokens", "3"], 0,
+         "the onnx backend answers with the shipped mini-social int8 artifact"),
+        (["run", "--backend", "torch", "--image", str(frame), "--prompt", "Q?"], 2, "`edgevr run` needs torch"),
         (["export", "--out", str(tmp_path / "a")], 2, "`edgevr export` needs torch"),
         (["train", "--out", str(tmp_path / "r")], 2, "`edgevr train` needs torch"),
         (["train", "--help"], 2, "`edgevr train` needs torch"),
@@ -581,6 +646,14 @@ ARG_ROWS = [
     ("run huge seed", RUN + ["--seed", str(2 ** 64)], "argument --seed: must be an integer in [0, 4294967295]"),
     ("run seed text", RUN + ["--seed", "1e3"], "argument --seed: must be an integer in [0, 4294967295], got '1e3'"),
     ("run missing flag", ["run", "--image", "{frame}"], "the following arguments are required: --prompt"),
+    # issue 24 item 3: the prompt, its images (twice in the loop) and the answer must fit the context together
+    ("run loop past the context", RUN + ["--max-new-tokens", "2040"], "the request does not fit the model's context"),
+    ("run baseline past the context", RUN + ["--mode", "baseline", "--max-new-tokens", "2040"],
+     "the prompt is"),
+    ("run naive past the context", RUN + ["--mode", "naive", "--max-new-tokens", "2040"], "does not fit the model's"),
+    ("run onnx without artifact", RUN + ["--backend", "onnx", "--model", "tiny-qwen2.5-vl"],
+     "--backend onnx needs --artifact DIR"),
+    ("bench onnx without artifact", ["bench", "--backend", "onnx"], "--backend onnx needs --artifact DIR"),
     ("train batch 0", TRAIN + ["--batch-size", "0"], "argument --batch-size: must be an integer in [1, 65536]"),
     ("train accum 0", TRAIN + ["--grad-accum", "0"], "argument --grad-accum: must be an integer in [1, 65536]"),
     ("train lr -1", TRAIN + ["--lr", "-1"], "argument --lr: must be a finite number > 0, got -1.0"),
@@ -631,7 +704,7 @@ ARG_ROWS = [
     ("export out a file", ["export", "--out", "{frame}"], "argument --out: {frame}: is a file, not a directory"),
     ("serve port", ["serve", "--port", "70000"], "argument --port: must be an integer in [0, 65535], got 70000"),
     ("serve batch 0", ["serve", "--max-batch", "0"], "argument --max-batch: must be an integer in [1, 1024]"),
-    ("serve timeout", ["serve", "--request-timeout", "-1"], "argument --request-timeout: must be a finite number > 0"),
+    ("serve timeout", ["serve", "--request-timeout", "-1"], "argument --request-timeout: must be a finite number >= 0"),
     ("serve cache nan", ["serve", "--cache-mb", "nan"], "argument --cache-mb: must be a finite number >= 0, got nan"),
     ("synth n 0", ["data", "synth", "--out", "{tmp}/d", "--n", "0"], "argument --n: must be an integer >= 1, got 0"),
     ("synth size 0x0", ["data", "synth", "--out", "{tmp}/d", "--size", "0x0"], "expected WIDTHxHEIGHT with sides"),

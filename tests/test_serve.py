@@ -302,3 +302,67 @@ def test_sigterm_drains_in_flight_requests_and_exits(tmp_path):
             p.kill()
     text = (tmp_path / "serve.log").read_text()
     assert "Traceback" not in text and "200" in text
+
+
+def test_sampling_parameters_are_checked_like_the_openai_api(client, server):
+    img = random_image(0)
+    msgs = user(data_url(img))
+    assert "'temperature' must be a number between 0 and 2, got -5" in _bad(client, messages=msgs, temperature=-5)
+    assert "'temperature' must be a number" in _bad(client, messages=msgs, extra_body={"temperature": "hot"})
+    assert "'top_p' must be a number between 0 and 1, got 7" in _bad(client, messages=msgs, top_p=7)
+    assert "'presence_penalty'" in _bad(client, messages=msgs, presence_penalty=3)
+    assert "'stop'" in _bad(client, messages=msgs, extra_body={"stop": [1, 2]})
+    assert ask(client, img, max_tokens=2, temperature=0.7, top_p=0.9, seed=3, stop=["\n"]).choices  # valid: greedy
+
+
+def test_text_no_tokenizer_can_take_is_400_not_500(server, image_dir):
+    headers = {"Authorization": f"Bearer {KEY}", "Content-Type": "application/json"}
+    url = data_url(random_image(0))
+    for body, needle in [
+            ('{"messages": [{"role": "user", "content": [{"type": "image_url", "image_url": {"url": "%s"}}, '
+             '{"type": "text", "text": "who \\ud800 waits?"}]}]}' % url, "lone surrogate"),
+            ('{"messages": [{"role": "user", "content": [{"type": "image_url", "image_url": {"url": '
+             '"frame\\u0000.png"}}, {"type": "text", "text": "who waits?"}]}]}', "NUL")]:
+        r = httpx.post(server.url + "/v1/chat/completions", content=body.encode(), headers=headers)
+        assert r.status_code == 400 and needle in r.json()["error"]["message"], r.text
+
+
+def test_every_error_status_is_an_openai_error_object(server):
+    headers = {"Authorization": f"Bearer {KEY}"}
+    for method, path, status in [("GET", "/nope", 404), ("GET", "/v1/chat/completions", 405),
+                                 ("DELETE", "/v1/models", 405)]:
+        r = httpx.request(method, server.url + path, headers=headers)
+        err = r.json()["error"]
+        assert r.status_code == status and set(err) == {"message", "type", "param", "code"}, r.text
+    models = httpx.get(server.url + "/v1/models", headers=headers).json()["data"][0]["edgevr"]
+    assert models["decoding"] == "greedy" and "frame_cache_mb" in models
+
+
+def test_serve_refuses_what_cannot_run_in_one_line(capsys):
+    with socket.socket() as busy:
+        busy.bind(("127.0.0.1", 0))
+        busy.listen(1)
+        rc = main(["serve", "--model", MODEL, "--port", str(busy.getsockname()[1])])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert rc == 2 and len(err) == 1 and "is the port in use?" in err[0]
+    rc = main(["serve", "--model", MODEL, "--port", str(_free_port()), "--max-tokens", "8000", "--no-warmup"])
+    err = [x for x in capsys.readouterr().err.strip().splitlines() if x.startswith("edgevr")]
+    assert rc == 2 and err == [e for e in err if "--max-tokens 8000 does not fit the model's context" in e] and err
+
+
+def test_a_huge_prompt_is_refused_before_the_queue_and_never_reaches_the_engine(client, server):
+    img = random_image(0)
+    before = dict(server.session.stats)
+    assert "300000 bytes, more than this server's limit of 262144" in _bad(client, messages=user(data_url(img),
+                                                                                                 "x" * 300_000))
+    session = Session(server.session.engine, model_id=MODEL, max_prompt_tokens=20, warmup=False)
+    try:
+        with pytest.raises(Exception, match="more than the limit of 20 \\(--max-prompt-tokens\\)"):
+            session.submit(img, "What is everyone in this scene doing right now?", max_new_tokens=2)
+        with pytest.raises(Exception, match="does not fit the model's context"):
+            session.submit(img, "Who waits?", max_new_tokens=4090)
+        assert session.queue_depth() == 0 and session.stats["requests"] == 0  # nothing was queued
+    finally:
+        session.close()
+    assert {k: server.session.stats[k] for k in ("requests", "batches")} == {k: before[k] for k in ("requests", "batches")}
+    assert ask(client, img, max_tokens=2).choices  # and the server answers the next one

@@ -106,7 +106,7 @@ def test_bad_input(session):
         session.answer(img, "   ")
     with pytest.raises(EdgevrError, match="tau"):
         session.answer(img, PROMPT, mode="adaptive", tau=2)
-    with pytest.raises(EdgevrError, match="too long"):
+    with pytest.raises(EdgevrError, match="more than the limit of 4096 \\(the model's context\\)"):
         session.answer(img, "word " * 5000, max_new_tokens=2)
     with pytest.raises(EdgevrError, match="cannot read image"):
         decode_image_bytes(b"certainly not a png")

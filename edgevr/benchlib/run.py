@@ -30,8 +30,13 @@ def make_runners(cfg, modes: list[str]):
     prompts = [PROMPT] * cfg.batch_size
     kw = dict(tau=cfg.tau, max_new_tokens=cfg.max_new_tokens)
     if cfg.backend == "onnx":
-        from edgevr.deploy import DeployEngine
+        from edgevr.deploy import DeployEngine, load_manifest
+        from edgevr.deploy.artifact import refuse_torch_flags
 
+        if cfg.artifact is None:
+            raise EdgevrError("--backend onnx needs --artifact DIR (make one with `edgevr export`)")
+        refuse_torch_flags(load_manifest(cfg.artifact, check_hashes=False), model=cfg.model, reasoner=cfg.reasoner,
+                           dtype=cfg.dtype)
         if cfg.batch_size != 1:
             raise EdgevrError("--backend onnx benchmarks one sample at a time: use --batch-size 1")
         dep = DeployEngine(cfg.artifact, threads=cfg.threads, pass2_layout=cfg.pass2_layout)

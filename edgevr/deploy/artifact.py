@@ -21,6 +21,7 @@ import tempfile
 from pathlib import Path, PurePosixPath
 
 from edgevr.errors import EdgevrError
+from edgevr.constants import DEFAULT_MODEL
 from edgevr.sequence import ABLATIONS, ORDERS, PASS2_LAYOUTS
 
 FORMAT = "edgevr-artifact"
@@ -259,7 +260,8 @@ def validate_manifest(m, root: Path | None = None, require_passed: bool = True,
         s.float_(gr("dropout"), "reasoner.dropout", lo=0.0, hi=0.999)
         if s.bool_(gr("no_mlp"), "reasoner.no_mlp") != (ablation == "no_mlp"):
             s.fail("reasoner.no_mlp", f"is {str(r['no_mlp']).lower()} but the ablation is {ablation}")
-        s.enum(gr("order", required=False) or order, "reasoner.order", ORDERS)
+        if s.enum(gr("order", required=False) or order, "reasoner.order", ORDERS) != order:
+            s.fail("reasoner.order", f"{_show(r['order'])} does not match the manifest's order {order!r}")
         s.int_(gr("version", required=False) or 1, "reasoner.version", lo=1, hi=1)
 
     seq = s.obj(s.get(m, "sequence", ""), "sequence")
@@ -353,6 +355,27 @@ def read_json(path: Path, what: str):
 
 
 LEGACY_LAYOUT = "suffix"  # the pass-2 layout of every artifact exported before the manifest recorded one
+
+
+# What --backend onnx cannot change (the artifact is the model, its reasoner, its weights' types), with each flag's
+# default: a run that sets one is refused, never silently run as exported.
+TORCH_ONLY = {"model": (DEFAULT_MODEL, "small-qwen2.5-vl"), "reasoner": ("auto", "random:0"), "dtype": ("fp32",),
+              "quant": ("none",), "seed": (0,)}
+
+
+def refuse_torch_flags(manifest: dict | None = None, **given) -> None:
+    """One line naming each flag an artifact cannot honour: the torch-only ones, and an order / ablation other than
+    the artifact's own (`manifest`; image_first and no ablation are the flags' defaults, so they say nothing)."""
+    bad = [k for k, v in given.items() if k in TORCH_ONLY and v is not None and v not in TORCH_ONLY[k]]
+    if manifest is not None:
+        for k, default in (("order", "image_first"), ("ablation", None)):
+            v = given.get(k, default)
+            if v != default and v != manifest.get(k, default):
+                bad.append(k)
+    if bad:
+        flags = ", ".join("--" + k.replace("_", "-") for k in bad)
+        raise EdgevrError(f"--backend onnx runs the artifact as it was exported: {flags} cannot apply to it (use "
+                          f"--backend torch, or export an artifact with what you want)")
 
 
 def artifact_layout(manifest: dict, wanted: str | None = None) -> str:

@@ -98,12 +98,18 @@ class OnnxBackend:
         self.embed_table = np.load(self.root / files["embed"], mmap_mode="r")
         self.reasoner = None
         if "reasoner" in files:  # absent for the duplicate_image ablation
-            with np.load(self.root / files["reasoner"]) as f:
+            with np.load(self.root / files["reasoner"], allow_pickle=False) as f:
                 self.reasoner = {k: np.ascontiguousarray(f[k], dtype=np.float32) for k in f.files}
+            bad = sorted(k for k, v in self.reasoner.items() if not np.isfinite(v).all())
+            if bad:
+                raise EdgevrError(f"artifact {self.root}: {files['reasoner']} holds non-finite weights (NaN or inf) "
+                                  f"in {', '.join(bad)}")
+        _check_finite(self.embed_table, self.root / files["embed"])
         self.no_mlp = bool((m.get("reasoner") or {}).get("no_mlp", False))
         self._packed = None
         self.text = Text((self.root / files["tokenizer"]).read_text(), (self.root / files["chat_template"]).read_text(),
                          m["sequence"])
+        self.text.check(int(self.bb["image_token_id"]))
         self.proc = build_processor(m["preprocess"])
         self.n_layers = int(self.bb["n_layers"])
         self.eos_ids = set(self.bb["eos_ids"])
@@ -284,6 +290,13 @@ class DeployEngine:
             tok = None if on_token is None else (lambda _, t, b=b: on_token(b, t))
             out.append(self.answer(im, p, mode, tau, max_new_tokens, on_token=tok, should_stop=should_stop))
         return out
+
+
+def _check_finite(table: np.ndarray, path: Path, rows: int = 4096) -> None:
+    """The token-embedding table holds only finite numbers (read in blocks: it can be GBs, memory-mapped)."""
+    for i in range(0, table.shape[0], rows):
+        if not np.isfinite(table[i:i + rows]).all():
+            raise EdgevrError(f"{path.name} holds non-finite embeddings (NaN or inf) from row {i}; re-export it")
 
 
 def _have_cuda_kernel() -> bool:

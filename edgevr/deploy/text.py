@@ -13,6 +13,7 @@ import jinja2.ext
 from jinja2.sandbox import ImmutableSandboxedEnvironment
 from tokenizers import Tokenizer
 
+from edgevr.errors import EdgevrError
 from edgevr.sequence import Plan, build_plan
 
 
@@ -38,6 +39,19 @@ class Text:
         self.user_tok.encode_special_tokens = True  # a user's text: special tokens stay characters
         self.template = compile_template(template)
         self.seq = seq
+
+    def check(self, image_token_id: int) -> None:
+        """At load: the template renders an image and a question, and the image token is the tokenizer's
+        `image_token_id` (one line each when not)."""
+        try:
+            self.chat_prompt([{"type": "image"}, {"type": "text", "text": "Q?"}])
+        except Exception as e:  # whatever a template raises (jinja2 errors, its own raise_exception, ...)
+            raise EdgevrError(f"chat_template.jinja does not render: {type(e).__name__}: "
+                              f"{' '.join(str(e).split())[:200]}") from None
+        got = self.encode(self.seq["image_token"])
+        if got != [image_token_id]:
+            raise EdgevrError(f"backbone.image_token_id {image_token_id} is not the tokenizer's id of "
+                              f"{self.seq['image_token']!r} ({got})")
 
     def encode(self, text: str) -> list[int]:
         return self.tok.encode(text, add_special_tokens=False).ids

@@ -17,7 +17,8 @@ import sys
 
 def add_parser(sub) -> None:
     from edgevr.cli import add_model_args
-    from edgevr.cliargs import NONNEG, POSITIVE, POSITIVE_INT, TOKENS, UNIT, Range
+    from edgevr.cliargs import NONNEG, POSITIVE_INT, TOKENS, UNIT, Range, add_max_pixels
+    from edgevr.constants import DEFAULT_CACHE_MB
 
     p = sub.add_parser("serve", help="an OpenAI-compatible HTTP server (POST /v1/chat/completions)",
                        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -33,20 +34,26 @@ def add_parser(sub) -> None:
                    help="torch: up to this many waiting requests with the same layout run as one batch")
     p.add_argument("--batch-wait-ms", type=NONNEG, default=5.0,
                    help="how long the first request of a batch waits for others (with --max-batch > 1)")
-    p.add_argument("--request-timeout", type=POSITIVE, default=120.0,
+    p.add_argument("--request-timeout", type=NONNEG, default=120.0,
                    help="seconds; a request past it is stopped and answered 504 (0: no limit)")
     p.add_argument("--max-image-bytes", type=POSITIVE_INT, default=10 * 2**20, help="larger images are answered 413")
     p.add_argument("--max-tokens", type=TOKENS, default=1024, help="the largest max_tokens a request may ask for")
     p.add_argument("--default-max-tokens", type=TOKENS, default=32, help="max_tokens when a request gives none")
+    p.add_argument("--max-prompt-bytes", type=POSITIVE_INT, default=256 * 1024,
+                   help="a longer question is answered 400 before it is queued")
+    p.add_argument("--max-prompt-tokens", type=POSITIVE_INT, default=None,
+                   help="a question with more tokens is answered 400 before it is queued (default: the context)")
     p.add_argument("--default-mode", default="loop", choices=["baseline", "naive", "loop", "adaptive"])
     p.add_argument("--tau", type=UNIT, default=0.9, help="default tau for mode adaptive")
     p.add_argument("--api-key", default=os.environ.get("EDGEVR_API_KEY"),
                    help="require 'Authorization: Bearer KEY' on /v1/* (default: $EDGEVR_API_KEY, else none)")
     p.add_argument("--image-dir", action="append", default=[],
                    help="allow local image paths under this folder (repeatable); remote URLs are never fetched")
-    p.add_argument("--cache-mb", type=NONNEG, default=0, help="frame cache size in MiB (0 disables)")
+    p.add_argument("--cache-mb", type=NONNEG, default=DEFAULT_CACHE_MB,
+                   help=f"frame cache size in MiB (default {DEFAULT_CACHE_MB}; 0 disables)")
     p.add_argument("--threads", type=Range(int, 0, 4096), default=0, help="engine intra-op threads (0: the library default)")
     p.add_argument("--no-warmup", action="store_true", help="skip the warm-up answer at start")
+    add_max_pixels(p)
     p.add_argument("--log-level", default="info", choices=["debug", "info", "warning", "error"])
     p.set_defaults(func=cmd_serve)
 
@@ -92,6 +99,9 @@ def cmd_serve(args) -> int:
 
     if args.backend == "onnx" and not args.artifact:
         raise EdgevrError("--backend onnx needs --artifact DIR (make one with `edgevr export`)")
+    from edgevr.cliargs import apply_max_pixels
+
+    apply_max_pixels(args)
     for d in args.image_dir:
         if not os.path.isdir(d):
             raise EdgevrError(f"--image-dir {d}: not a directory")
@@ -106,12 +116,21 @@ def cmd_serve(args) -> int:
     cfg = ServeConfig(limits=limits, api_key=args.api_key or None, request_timeout=args.request_timeout or None)
 
     def load() -> Session:
+        session = _load()
+        limit = session.driver.be.text.max_positions
+        if limit is not None and args.max_tokens >= limit:
+            session.close()
+            raise EdgevrError(f"--max-tokens {args.max_tokens} does not fit the model's context of {limit} positions")
+        return session
+
+    def _load() -> Session:
         return Session.load(args.model, reasoner=args.reasoner, backend=args.backend, artifact=args.artifact,
                             dtype=args.dtype, order=args.order, ablation=args.ablation, quant=args.quant,
                             pass2_layout=args.pass2_layout,
                             seed=args.seed, device=args.device, cache_mb=args.cache_mb, max_batch=args.max_batch,
                             batch_wait_ms=args.batch_wait_ms, max_queue=args.max_queue, warmup=not args.no_warmup,
-                            threads=args.threads)
+                            threads=args.threads, max_prompt_bytes=args.max_prompt_bytes,
+                            max_prompt_tokens=args.max_prompt_tokens)
 
     failed: list[str] = []
     server_box: list = []
@@ -121,6 +140,7 @@ def cmd_serve(args) -> int:
         if server_box:
             server_box[0].should_exit = True
 
+    _check_port(args.host, args.port)
     app = build_app(cfg, loader=load, on_load_error=on_load_error)
     config = uvicorn.Config(app, host=args.host, port=args.port, log_config=None, access_log=False, lifespan="on",
                             log_level=args.log_level, timeout_graceful_shutdown=max(30.0, args.request_timeout or 0))
@@ -133,3 +153,22 @@ def cmd_serve(args) -> int:
     if not server.started:
         raise EdgevrError(f"could not serve on {args.host}:{args.port} (is the port in use?)")
     return 0
+
+
+def _check_port(host: str, port: int) -> None:
+    """One line before any loading when the address cannot be bound (uvicorn would exit with its own message)."""
+    import socket
+
+    from edgevr.errors import EdgevrError
+
+    try:
+        infos = socket.getaddrinfo(host, port, type=socket.SOCK_STREAM)
+    except socket.gaierror as e:
+        raise EdgevrError(f"--host {host}: {e.strerror}") from None
+    family, _, _, _, addr = infos[0]
+    with socket.socket(family, socket.SOCK_STREAM) as s:
+        s.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+        try:
+            s.bind(addr)
+        except OSError as e:
+            raise EdgevrError(f"cannot serve on {host}:{port}: {e.strerror} (is the port in use?)") from None

@@ -17,6 +17,7 @@ from fastapi import FastAPI, Request
 from fastapi.responses import JSONResponse, Response, StreamingResponse
 from prometheus_client import CONTENT_TYPE_LATEST, CollectorRegistry, Counter, Gauge, Histogram, generate_latest
 from starlette.concurrency import run_in_threadpool
+from starlette.exceptions import HTTPException as StarletteHTTPException
 
 from edgevr.errors import EdgevrError
 from edgevr.serve.protocol import ApiError, Limits, check_image, parse_chat
@@ -140,6 +141,13 @@ def build_app(cfg: ServeConfig, session: Session | None = None, loader: Callable
             await run_in_threadpool(state.session.close, True)
 
     app = FastAPI(title="edgevr", lifespan=lifespan, docs_url=None, redoc_url=None, openapi_url=None)
+
+    @app.exception_handler(StarletteHTTPException)
+    async def http_error(request: Request, exc: StarletteHTTPException):  # unknown routes, wrong methods
+        kind = "invalid_request_error" if exc.status_code < 500 else "server_error"
+        return error_response(ApiError(exc.status_code, str(exc.detail), kind, None, None,
+                                       dict(exc.headers or {})))
+
     app.state.edgevr = state
     app.state.metrics = metrics
     if session is not None:
@@ -183,10 +191,14 @@ def build_app(cfg: ServeConfig, session: Session | None = None, loader: Callable
     @app.get("/health")
     async def health():
         if state.error is not None:
-            return JSONResponse({"status": "error", "error": state.error}, status_code=503)
+            e = ApiError(503, f"the model failed to load: {state.error}", "server_error", None, "load_failed")
+            return JSONResponse({"status": "error", **e.body()}, status_code=503)
         if not state.ready:
-            return JSONResponse({"status": "loading"}, status_code=503)
-        return {"status": "ok", "model": state.session.model_id, "backend": state.session.backend}
+            e = ApiError(503, "the model is still loading", "server_error", None, "loading")
+            return JSONResponse({"status": "loading", **e.body()}, status_code=503)
+        fc = state.session.frame_cache
+        return {"status": "ok", "model": state.session.model_id, "backend": state.session.backend,
+                "frame_cache": fc.stats() if fc is not None else None}
 
     @app.get("/metrics")
     async def prom():
@@ -199,8 +211,11 @@ def build_app(cfg: ServeConfig, session: Session | None = None, loader: Callable
             s = ready_session()
         except ApiError as e:
             return error_response(e)
+        fc = s.frame_cache
         return {"object": "list", "data": [{"id": s.model_id, "object": "model", "created": int(time.time()),
-                                            "owned_by": "edgevr"}]}
+                                            "owned_by": "edgevr", "edgevr": {
+                                                "backend": s.backend, "decoding": "greedy",
+                                                "frame_cache_mb": fc.max_bytes / 2**20 if fc is not None else 0}}]}
 
     @app.post("/v1/chat/completions")
     async def chat(request: Request):
@@ -223,8 +238,9 @@ def build_app(cfg: ServeConfig, session: Session | None = None, loader: Callable
                 except RuntimeError:  # the event loop is gone (shutdown)
                     pass
 
-            job = s.submit(image, req.prompt, req.mode, req.tau, req.max_new_tokens,
-                           on_text=put if req.stream else None, timeout=cfg.request_timeout)
+            job = await run_in_threadpool(  # tokenized and checked in the request's own thread, never the engine's
+                s.submit, image, req.prompt, req.mode, req.tau, req.max_new_tokens,
+                on_text=put if req.stream else None, timeout=cfg.request_timeout)
         except Exception as e:  # noqa: BLE001 - every failure is an OpenAI error object
             err = _api_error(e)
             done(err.status, t0, err.message if err.status >= 500 or err.status == 429 else "")

@@ -73,6 +73,38 @@ def _int(body: dict, name: str, lo: int, hi: int) -> int | None:
     return v
 
 
+# OpenAI's sampling parameters: (lo, hi) of each number. edgevr decodes greedily whatever they say (the answer is
+# the loop's); a value the OpenAI API would refuse is refused the same way.
+SAMPLING = {"temperature": (0.0, 2.0), "top_p": (0.0, 1.0), "presence_penalty": (-2.0, 2.0),
+            "frequency_penalty": (-2.0, 2.0)}
+
+
+def _sampling(body: dict) -> None:
+    for name, (lo, hi) in SAMPLING.items():
+        v = body.get(name)
+        if v is None:
+            continue
+        if not isinstance(v, (int, float)) or isinstance(v, bool) or not lo <= v <= hi:
+            raise bad(f"'{name}' must be a number between {lo:g} and {hi:g}, got {v!r}", name)
+    seed = body.get("seed")
+    if seed is not None and (not isinstance(seed, int) or isinstance(seed, bool)):
+        raise bad("'seed' must be an integer", "seed")
+    stop = body.get("stop")
+    if stop is not None and not (isinstance(stop, str) or (isinstance(stop, list) and len(stop) <= 4
+                                                            and all(isinstance(x, str) for x in stop))):
+        raise bad("'stop' must be a string or a list of at most 4 strings", "stop")
+
+
+def _text(s: str, where: str) -> str:
+    """A string that can be encoded: JSON escapes can spell lone surrogates, which no tokenizer takes."""
+    try:
+        s.encode("utf-8")
+    except UnicodeEncodeError:
+        raise bad(f"the {where} contains a lone surrogate (not valid Unicode text)", "messages",
+                  "invalid_text") from None
+    return s
+
+
 def _image_bytes(url: str, limits: Limits) -> tuple[bytes, str]:
     url = url.strip()
     m = DATA_URL.match(url)
@@ -106,6 +138,8 @@ def _image_bytes(url: str, limits: Limits) -> tuple[bytes, str]:
 
 
 def _local_image(path: str, limits: Limits) -> bytes:
+    if "\x00" in path:
+        raise bad("the image path contains a NUL character", "messages", "invalid_image_url")
     if not limits.image_dirs:
         raise ApiError(403, "local image paths are disabled: start the server with --image-dir DIR to allow a folder",
                        "permission_error", "messages", "image_path_not_allowed")
@@ -152,13 +186,13 @@ def parse_chat(raw: bytes, limits: Limits) -> ChatRequest:
         if kind == "text":
             if not isinstance(part.get("text"), str):
                 raise bad("a text part needs a string 'text'", "messages")
-            texts.append(part["text"])
+            texts.append(_text(part["text"], "prompt"))
         elif kind == "image_url":
             iu = part.get("image_url")
             url = iu.get("url") if isinstance(iu, dict) else iu
             if not isinstance(url, str) or not url.strip():
                 raise bad("an image_url part needs 'image_url': {'url': ...}", "messages", "invalid_image_url")
-            images.append(url)
+            images.append(_text(url, "image URL"))
         else:
             raise bad(f"unsupported content part type {kind!r}: use 'text' and 'image_url'", "messages")
     if not images:
@@ -171,6 +205,7 @@ def parse_chat(raw: bytes, limits: Limits) -> ChatRequest:
         raise bad("the prompt is empty: add a text part with the question", "messages", "empty_prompt")
     n = _int(body, "n", 1, 1)
     del n
+    _sampling(body)
     max_tokens = _int(body, "max_completion_tokens", 1, limits.max_tokens)
     if max_tokens is None:
         max_tokens = _int(body, "max_tokens", 1, limits.max_tokens)
