@@ -11,7 +11,7 @@ import sys
 import warnings
 from pathlib import Path
 
-from edgevr.cliargs import TOKENS, UNIT, Parser, add_max_pixels, add_model_args, apply_max_pixels
+from edgevr.cliargs import TOKENS, UNIT, Parser, add_max_pixels, add_model_args
 from edgevr.constants import DEFAULT_MODEL, SHIPPED_ARTIFACT
 from edgevr.errors import EdgevrError
 
@@ -45,7 +45,7 @@ def add_run_parser(sub) -> None:
 
 
 def cmd_run(args) -> int:
-    from edgevr.datasets import load_image
+    from edgevr.datasets import apply_max_pixels, load_image
 
     apply_max_pixels(args)
     if bool(args.image) == bool(args.video):

@@ -301,9 +301,3 @@ def add_max_pixels(p: argparse.ArgumentParser, default=None) -> None:
     p.add_argument("--max-pixels", type=Range(int, 1, 1 << 40), default=default,
                    help="refuse input images with more pixels than this (default 40000000)")
 
-
-def apply_max_pixels(args) -> None:
-    if getattr(args, "max_pixels", None):
-        from edgevr import datasets
-
-        datasets.MAX_PIXELS = int(args.max_pixels)

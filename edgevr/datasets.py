@@ -289,6 +289,13 @@ MAX_ASPECT = 200  # Qwen2-VL's smart_resize (and ours in edgevr.deploy) refuses 
 MAX_PIXELS = 40_000_000
 
 
+def apply_max_pixels(args) -> None:
+    """A command's --max-pixels (cliargs.add_max_pixels), for this process."""
+    global MAX_PIXELS
+    if getattr(args, "max_pixels", None):
+        MAX_PIXELS = int(args.max_pixels)
+
+
 def check_size(w, h, what: str = "image") -> None:
     """The one image gate on a size, for every entry (files, bytes, data URLs, arrays, dora frames, PIL images):
     both sides >= 1, at most MAX_ASPECT:1, at most MAX_PIXELS pixels."""

@@ -26,7 +26,7 @@ import time
 import numpy as np
 from PIL import Image
 
-from edgevr.cliargs import NONNEG, SEED, TOKENS, UNIT, Range, add_max_pixels, apply_max_pixels
+from edgevr.cliargs import NONNEG, SEED, TOKENS, UNIT, Range, add_max_pixels
 from edgevr.constants import ABLATIONS, BACKENDS, DEFAULT_CACHE_MB, DEFAULT_MODEL, DTYPES, MODES, ORDERS, PASS2_LAYOUTS, TORCH_QUANTS
 from edgevr.errors import EdgevrError
 
@@ -187,6 +187,8 @@ def run(args) -> int:
     except ImportError:
         raise EdgevrError('edgevr dora-node needs the dora extra: pip install -e ".[dora]"') from None
     from edgevr.session import Session
+
+    from edgevr.datasets import apply_max_pixels
 
     apply_max_pixels(args)
     session = Session.load(args.model, reasoner=args.reasoner, backend=args.backend, artifact=args.artifact,

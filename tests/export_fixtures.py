@@ -19,7 +19,7 @@ def models(name: str, order: str = "image_first", ablation: str | None = None, p
     from edgevr.runtime import Engine
 
     bb = tiny_backbone(name)
-    reasoner = resolve_reasoner("random:0", bb)
+    reasoner = resolve_reasoner("random:0", bb, order=order)
     return bb, reasoner, Engine(bb, reasoner, order=order, ablation=ablation, keep_logits=True,
                                 pass2_layout=pass2_layout)
 

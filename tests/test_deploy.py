@@ -193,5 +193,22 @@ def test_cli_run_with_the_onnx_backend(tmp_path, capsys):
         ref = eng.answer(Image.open(frame), "Where should the robot go?", mode=mode, max_new_tokens=5)
         assert out["tokens"] == ref.tokens and out["mode"] == mode and out["skipped_pass2"] == ref.skipped_pass2
         assert "decode" in out["timings_ms"]
-    assert main(["run", "--backend", "onnx", "--image", str(frame), "--prompt", "hi"]) == 2
+    assert main(["run", "--backend", "onnx", "--model", "tiny-qwen2.5-vl", "--image", str(frame), "--prompt", "hi"]) == 2
     assert "--artifact" in capsys.readouterr().err
+
+
+def test_the_shipped_artifact_is_the_shipped_model():
+    """The base install's int8 artifact (edgevr/models/mini-social/onnx-int8) is an export of the shipped model as
+    it is now: the same reasoner weights, its gate passed, in the default pass-2 layout. Retraining the model
+    without re-exporting it fails here."""
+    from edgevr.cli import shipped_artifact
+    from edgevr.presets import shipped_reasoner
+    from edgevr.reasoner import load_reasoner
+
+    art = shipped_artifact()
+    m = load_manifest(art)
+    assert m["validation"]["passed"] and m["quantization"]["llm"] == "int8" and m["pass2_layout"] == "user_turn"
+    ours = {k: v.float().numpy() for k, v in load_reasoner(str(shipped_reasoner("mini-social", "image_first")))
+            .weights().items()}
+    with np.load(art / "reasoner.npz") as f:
+        assert set(f.files) == set(ours) and all(np.array_equal(f[k], ours[k]) for k in ours)

@@ -773,3 +773,13 @@ def test_dora_node_settings_from_the_environment_are_range_checked(monkeypatch, 
     monkeypatch.setenv(env, value)
     code, _, err = cli(capsys, "dora-node")
     one_line_error(code, err, needle)
+
+
+def test_the_pixel_cap_is_a_flag(capsys, monkeypatch, frame):
+    from edgevr import datasets
+
+    monkeypatch.setattr(datasets, "MAX_PIXELS", datasets.MAX_PIXELS)  # restored after the test
+    one_line_error(*cli(capsys, *RUN_ONNX(artifact("tiny-qwen2.5-vl"), frame), "--max-pixels", "1000")[::2],
+                   "96x64 image has 0.0 MP, more than the 0.001 MP limit (--max-pixels raises it)")
+    one_line_error(*cli(capsys, *RUN_ONNX(artifact("tiny-qwen2.5-vl"), frame), "--max-pixels", "0")[::2],
+                   "argument --max-pixels: must be an integer in [1,")

@@ -69,10 +69,27 @@ def software() -> dict:
     return out
 
 
+SIMD = ("avx", "avx2", "fma", "f16c", "avx512f", "avx512bw", "avx512vl", "avx512_vnni", "avx_vnni", "avx512_bf16",
+        "amx_tile", "amx_int8", "amx_bf16", "neon", "asimd", "sve")
+
+
+def cpu_features() -> list[str]:
+    """The vector features of this CPU that decide kernel speed (boxes differ day to day), from /proc/cpuinfo."""
+    try:
+        text = open("/proc/cpuinfo").read()
+    except OSError:
+        return []
+    have = set()
+    for line in text.splitlines():
+        if line.startswith(("flags", "Features")):
+            have |= set(line.split(":", 1)[1].split())
+    return [f for f in SIMD if f in have]
+
+
 def machine_info(device: str) -> dict:
     """The summary kept from the first version (report.py and older JSON readers use these keys)."""
     info = dict(platform=platform.platform(), processor=_cpu_model(), cpus=os.cpu_count(),
-                python=platform.python_version())
+                python=platform.python_version(), cpu_features=cpu_features())
     if "torch" in sys.modules or device == "cuda":
         try:
             import torch

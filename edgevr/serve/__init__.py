@@ -99,7 +99,7 @@ def cmd_serve(args) -> int:
 
     if args.backend == "onnx" and not args.artifact:
         raise EdgevrError("--backend onnx needs --artifact DIR (make one with `edgevr export`)")
-    from edgevr.cliargs import apply_max_pixels
+    from edgevr.datasets import apply_max_pixels
 
     apply_max_pixels(args)
     for d in args.image_dir:
