@@ -192,7 +192,10 @@ def _preflight(argv: list[str]) -> str | None:
             if install is None:
                 raise
             return _needs_extra_message(f"`edgevr {cmd}`", e.name.split(".")[0], install)
+    asks_help = any(a in ("-h", "--help") for a in argv)
     for (c, flag), module in NEEDS.items():
+        if asks_help and flag is None:  # the help needs no extra
+            continue
         if c == cmd and (flag is None or any(a == flag or a.startswith(flag + "=") for a in argv)):
             if importlib.util.find_spec(module) is None:
                 return _needs_extra_message(f"`edgevr {cmd}{' ' + flag if flag else ''}`", module, EXTRAS[module])

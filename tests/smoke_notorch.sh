@@ -47,7 +47,10 @@ expect 0 "the onnx backend answers with the shipped" "$EDGEVR" run --image "$TMP
 expect 2 "edgevr[torch]" "$EDGEVR" run --backend torch --image "$TMP/f.png" --prompt "Who waits?"
 expect 2 "edgevr[torch]" "$EDGEVR" export --out "$TMP/art"
 expect 2 "edgevr[torch]" "$EDGEVR" train --out "$TMP/run"
-expect 2 "edgevr[torch]" "$EDGEVR" sweep --help
+expect 0 "usage:" "$EDGEVR" sweep --help
+expect 0 "usage:" "$EDGEVR" train --help
+expect 0 "usage:" "$EDGEVR" export --help
+expect 0 "usage:" "$EDGEVR" report --help
 expect 2 "edgevr[torch]" "$EDGEVR" bench
 expect 2 "edgevr[torch]" "$EDGEVR" bench --plot "$TMP/b.png"
 expect 2 "edgevr[torch]" "$EDGEVR" report --runs "$TMP" --out "$TMP/report"

@@ -603,15 +603,17 @@ print(json.dumps(out))
 def test_the_base_install_says_which_extra_a_command_needs(tmp_path, frame):
     """torch, transformers and matplotlib unimportable (tests/smoke_notorch.sh checks a real venv without them)."""
     cases = [
-        (["--help"], 0, "(needs pip install 'edgevr[torch]')"),
+        (["--help"], 0, "usage: edgevr"),  # every command's module imports without torch: their help works too
         ([], 2, "usage:"),
         (["run", "--image", str(frame), "--prompt", "Q?", "--max-new-tokens", "3"], 0,
          "the onnx backend answers with the shipped mini-social int8 artifact"),
         (["run", "--backend", "torch", "--image", str(frame), "--prompt", "Q?"], 2, "`edgevr run` needs torch"),
         (["export", "--out", str(tmp_path / "a")], 2, "`edgevr export` needs torch"),
         (["train", "--out", str(tmp_path / "r")], 2, "`edgevr train` needs torch"),
-        (["train", "--help"], 2, "`edgevr train` needs torch"),
-        (["merge", "a", "b"], 2, "`edgevr merge` needs torch"),
+        (["train", "--help"], 0, "usage: edgevr train"),  # help needs no extra (issue 24 item 8)
+        (["export", "--help"], 0, "usage: edgevr export"),
+        (["report", "--help"], 0, "usage: edgevr report"),
+        (["merge", "a", "b", "--out", str(tmp_path / "m")], 2, "`edgevr merge` needs torch"),
         (["bench", "--backend", "onnx", "--plot", str(tmp_path / "p.png")], 2, "`edgevr bench --plot` needs"),
         (["report", "--runs", str(tmp_path), "--out", str(tmp_path / "rep")], 2, "`edgevr report` needs matplotlib"),
         (["eval", "--help"], 0, "usage:"),

@@ -22,10 +22,20 @@ from pathlib import Path
 from edgevr.deploy.artifact import seal
 from edgevr.errors import EdgevrError
 from edgevr.export.config import EXPORTERS, FIXTURES, GATES, QUANTS, ExportConfig, GateFailed  # noqa: F401
-from edgevr.export.gate import check_gate, fixture_image, validate  # noqa: F401
-from edgevr.export.graphs import export_decoder, export_vision
-from edgevr.export.manifest import backbone_section, manifest, sequence_section, write_tables  # noqa: F401
-from edgevr.export.quantize import byte_report, quantize_graph, weight_bytes
+
+# The torch/onnx side, imported when first used: `edgevr export --help` works in the base install (no torch).
+_LAZY = {**dict.fromkeys(("check_gate", "fixture_image", "validate"), "edgevr.export.gate"),
+         **dict.fromkeys(("export_decoder", "export_vision"), "edgevr.export.graphs"),
+         **dict.fromkeys(("backbone_section", "manifest", "sequence_section", "write_tables"), "edgevr.export.manifest"),
+         **dict.fromkeys(("byte_report", "quantize_graph", "weight_bytes"), "edgevr.export.quantize")}
+
+
+def __getattr__(name: str):
+    if name in _LAZY:
+        import importlib
+
+        return getattr(importlib.import_module(_LAZY[name]), name)
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
 
 
 def export_artifact(cfg: ExportConfig, bb=None, reasoner=None, progress: bool = True) -> dict:
@@ -34,6 +44,10 @@ def export_artifact(cfg: ExportConfig, bb=None, reasoner=None, progress: bool = 
     from tqdm import tqdm
 
     from edgevr.deploy.preprocess import build_processor
+    from edgevr.export.gate import check_gate, fixture_image, validate
+    from edgevr.export.graphs import export_decoder, export_vision
+    from edgevr.export.manifest import manifest, write_tables
+    from edgevr.export.quantize import byte_report, quantize_graph, weight_bytes
 
     if cfg.quant not in QUANTS:
         raise EdgevrError(f"unknown --quant {cfg.quant!r} for export; use one of {', '.join(QUANTS)}")

@@ -13,10 +13,20 @@
 """
 
 from edgevr.train.config import SweepConfig, TrainConfig
-from edgevr.train.data import Examples
-from edgevr.train.metrics import eval_loss, mcq_accuracy, row_losses
-from edgevr.train.sweep import merge, sweep
-from edgevr.train.trainer import train, train_model
+
+# The torch side, imported when first used: `edgevr train --help` works in the base install (no torch).
+_LAZY = {"Examples": "edgevr.train.data", **dict.fromkeys(("eval_loss", "mcq_accuracy", "row_losses"),
+                                                          "edgevr.train.metrics"),
+         **dict.fromkeys(("merge", "sweep"), "edgevr.train.sweep"),
+         **dict.fromkeys(("train", "train_model"), "edgevr.train.trainer")}
+
+
+def __getattr__(name: str):
+    if name in _LAZY:
+        import importlib
+
+        return getattr(importlib.import_module(_LAZY[name]), name)
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
 
 __all__ = ["Examples", "SweepConfig", "TrainConfig", "eval_loss", "mcq_accuracy", "merge", "row_losses", "sweep",
            "train", "train_model"]

@@ -9,8 +9,6 @@ from pathlib import Path
 from edgevr.cliargs import UNIT, add_fields, from_args, out_dir, read_config
 from edgevr.errors import EdgevrError
 from edgevr.train.config import SweepConfig, TrainConfig
-from edgevr.train.sweep import merge, sweep
-from edgevr.train.trainer import train
 
 
 def _rank0() -> bool:
@@ -18,6 +16,8 @@ def _rank0() -> bool:
 
 
 def cmd_train(args) -> int:
+    from edgevr.train.trainer import train
+
     summary = train(from_args(TrainConfig, args, read_config(args.config, TrainConfig)))
     if _rank0():
         keys = ("steps", "val_loss", "val_mcq_acc", "skipped_rows", "rank_max_abs_diff")
@@ -27,6 +27,8 @@ def cmd_train(args) -> int:
 
 
 def cmd_sweep(args) -> int:
+    from edgevr.train.sweep import sweep
+
     raw = read_config(args.config, TrainConfig, SweepConfig)
     cfg = from_args(TrainConfig, args, raw)
     res = sweep(cfg, from_args(SweepConfig, args, raw))
@@ -37,6 +39,8 @@ def cmd_sweep(args) -> int:
 
 
 def cmd_merge(args) -> int:
+    from edgevr.train.sweep import merge
+
     if not 0.0 <= args.alpha <= 1.0:
         raise EdgevrError(f"merge: --alpha must be in [0, 1], got {args.alpha}")
     print(merge(args.a, args.b, args.out, args.alpha))
