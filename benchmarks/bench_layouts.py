@@ -54,7 +54,14 @@ def main(argv=None) -> int:
                      "vs_plain": None if layout == "-" else paired_diff(plain, c),
                      "user_turn_minus_suffix": paired_diff(correct[(row, "suffix")], c) if layout == "user_turn"
                      and (row, other) in correct else None})
-    report = {"model": args.model, "split": {"hard": args.hard, "synth_seed": 900, "n": args.n, "size": [w, h],
+    trained_vs_untrained = {layout: {"loop_minus_duplicate": paired_diff(correct[("duplicate_image", layout)],
+                                                                         correct[("loop-image_first", layout)]),
+                                     "answers_differ": round(float(np.mean(
+                                         [recs[("duplicate_image", layout)][i]["parsed"]
+                                          != recs[("loop-image_first", layout)][i]["parsed"] for i in ids])), 4)}
+                            for layout in LAYOUTS
+                            if {("duplicate_image", layout), ("loop-image_first", layout)} <= set(correct)}
+    report = {"model": args.model, "trained_vs_untrained": trained_vs_untrained, "split": {"hard": args.hard, "synth_seed": 900, "n": args.n, "size": [w, h],
                                              "file": str(test)},
               "max_new_tokens": args.max_new_tokens, "rows": rows, "machine": machine_info("cpu"),
               "command": "python benchmarks/bench_layouts.py " + " ".join(argv if argv is not None else sys.argv[1:]),
@@ -73,9 +80,14 @@ def markdown(r: dict) -> str:
              f"synth seed {sp['synth_seed']}, n={sp['n']}, {sp['size'][0]}x{sp['size'][1]})", "",
              "| row | pass-2 layout | accuracy [95% CI] | vs plain, paired [95% CI] | user_turn - suffix, paired |",
              "|---|---|---|---|---|"]
-    for x in r["rows"]:
+    rows = r["rows"]
+    for x in rows:
         lines.append(f"| {x['row']} | {x['pass2_layout']} | {x['accuracy']:.3f} [{x['ci'][0]:.3f}, {x['ci'][1]:.3f}] "
                      f"| {_diff(x['vs_plain'])} | {_diff(x['user_turn_minus_suffix'])} |")
+    lines.append("")
+    for layout, t in r.get("trained_vs_untrained", {}).items():
+        lines.append(f"- {layout}: loop (shipped reasoner) - duplicate (untrained) {_diff(t['loop_minus_duplicate'])}; "
+                     f"their answers differ on {t['answers_differ']:.1%} of items")
     lines += ["", "duplicate_image is also the untrained loop (a zero unmerger re-encodes the original exactly).",
               f"`{r['command']}`"]
     return "\n".join(lines) + "\n"
