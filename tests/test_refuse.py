@@ -189,6 +189,8 @@ ARTIFACT_ROWS = [
     ("reasoner order", resealed(_set("reasoner.order", "prompt_first")),
      "reasoner.order 'prompt_first' does not match the manifest's order 'image_first'"),
     ("image token id", resealed(_set("backbone.image_token_id", 5)), "backbone.image_token_id 5 is not the tokenizer's"),
+    ("patch size", resealed(_set("preprocess.patch_size", 16)), "pixel values 1176 != 1536"),
+    ("merge size", resealed(_set("preprocess.merge_size", 4)), "preprocess.merge_size 4 does not match backbone"),
     ("template raises", rehashed(lambda a: (a / "chat_template.jinja").write_text("{{ raise_exception('broken') }}")),
      "chat_template.jinja does not render: TemplateError: broken"),
     # validation.passed must be true to run (issue 10 item 3, run side)
@@ -785,3 +787,26 @@ def test_the_pixel_cap_is_a_flag(capsys, monkeypatch, frame):
                    "96x64 image has 0.0 MP, more than the 0.001 MP limit (--max-pixels raises it)")
     one_line_error(*cli(capsys, *RUN_ONNX(artifact("tiny-qwen2.5-vl"), frame), "--max-pixels", "0")[::2],
                    "argument --max-pixels: must be an integer in [1,")
+
+
+def test_a_huge_image_is_refused_from_its_header(capsys, tmp_path):
+    """An 8000x8000 PNG of a few hundred KB (64 MP, decoding it costs seconds and ~200 MB) is refused before any pixel
+    is decoded, in every entry that takes image bytes."""
+    from edgevr.session import decode_image_bytes
+
+    path = tmp_path / "huge.png"
+    Image.new("L", (8000, 8000)).save(path, optimize=False)
+    one_line_error(*cli(capsys, "run", "--image", str(path), "--prompt", "Q?")[::2],
+                   "8000x8000 image has 64.0 MP, more than the 40 MP limit (--max-pixels raises it)")
+    with pytest.raises(EdgevrError, match="more than the 40 MP limit"):
+        decode_image_bytes(path.read_bytes(), "image_url")
+
+
+def test_serve_and_dora_defaults_a_robot_expects():
+    from edgevr.cli import build_parser
+    from edgevr.constants import DEFAULT_CACHE_MB
+
+    serve = build_parser(["serve"]).parse_args(["serve", "--request-timeout", "0"])
+    assert serve.request_timeout == 0 and serve.cache_mb == DEFAULT_CACHE_MB > 0  # 0 = no limit, as its help says
+    assert build_parser(["dora-node"]).parse_args(["dora-node"]).cache_mb == DEFAULT_CACHE_MB
+    assert build_parser(["serve"]).parse_args(["serve", "--cache-mb", "0"]).cache_mb == 0

@@ -124,9 +124,13 @@ class OnnxBackend:
         want = dict(decoder=d, embed=d, vision=v)
         if self.reasoner is not None:
             got["reasoner"], want["reasoner"] = self.reasoner["wu"].shape[0], self.bb["slots"] * v
+        pp = self.manifest["preprocess"]
+        if "patch_size" in pp and "temporal_patch_size" in pp:  # flattened patches: channels x time x patch^2
+            got["pixel values"] = self.vision.inputs["pixel_values"].shape[-1]
+            want["pixel values"] = 3 * pp["temporal_patch_size"] * pp["patch_size"] ** 2
         bad = [f"{k} {got[k]} != {want[k]}" for k in want if isinstance(got[k], int) and got[k] != want[k]]
         if bad:
-            raise EdgevrError(f"artifact {self.root}: files do not match the manifest's backbone dims "
+            raise EdgevrError(f"artifact {self.root}: files do not match the manifest's dims "
                               f"({'; '.join(bad)})")
 
     # --- the protocol -------------------------------------------------------------------------------------------
