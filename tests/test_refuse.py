@@ -810,3 +810,14 @@ def test_serve_and_dora_defaults_a_robot_expects():
     assert serve.request_timeout == 0 and serve.cache_mb == DEFAULT_CACHE_MB > 0  # 0 = no limit, as its help says
     assert build_parser(["dora-node"]).parse_args(["dora-node"]).cache_mb == DEFAULT_CACHE_MB
     assert build_parser(["serve"]).parse_args(["serve", "--cache-mb", "0"]).cache_mb == 0
+
+
+def test_export_refuses_a_lora_reasoner_in_one_line(capsys, tmp_path, reasoner_dir):
+    """The deploy runtime has one decoder for both passes, so a stage-2 reasoner's pass-1-only LoRA cannot be
+    exported faithfully: refused before anything is written."""
+    d = tmp_path / "r"
+    shutil.copytree(reasoner_dir, d)
+    shutil.copytree(reasoner_dir.parent / "lora", d / "lora")
+    one_line_error(*cli(capsys, "export", "--model", "tiny-qwen2.5-vl", "--reasoner", str(d), "--out",
+                        str(tmp_path / "art"))[::2], "the reasoner comes with a LoRA adapter")
+    assert not (tmp_path / "art").exists()

@@ -76,6 +76,9 @@ def export_artifact(cfg: ExportConfig, bb=None, reasoner=None, progress: bool = 
         reasoner = resolve_reasoner(spec, bb, no_mlp=cfg.ablation == "no_mlp", order=cfg.order)
     if reasoner is None and cfg.ablation != "duplicate_image":
         raise EdgevrError("export needs a reasoner: pass --reasoner DIR or random:SEED")
+    if bb.peft_model is not None:  # the artifact has one decoder: it cannot run LoRA in pass 1 and not in pass 2
+        raise EdgevrError("export: the reasoner comes with a LoRA adapter (lora/, pass 1 only), which the deploy "
+                          "runtime cannot apply (one decoder serves both passes); export a stage-1 reasoner")
     out.parent.mkdir(parents=True, exist_ok=True)
     tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.partial-", dir=out.parent))
     keep = False

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import sys
 
 from edgevr.cliargs import POSITIVE, SEED, UNIT, Range, out_dir
 from edgevr.export.config import EXPORTERS, QUANTS, ExportConfig
@@ -58,7 +59,7 @@ def cmd_export(args) -> int:
                        fixture_tokens=args.fixture_tokens, force=args.force)
     from edgevr.export import export_artifact
 
-    m = export_artifact(cfg)
+    m = export_artifact(cfg, progress=sys.stderr.isatty())  # the bar on a terminal; a log gets the result lines
     rep, b = m["validation"], m["quantization"]["bytes"]
     if args.json:
         print(json.dumps(dict(out=cfg.out, validation=rep, bytes=b)))
