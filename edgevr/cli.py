@@ -67,36 +67,22 @@ def cmd_run(args) -> int:
               file=sys.stderr)
     if args.backend == "onnx" and args.video:
         raise EdgevrError("--backend onnx takes no video input (the deploy runtime runs images)")
-    if args.backend == "onnx":
-        from edgevr.deploy import load_manifest, run_artifact
-        from edgevr.deploy.artifact import artifact_layout, refuse_torch_flags
+    from edgevr.engine import EngineSpec, open_engine
+    from edgevr.eval.engines import check_new_tokens
 
-        if args.artifact is None:
-            raise EdgevrError("--backend onnx needs --artifact DIR (make one with `edgevr export`)")
-        refuse_torch_flags(load_manifest(args.artifact, check_hashes=False), model=args.model, reasoner=args.reasoner,
-                           dtype=args.dtype, quant=args.quant, seed=args.seed, order=args.order,
-                           ablation=args.ablation)
-        res = run_artifact(args.artifact, image, args.prompt, mode=args.mode, tau=args.tau,
-                           max_new_tokens=args.max_new_tokens, pass2_layout=args.pass2_layout)
-        manifest = load_manifest(args.artifact)
-        model, reasoner = args.artifact, "artifact"
-        args.order, args.ablation = manifest.get("order", args.order), manifest.get("ablation", args.ablation)
-        args.pass2_layout = artifact_layout(manifest)
-    else:
-        from edgevr.eval.engines import check_new_tokens
-        from edgevr.runtime import Engine
-
-        args.pass2_layout = args.pass2_layout or "user_turn"
-        baseline = args.mode == "baseline"  # the plain model runs no reasoner: none is resolved or demanded
-        eng = Engine.load(args.model, reasoner=None if baseline else args.reasoner, dtype=args.dtype,
-                          order=args.order, ablation=args.ablation, quant=args.quant, seed=args.seed,
-                          pass2_layout=args.pass2_layout)
-        check_new_tokens(eng, args.max_new_tokens)
-        res = eng.answer(image, args.prompt, mode=args.mode, tau=args.tau, max_new_tokens=args.max_new_tokens)
-        model, reasoner = args.model, getattr(getattr(eng, "reasoner", None), "source", None)
+    baseline = args.mode == "baseline"  # the plain model runs no reasoner: none is resolved or demanded
+    eng = open_engine(EngineSpec(
+        backend=args.backend, model=args.model, artifact=args.artifact,
+        reasoner=None if baseline and args.backend == "torch" else args.reasoner, order=args.order,
+        ablation=args.ablation, pass2_layout=args.pass2_layout, dtype=args.dtype, quant=args.quant, seed=args.seed,
+        device="auto" if args.backend == "onnx" else "cpu"))
+    check_new_tokens(eng, args.max_new_tokens)
+    res = eng.answer(image, args.prompt, mode=args.mode, tau=args.tau, max_new_tokens=args.max_new_tokens)
     if args.json:
-        print(json.dumps(dict(answer=res.answer, tokens=res.tokens, mode=res.mode, model=model, reasoner=reasoner,
-                              order=args.order, pass2_layout=args.pass2_layout, ablation=args.ablation,
+        d = eng.describe()
+        print(json.dumps(dict(answer=res.answer, tokens=res.tokens, mode=res.mode, model=d["model"],
+                              reasoner=d["reasoner"], order=d["order"], pass2_layout=d["pass2_layout"],
+                              ablation=d["ablation"],
                               images=0 if args.video else len(frames),
                               **({"video_frames": len(frames)} if args.video else {}),
                               skipped_pass2=res.skipped_pass2,

@@ -173,18 +173,27 @@ class Engine:
     def frame_cache(self) -> FrameCache | None:
         return self.driver.frame_cache
 
+    def describe(self) -> dict:
+        """What this engine resolved to (edgevr.engine's describe contract)."""
+        return dict(backend="torch", model=getattr(self, "model", None) or self.bb.name,
+                    reasoner=getattr(self.reasoner, "source", None), order=self.order, ablation=self.ablation,
+                    pass2_layout=self.pass2_layout)
+
     @classmethod
     def load(cls, model: str, reasoner: str | None = "auto", dtype: str = "fp32", order="image_first",
              ablation=None, quant: str = "none", seed: int = 0, device: str = "cpu",
-             frame_cache: FrameCache | None = None, pass2_layout: str = "user_turn") -> "Engine":
+             frame_cache: FrameCache | None = None, pass2_layout: str = "user_turn",
+             keep_logits: bool = False) -> "Engine":
         from edgevr.backbones import load_backbone
         from edgevr.reasoner import resolve_reasoner
 
         bb = load_backbone(model, dtype=dtype, seed=seed, quant=quant, device=device)
         spec = None if ablation == "duplicate_image" else reasoner
         r = resolve_reasoner(spec, bb, no_mlp=ablation == "no_mlp", order=order)
-        return cls(bb, r.to(bb.device) if r is not None else None, order, ablation, frame_cache=frame_cache,
-                   pass2_layout=pass2_layout)
+        eng = cls(bb, r.to(bb.device) if r is not None else None, order, ablation, keep_logits=keep_logits,
+                  frame_cache=frame_cache, pass2_layout=pass2_layout)
+        eng.model = model
+        return eng
 
     def answer(self, image, prompt: str, mode: str = "loop", tau: float = 0.9, max_new_tokens: int = 32,
                **kw) -> Result:

@@ -243,30 +243,13 @@ class Session:
              max_prompt_tokens: int | None = None) -> "Session":
         """Load a preset / checkpoint (torch) or an export artifact (onnx) once, and warm it up.
         threads > 0: the engine's intra-op threads (torch: process-wide torch.set_num_threads)."""
-        fc = _frame_cache(cache_mb)
-        if backend == "onnx":
-            if artifact is None:
-                raise EdgevrError("--backend onnx needs --artifact DIR (make one with `edgevr export`)")
-            from edgevr.deploy import DeployEngine, load_manifest
-            from edgevr.deploy.artifact import refuse_torch_flags
+        from edgevr.engine import EngineSpec, open_engine
 
-            refuse_torch_flags(load_manifest(artifact, check_hashes=False), model=model, reasoner=reasoner,
-                               dtype=dtype, quant=quant, seed=seed, order=order, ablation=ablation)
-
-            engine = DeployEngine(artifact, device=device, threads=threads, frame_cache=fc, pass2_layout=pass2_layout)
-            model_id = Path(artifact).name or str(artifact)
-        elif backend == "torch":
-            import torch
-
-            from edgevr.runtime import Engine
-
-            if threads:
-                torch.set_num_threads(threads)
-            engine = Engine.load(model, reasoner=reasoner, dtype=dtype, order=order, ablation=ablation, quant=quant,
-                                 seed=seed, device=device, frame_cache=fc, pass2_layout=pass2_layout or "user_turn")
-            model_id = Path(model).name if Path(model).is_dir() else model
-        else:
-            raise EdgevrError(f"unknown backend {backend!r}; use torch or onnx")
+        engine = open_engine(EngineSpec(backend=backend, model=model, artifact=artifact, reasoner=reasoner, order=order,
+                                        ablation=ablation, pass2_layout=pass2_layout, dtype=dtype, quant=quant,
+                                        seed=seed, device=device, threads=threads, cache_mb=cache_mb))
+        model_id = Path(engine.describe()["model"]).name or str(model)
+        fc = engine.frame_cache
         return cls(engine, backend=backend, model_id=model_id, max_batch=max_batch, batch_wait_ms=batch_wait_ms,
                    max_queue=max_queue, frame_cache=fc, warmup=warmup, max_prompt_bytes=max_prompt_bytes,
                    max_prompt_tokens=max_prompt_tokens)
@@ -347,16 +330,7 @@ class Session:
         return max(1, math.ceil(per * (len(self._pending) + 1) / self.max_batch))
 
     def cache_bytes(self) -> int | None:
-        fc = self.frame_cache
-        if fc is None:
-            return None
-        for name in ("nbytes", "bytes", "size_bytes", "used_bytes", "current_bytes"):
-            v = getattr(fc, name, None)
-            if callable(v):
-                v = v()
-            if isinstance(v, (int, float)):
-                return int(v)
-        return None
+        return None if self.frame_cache is None else int(self.frame_cache.bytes)
 
     def close(self, drain: bool = True, timeout: float | None = None) -> None:
         """Stop taking requests; with drain, the ones already queued are answered first, else cancelled."""

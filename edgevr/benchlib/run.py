@@ -26,31 +26,21 @@ def hf_generate(eng, images, prompts, mode=None, tau=None, max_new_tokens=8):
 
 def make_runners(cfg, modes: list[str]):
     """{mode: zero-argument call} for the configured backend, and (engine, params)."""
+    from edgevr.engine import EngineSpec, open_engine
+
     images = samples(cfg.batch_size, cfg.images, cfg.image_size)
     prompts = [PROMPT] * cfg.batch_size
     kw = dict(tau=cfg.tau, max_new_tokens=cfg.max_new_tokens)
     if cfg.backend == "onnx":
-        from edgevr.deploy import DeployEngine, load_manifest
-        from edgevr.deploy.artifact import refuse_torch_flags
-
-        if cfg.artifact is None:
-            raise EdgevrError("--backend onnx needs --artifact DIR (make one with `edgevr export`)")
-        refuse_torch_flags(load_manifest(cfg.artifact, check_hashes=False), model=cfg.model, reasoner=cfg.reasoner,
-                           dtype=cfg.dtype)
         if cfg.batch_size != 1:
             raise EdgevrError("--backend onnx benchmarks one sample at a time: use --batch-size 1")
-        dep = DeployEngine(cfg.artifact, threads=cfg.threads, pass2_layout=cfg.pass2_layout)
+        dep = open_engine(EngineSpec(backend="onnx", artifact=cfg.artifact, model=cfg.model, reasoner=cfg.reasoner,
+                                     dtype=cfg.dtype, threads=cfg.threads, pass2_layout=cfg.pass2_layout))
         runners = {m: (lambda m=m: [dep.answer(images[0], prompts[0], mode=m, **kw)]) for m in modes
                    if m != "naive"}  # naive is the transformers oracle: torch only
         return runners, dict(engine=dep, params=getattr(dep, "params", {}), images=images, prompts=prompts)
-    import torch
-
-    from edgevr.runtime import Engine
-
-    if cfg.threads:
-        torch.set_num_threads(cfg.threads)
-    eng = Engine.load(cfg.model, reasoner=cfg.reasoner, dtype=cfg.dtype, device=cfg.device,
-                      pass2_layout=cfg.pass2_layout or "user_turn")
+    eng = open_engine(EngineSpec(model=cfg.model, reasoner=cfg.reasoner, dtype=cfg.dtype, device=cfg.device,
+                                 threads=cfg.threads, pass2_layout=cfg.pass2_layout))
     runners = {m: (lambda m=m: eng.answer_batch(images, prompts, mode=m, **kw)) for m in modes if m in
                ("baseline", "naive", "loop", "adaptive")}
     if "hf_generate" in modes:

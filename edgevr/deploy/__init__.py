@@ -2,6 +2,6 @@
 Nothing here imports torch or transformers."""
 
 from edgevr.deploy.artifact import MANIFEST_VERSION, load_manifest
-from edgevr.deploy.engine import DeployEngine, run_artifact
+from edgevr.deploy.engine import DeployEngine
 
-__all__ = ["DeployEngine", "MANIFEST_VERSION", "load_manifest", "run_artifact"]
+__all__ = ["DeployEngine", "MANIFEST_VERSION", "load_manifest"]

@@ -364,9 +364,12 @@ TORCH_ONLY = {"model": (DEFAULT_MODEL, "small-qwen2.5-vl"), "reasoner": ("auto",
 
 
 def refuse_torch_flags(manifest: dict | None = None, **given) -> None:
-    """One line naming each flag an artifact cannot honour: the torch-only ones, and an order / ablation other than
-    the artifact's own (`manifest`; image_first and no ablation are the flags' defaults, so they say nothing)."""
-    bad = [k for k, v in given.items() if k in TORCH_ONLY and v is not None and v not in TORCH_ONLY[k]]
+    """One line naming each flag an artifact cannot honour: the torch-only ones (a --model naming the model it was
+    exported from is fine), and an order / ablation other than the artifact's own (`manifest`; image_first and no
+    ablation are the flags' defaults, so they say nothing)."""
+    own = {"model": (manifest or {}).get("backbone", {}).get("name")}  # the model the artifact was exported from
+    bad = [k for k, v in given.items()
+           if k in TORCH_ONLY and v is not None and v not in TORCH_ONLY[k] and v != own.get(k)]
     if manifest is not None:
         for k, default in (("order", "image_first"), ("ablation", None)):
             v = given.get(k, default)

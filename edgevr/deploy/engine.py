@@ -277,6 +277,16 @@ class DeployEngine:
     def frame_cache(self) -> FrameCache | None:
         return self.driver.frame_cache
 
+    @property
+    def reasoner(self):
+        return self.backend.reasoner
+
+    def describe(self) -> dict:
+        """What this engine resolved to (edgevr.engine's describe contract): the artifact is the model."""
+        return dict(backend="onnx", model=str(self.backend.root),
+                    reasoner="artifact" if self.backend.reasoner is not None else None, order=self.order,
+                    ablation=self.ablation, pass2_layout=self.pass2_layout)
+
     def answer(self, image, prompt: str, mode: str = "loop", tau: float = 0.9, max_new_tokens: int = 32,
                force_tokens: list[int] | None = None, on_token=None, should_stop=None) -> Result:
         """force_tokens (validation): decode by feeding these tokens instead of the argmax (teacher forcing);
@@ -307,11 +317,3 @@ def _have_cuda_kernel() -> bool:
     from edgevr import kernels_np
 
     return kernels_np.HAVE_CUDA
-
-
-def run_artifact(artifact, image, prompt: str, mode: str = "loop", tau: float = 0.9, max_new_tokens: int = 32,
-                 device: str = "auto", pass2_layout: str | None = None) -> Result:
-    if artifact is None:
-        raise EdgevrError("--backend onnx needs --artifact DIR (make one with `edgevr export`)")
-    return DeployEngine(artifact, device=device, pass2_layout=pass2_layout).answer(
-        image, prompt, mode=mode, tau=tau, max_new_tokens=max_new_tokens)

@@ -7,17 +7,19 @@ from edgevr.errors import EdgevrError
 from edgevr.eval.config import EvalConfig
 
 
+def engine_spec(cfg: EvalConfig):
+    from edgevr.engine import EngineSpec
+
+    return EngineSpec(backend=cfg.backend, model=cfg.model, artifact=cfg.artifact,
+                      reasoner=cfg.reasoner if cfg.uses_reasoner else None, order=cfg.order, ablation=cfg.ablation,
+                      pass2_layout=cfg.pass2_layout, dtype=cfg.dtype, quant=cfg.quant, seed=cfg.seed)
+
+
 def torch_engine(cfg: EvalConfig, bb=None):
     """An Engine for cfg; pass bb to share one loaded backbone between several configs (edgevr ablate)."""
-    from edgevr.backbones import load_backbone
-    from edgevr.reasoner import resolve_reasoner
-    from edgevr.runtime import Engine
+    from edgevr.engine import open_engine
 
-    if bb is None:
-        bb = load_backbone(cfg.model, dtype=cfg.dtype, seed=cfg.seed, quant=cfg.quant)
-    spec = cfg.reasoner if cfg.uses_reasoner else None
-    return Engine(bb, resolve_reasoner(spec, bb, no_mlp=cfg.ablation == "no_mlp", order=cfg.order), cfg.order,
-                  cfg.ablation, pass2_layout=cfg.pass2_layout or "user_turn")
+    return open_engine(engine_spec(cfg), bb=bb)
 
 
 def adopt_artifact_layout(cfg: EvalConfig) -> None:
@@ -51,12 +53,6 @@ def load_engine(cfg: EvalConfig):
 
 
 def _load_engine(cfg: EvalConfig):
-    if cfg.backend == "onnx":
-        try:
-            from edgevr.deploy import DeployEngine
-        except ModuleNotFoundError as e:
-            if e.name != "edgevr.deploy":
-                raise
-            raise EdgevrError("--backend onnx: edgevr.deploy is not part of this install") from None
-        return DeployEngine(cfg.artifact)
-    return torch_engine(cfg)
+    from edgevr.engine import open_engine
+
+    return open_engine(engine_spec(cfg))

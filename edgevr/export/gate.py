@@ -76,14 +76,13 @@ def validate(bb, reasoner, root: Path, cfg: ExportConfig, fixtures=None) -> dict
     teacher-forced on torch's greedy tokens, so every step compares logits after the same prefix: max |dlogits|,
     max relative L2, top-1 agreement per step; exact_tokens compares the free-running greedy tokens; image
     embeddings (original, and re-encoded with torch's own z) by relative L2."""
-    from edgevr.deploy import DeployEngine
     from edgevr.driver import layout
-    from edgevr.runtime import Engine
+    from edgevr.engine import EngineSpec, open_engine
 
     fixtures = fixture_cases(cfg.model) if fixtures is None else fixtures
-    eng = Engine(bb, reasoner, order=cfg.order, ablation=cfg.ablation, keep_logits=True,
-                 pass2_layout=cfg.pass2_layout)
-    dep = DeployEngine(root, device="cpu", keep_logits=True, check_hashes=False)
+    same = dict(order=cfg.order, ablation=cfg.ablation, pass2_layout=cfg.pass2_layout, keep_logits=True)
+    eng = open_engine(EngineSpec(reasoner=None, **same), bb=bb, reasoner=reasoner)
+    dep = open_engine(EngineSpec(backend="onnx", artifact=str(root), device="cpu", check_hashes=False, **same))
     rep = dict(fixtures=len(fixtures), tokens=cfg.fixture_tokens, max_dlogits=0.0, max_rel_dlogits=0.0,
                token_agreement=0.0, exact_tokens=True, image_embeds_rel=0.0, reencoded_rel=0.0, cases=[])
     for img, prompt in fixtures:
