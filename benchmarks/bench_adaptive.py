@@ -20,7 +20,7 @@ from tqdm import tqdm
 from edgevr.bench import count_flops, machine_info
 from edgevr.benchlib import noise
 from edgevr.benchlib.env import fingerprint, software
-from edgevr.runtime import Engine
+from edgevr.engine import EngineSpec, open_engine
 from edgevr.synth import format_mcq, generate
 
 
@@ -41,7 +41,7 @@ def main(argv=None) -> int:
     samples = generate(args.n, seed=args.seed, size=(w, h))
     before = noise.sample(1.0)
     window = noise.CpuWindow().start()
-    eng = Engine.load(args.model, reasoner=args.reasoner)
+    eng = open_engine(EngineSpec(model=args.model, reasoner=args.reasoner))
     prompts = [format_mcq(s.question, s.options) for s in samples]
 
     def answers(mode, tau=0.5):

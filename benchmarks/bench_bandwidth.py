@@ -175,7 +175,7 @@ def decode_bench(args, bw: dict) -> dict:
             info[name] = dict(weight_bytes=_llm_weight_bytes_torch(bb), threads=torch.get_num_threads())
     tmp = None
     if "onnx" in args.backends:
-        from edgevr.deploy import DeployEngine
+        from edgevr.engine import EngineSpec, open_engine
         from edgevr.export.quantize import weight_bytes
 
         art = args.onnx_artifact
@@ -183,7 +183,7 @@ def decode_bench(args, bw: dict) -> dict:
             tmp = tempfile.TemporaryDirectory()
             art = Path(tmp.name) / "fp32"
             export_artifact(ExportConfig(model=args.model, out=str(art)), bb=bb, reasoner=reasoner, progress=False)
-        dep = DeployEngine(art, device="cpu", threads=args.threads)
+        dep = open_engine(EngineSpec(backend="onnx", artifact=str(art), device="cpu", threads=args.threads))
         wb = weight_bytes(Path(art) / "decoder.onnx")["total"]
         call = Call("loop", force_tokens=forced)
         runners["onnx"] = lambda: dep.driver.answer_batch([frame], [PROMPT], call)[0]

@@ -68,7 +68,7 @@ def main(argv=None) -> int:
 
     from bench_onnx import PROMPT, drift, timed
     from edgevr.backbones import load_backbone
-    from edgevr.deploy import DeployEngine
+    from edgevr.engine import EngineSpec, open_engine
     from edgevr.export import ExportConfig, export_artifact, fixture_image
     from edgevr.reasoner import resolve_reasoner
     from edgevr.constants import TORCH_QUANTS
@@ -112,7 +112,8 @@ def main(argv=None) -> int:
             m = export_artifact(ExportConfig(model=args.model, out=str(out), min_agreement=0.0, max_rel_dlogits=1.0,
                                              max_image_rel=1.0, **kw), bb=bb, reasoner=reasoner, progress=False)
             export_s = time.perf_counter() - t
-            dep = DeployEngine(out, device="cpu", threads=args.threads, keep_logits=True)
+            dep = open_engine(EngineSpec(backend="onnx", artifact=str(out), device="cpu", threads=args.threads,
+                                         keep_logits=True))
             forced = dep.answer(frame, PROMPT, mode="loop", force_tokens=ref.tokens)
             dep.keep_logits = False
             free = dep.answer(frame, PROMPT, mode="loop", max_new_tokens=args.tokens)

@@ -24,7 +24,7 @@ os.environ.setdefault("HF_HUB_OFFLINE", "1")
 from edgevr.backbones import load_backbone  # noqa: E402
 from edgevr.benchlib import measure, noise  # noqa: E402
 from edgevr.benchlib.env import fingerprint, software  # noqa: E402
-from edgevr.deploy import DeployEngine  # noqa: E402
+from edgevr.engine import EngineSpec, open_engine  # noqa: E402
 from edgevr.export import ExportConfig, export_artifact, fixture_image  # noqa: E402
 from edgevr.reasoner import resolve_reasoner  # noqa: E402
 from edgevr.runtime import Engine  # noqa: E402
@@ -86,7 +86,8 @@ def main(argv=None) -> int:
             m = export_artifact(ExportConfig(model=args.model, out=str(out), quant=q, min_agreement=0.0), bb=bb,
                                 reasoner=reasoner, progress=False)
             export_s = time.perf_counter() - t
-            dep = DeployEngine(out, device="cpu", threads=args.threads, keep_logits=True)
+            dep = open_engine(EngineSpec(backend="onnx", artifact=str(out), device="cpu", threads=args.threads,
+                                         keep_logits=True))
             got = dep.answer(frame, PROMPT, mode="loop", force_tokens=ref.tokens)
             dep.keep_logits = False
             runners[q] = lambda dep=dep: dep.answer(frame, PROMPT, mode="loop", max_new_tokens=args.tokens)

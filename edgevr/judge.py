@@ -137,9 +137,9 @@ class LocalJudge:
 
     @classmethod
     def load(cls, model: str, dtype: str = "fp32", seed: int = 0) -> "LocalJudge":
-        from edgevr.runtime import Engine
+        from edgevr.engine import EngineSpec, open_engine
 
-        return cls(Engine.load(model, reasoner=None, dtype=dtype, seed=seed), name=model)
+        return cls(open_engine(EngineSpec(model=model, reasoner=None, dtype=dtype, seed=seed)), name=model)
 
     def complete(self, prompt: str) -> str:
         from PIL import Image
