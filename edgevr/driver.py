@@ -67,6 +67,17 @@ class Backend(Protocol):
 
 
 @dataclass
+class PrefixEntry:
+    """The frame cache's question-independent pass-1 work on one frame (image_first, one sample, no LoRA): z per
+    image, pass 1's cache up to the end of the last image span (forked for each use), and the re-encoded images,
+    made on their first use. Keyed by ("prefix", image digests, the prefix's token ids)."""
+
+    z: list
+    cache: Any
+    reencoded: list | None = None
+
+
+@dataclass
 class Call:
     """One answer_batch call's options."""
 
@@ -251,13 +262,13 @@ class Driver:
             with sw("pass1"):
                 if entry is None:
                     hidden_k, _, cache = be.prefill(seq, 0, k, h_all, be.new_cache())
-                    entry = {"z": self._z(hidden_k, seq, 0, 0, n_img), "cache": be.fork(cache), "reencoded": None}
+                    entry = PrefixEntry(self._z(hidden_k, seq, 0, 0, n_img), be.fork(cache))
                     self.frame_cache.put(key, entry)
                 else:
-                    cache = be.fork(entry["cache"])
+                    cache = be.fork(entry.cache)
                 if stop > k:
                     _, logits, cache = be.prefill(seq, k, stop, None, cache)
-            z = [entry["z"]]
+            z = [entry.z]
         return logits, cache, z, entry
 
     def _z(self, hidden, seq: Seq, b: int, start: int, n_img: int) -> list:
@@ -274,10 +285,10 @@ class Driver:
             return list(h_v)
         assert all(x == REENCODED for x in kinds)
         if entry is not None:
-            if entry["reencoded"] is None:
-                entry["reencoded"] = [self.be.reencode(im, zi) for im, zi in zip(imgs, z)]
-                self.frame_cache.add_bytes(key, sizeof(entry["reencoded"]))
-            return entry["reencoded"]
+            if entry.reencoded is None:
+                entry.reencoded = [self.be.reencode(im, zi) for im, zi in zip(imgs, z)]
+                self.frame_cache.add_bytes(key, sizeof(entry.reencoded))
+            return entry.reencoded
         return [self.be.reencode(im, zi) for im, zi in zip(imgs, z)]
 
     def _greedy(self, logits, cache, seq: Seq, call: Call, sw: Stopwatch):
