@@ -142,13 +142,13 @@ def decode_bench(args, bw: dict) -> dict:
     from edgevr.driver import Call
     from edgevr.export import ExportConfig, export_artifact, fixture_image
     from edgevr.reasoner import resolve_reasoner
-    from edgevr.runtime import Engine
+    from edgevr.engine import EngineSpec, open_engine
 
     w, h = (int(x) for x in args.size.split("x"))
     bb = load_backbone(args.model)
     reasoner = resolve_reasoner("random:0", bb)
     frame = fixture_image((w, h), seed=11)
-    eng = Engine(bb, reasoner)
+    eng = open_engine(EngineSpec(reasoner=None), bb=bb, reasoner=reasoner)
     first = eng.answer(frame, PROMPT, mode="loop", max_new_tokens=4)
     forced = (first.tokens * (args.steps + 1))[: args.steps + 1]  # steps+1 argmaxes = steps decode calls
     tc = bb.text_config
@@ -163,7 +163,7 @@ def decode_bench(args, bw: dict) -> dict:
     if "torch-dynamic" in args.backends:  # before/after: transformers' DynamicCache (a torch.cat per token)
         from transformers import DynamicCache
 
-        engines["torch-dynamic"] = Engine(bb, reasoner)
+        engines["torch-dynamic"] = open_engine(EngineSpec(reasoner=None), bb=bb, reasoner=reasoner)
         engines["torch-dynamic"].backend.new_cache = DynamicCache
     for name, e in engines.items():
         if name in args.backends:
@@ -175,7 +175,6 @@ def decode_bench(args, bw: dict) -> dict:
             info[name] = dict(weight_bytes=_llm_weight_bytes_torch(bb), threads=torch.get_num_threads())
     tmp = None
     if "onnx" in args.backends:
-        from edgevr.engine import EngineSpec, open_engine
         from edgevr.export.quantize import weight_bytes
 
         art = args.onnx_artifact

@@ -72,7 +72,6 @@ def main(argv=None) -> int:
     from edgevr.export import ExportConfig, export_artifact, fixture_image
     from edgevr.reasoner import resolve_reasoner
     from edgevr.constants import TORCH_QUANTS
-    from edgevr.runtime import Engine
 
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--model", default="small-qwen2.5-vl")
@@ -98,7 +97,7 @@ def main(argv=None) -> int:
     bb = load_backbone(args.model)
     reasoner = resolve_reasoner("random:0", bb)
     frame = fixture_image((w, h), seed=11)
-    ref = Engine(bb, reasoner, keep_logits=True).answer(frame, PROMPT, mode="loop", max_new_tokens=args.tokens)
+    ref = open_engine(EngineSpec(reasoner=None, keep_logits=True), bb=bb, reasoner=reasoner).answer(frame, PROMPT, mode="loop", max_new_tokens=args.tokens)
     report = dict(model=args.model, frame=[w, h], image_tokens=bb.preprocess(frame).n_tokens, tokens=args.tokens,
                   machine=machine(), onnxruntime=ort.__version__, torch=torch.__version__,
                   threads=args.threads or torch.get_num_threads(), load_average=os.getloadavg(), variants={},
@@ -159,9 +158,8 @@ def torch_main(args, argv) -> int:
     from edgevr.constants import TORCH_QUANTS
     from edgevr.driver import Call
     from edgevr.export import fixture_image
+    from edgevr.engine import EngineSpec, open_engine
     from edgevr.export.config import FIXTURES
-    from edgevr.reasoner import resolve_reasoner
-    from edgevr.runtime import Engine
 
     if args.threads:
         torch.set_num_threads(args.threads)
@@ -175,7 +173,7 @@ def torch_main(args, argv) -> int:
     engines = {}
     for q in quants:
         bb = load_backbone(args.model, quant=q)
-        engines[q] = Engine(bb, resolve_reasoner("random:0", bb), keep_logits=True)
+        engines[q] = open_engine(EngineSpec(reasoner="random:0", keep_logits=True), bb=bb)
 
     def answer(eng, img, prompt, n, forced=None):
         with torch.no_grad():

@@ -148,10 +148,10 @@ def flops_per_sample(bb, reasoner, test: Path, k: int, max_new_tokens: int) -> d
     """Mean FLOPs of one call of baseline and loop over the first k test items (torch's FLOP counter)."""
     from edgevr.bench import count_flops
     from edgevr.datasets import load_image, read_intentions
-    from edgevr.runtime import Engine
+    from edgevr.engine import EngineSpec, open_engine
     from edgevr.synth import format_mcq
 
-    eng = Engine(bb, reasoner)
+    eng = open_engine(EngineSpec(reasoner=None), bb=bb, reasoner=reasoner)
     rows = read_intentions(test).records[:k]
     out = {}
     for mode in ("baseline", "loop"):
@@ -170,10 +170,10 @@ QUESTIONS = {  # the short questions the recipe teaches: reply -> right or wrong
 def short_questions(bb, n: int, hard: bool, size) -> dict:
     """Accuracy of the plain model on the short image questions over the first n test scenes, and the same with
     each scene's question asked of the next scene's image (a model that ignores the image scores the same)."""
-    from edgevr.runtime import Engine
+    from edgevr.engine import EngineSpec, open_engine
     from edgevr.synth import make_sample
 
-    eng = Engine(bb, None)
+    eng = open_engine(EngineSpec(reasoner=None), bb=bb)
     scenes = [make_sample(i, TEST_SEED, size, hard=hard) for i in range(n)]
     out = {}
     for key, (q, ref) in QUESTIONS.items():

@@ -27,7 +27,6 @@ from edgevr.benchlib.env import fingerprint, software  # noqa: E402
 from edgevr.engine import EngineSpec, open_engine  # noqa: E402
 from edgevr.export import ExportConfig, export_artifact, fixture_image  # noqa: E402
 from edgevr.reasoner import resolve_reasoner  # noqa: E402
-from edgevr.runtime import Engine  # noqa: E402
 
 PROMPT = "Is it safe for the robot to pass between the two people on the left?"
 STAGES = ("vision", "pass1", "reasoner+reencode", "pass2", "decode")
@@ -71,7 +70,7 @@ def main(argv=None) -> int:
     bb = load_backbone(args.model)
     reasoner = resolve_reasoner("random:0", bb)
     frame = fixture_image((w, h), seed=11)
-    torch_eng = Engine(bb, reasoner, keep_logits=True)
+    torch_eng = open_engine(EngineSpec(reasoner=None, keep_logits=True), bb=bb, reasoner=reasoner)
     ref = torch_eng.answer(frame, PROMPT, mode="loop", max_new_tokens=args.tokens)
     report = dict(model=args.model, frame=[w, h], image_tokens=bb.preprocess(frame).n_tokens, tokens=args.tokens,
                   threads=args.threads or torch.get_num_threads(), cpu_count=os.cpu_count(),
