@@ -57,8 +57,9 @@ def cmd_run(args) -> int:
         from edgevr.sequence import Video
 
         image = Video(frames, fps=args.fps)
-    if not args.prompt.strip():
-        raise EdgevrError("the prompt is empty")
+    from edgevr.request import Request
+
+    req = Request(args.prompt, args.mode, args.tau, args.max_new_tokens)  # checked once, here
     if args.backend is None:
         args.backend = default_backend()
     if args.backend == "onnx" and args.artifact is None and args.model == DEFAULT_MODEL:
@@ -76,8 +77,8 @@ def cmd_run(args) -> int:
         reasoner=None if baseline and args.backend == "torch" else args.reasoner, order=args.order,
         ablation=args.ablation, pass2_layout=args.pass2_layout, dtype=args.dtype, quant=args.quant, seed=args.seed,
         device="auto" if args.backend == "onnx" else "cpu"))
-    check_new_tokens(eng, args.max_new_tokens)
-    res = eng.answer(image, args.prompt, mode=args.mode, tau=args.tau, max_new_tokens=args.max_new_tokens)
+    check_new_tokens(eng, req.max_new_tokens)
+    res = eng.answer(image, req.prompt, mode=req.mode, tau=req.tau, max_new_tokens=req.max_new_tokens)
     if args.json:
         d = eng.describe()
         print(json.dumps(dict(answer=res.answer, tokens=res.tokens, mode=res.mode, model=d["model"],

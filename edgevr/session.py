@@ -32,6 +32,7 @@ from PIL import Image
 
 from edgevr.constants import DEFAULT_MODEL
 from edgevr.errors import EdgevrError
+from edgevr.request import Request
 
 TORCH_MODES = ("baseline", "naive", "loop", "adaptive")
 ONNX_MODES = ("baseline", "loop", "adaptive")
@@ -120,9 +121,11 @@ class Job:
 
     _ids = itertools.count(1)
 
-    def __init__(self, image, prompt, mode, tau, max_new_tokens, on_text=None, timeout=None):
+    def __init__(self, image, request: Request, on_text=None, timeout=None):
         self.id = next(self._ids)
-        self.image, self.prompt, self.mode, self.tau, self.max_new_tokens = image, prompt, mode, tau, max_new_tokens
+        self.image, self.request = image, request
+        self.prompt, self.mode, self.tau, self.max_new_tokens = (request.prompt, request.mode, request.tau,
+                                                                 request.max_new_tokens)
         self.on_text = on_text  # called (from the worker thread) with each new piece of answer text
         self.future: Future = Future()
         self.cancelled = threading.Event()
@@ -267,19 +270,14 @@ class Session:
                on_text: Callable[[str], None] | None = None, timeout: float | None = None) -> Job:
         """Queue one request and return at once; `job.future.result()` is its Answer. Raises QueueFull when
         max_queue requests are already waiting, EdgevrError on bad arguments."""
-        if mode not in self.modes:
-            raise EdgevrError(f"unknown mode {mode!r}; use one of {', '.join(self.modes)}")
-        if not isinstance(prompt, str) or not prompt.strip():
-            raise EdgevrError("the prompt is empty")
-        if not isinstance(tau, (int, float)) or isinstance(tau, bool) or not 0.0 <= float(tau) <= 1.0:
-            raise EdgevrError(f"tau must be a number in [0, 1], got {tau!r}")
-        if not isinstance(max_new_tokens, int) or isinstance(max_new_tokens, bool) or max_new_tokens < 1:
-            raise EdgevrError(f"max_new_tokens must be a positive integer, got {max_new_tokens!r}")
-        n_bytes = len(prompt.encode("utf-8", "surrogatepass"))
+        req = Request(prompt, mode, tau, max_new_tokens)
+        if req.mode not in self.modes:
+            raise EdgevrError(f"unknown mode {mode!r} for the {self.backend} backend; use one of {', '.join(self.modes)}")
+        n_bytes = len(prompt.encode("utf-8"))
         if n_bytes > self.max_prompt_bytes:
             raise EdgevrError(f"the prompt is {n_bytes} bytes, more than this server's limit of "
                               f"{self.max_prompt_bytes} (--max-prompt-bytes)")
-        job = Job(to_image(image), prompt, mode, float(tau), max_new_tokens, on_text, timeout)
+        job = Job(to_image(image), req, on_text, timeout)
         job.prompt_tokens = self._count_prompt(job)  # tokenized and checked here: never on the engine's thread
         with self._cv:
             if self._closing:

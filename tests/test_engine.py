@@ -48,3 +48,19 @@ def test_the_artifact_fixes_what_it_was_exported_with():
                      (dict(reasoner="random:5"), "--reasoner"), (dict(pass2_layout="suffix"), "pass-2 layout")]:
         with pytest.raises(EdgevrError, match=flag):
             open_engine(EngineSpec(backend="onnx", artifact=art, **kw))
+
+
+@pytest.mark.parametrize("kw, needle", [
+    (dict(prompt="   "), "the prompt is empty"), (dict(prompt=5), "the prompt is empty"),
+    (dict(prompt="who \ud800?"), "lone surrogate"), (dict(mode="fast"), "unknown mode 'fast'"),
+    (dict(tau=float("nan")), "tau must be a number in [0, 1], got nan"), (dict(tau=True), "tau must be a number"),
+    (dict(tau=1.5), "got 1.5"), (dict(max_new_tokens=0), "max_new_tokens must be a positive integer, got 0"),
+    (dict(max_new_tokens=2.0), "got 2.0"),
+])
+def test_a_request_is_checked_once_when_it_is_made(kw, needle):
+    from edgevr.request import Request
+
+    with pytest.raises(EdgevrError) as e:
+        Request(**{"prompt": "Who waits?", **kw})
+    assert needle in str(e.value)
+    assert Request("Who waits?", tau=1).tau == 1.0 and isinstance(Request("Q", tau=1).tau, float)

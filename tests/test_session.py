@@ -199,3 +199,27 @@ def test_cache_on_equals_cache_off(name):
     finally:
         on.close()
         off.close()
+
+
+def test_the_text_side_is_safe_to_call_from_many_threads():
+    """A Session tokenizes in its callers' threads while its worker runs the loop: a special token must stay a
+    control token in the template and characters in the user's text whatever runs beside it."""
+    import threading
+
+    from conftest import tiny_backbone
+
+    bb = tiny_backbone("tiny-qwen2.5-vl")
+    tpl, user = bb.encode_text("<|im_start|>user"), bb.encode_user_text("<|im_start|>user")
+    assert tpl != user
+    wrong = []
+
+    def go(i):
+        for _ in range(300):
+            got = bb.encode_text("<|im_start|>user") if i % 2 else bb.encode_user_text("<|im_start|>user")
+            if got != (tpl if i % 2 else user):
+                wrong.append(got)
+
+    threads = [threading.Thread(target=go, args=(i,)) for i in range(8)]
+    [t.start() for t in threads]
+    [t.join() for t in threads]
+    assert wrong == []

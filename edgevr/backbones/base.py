@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import contextlib
 import contextvars
+import threading
 from dataclasses import dataclass
 
 import numpy as np
@@ -19,6 +20,12 @@ LORA_TARGETS = r".*language_model.*\.(q_proj|k_proj|v_proj|o_proj|gate_proj|up_p
 
 # The hint of the encoder call in progress, per thread/task: several threads can answer on one backbone.
 _HINT: contextvars.ContextVar = contextvars.ContextVar("edgevr_hint", default=None)
+
+
+# transformers' fast tokenizer flips state on its backend per call (split_special_tokens, truncation): one call at a
+# time, since a Session tokenizes in its callers' threads while its worker runs the loop (module-level: a backbone
+# stays deep-copyable)
+_TOKENIZER_LOCK = threading.RLock()
 
 
 @dataclass
@@ -111,21 +118,25 @@ class Backbone:
     # --- text ------------------------------------------------------------------------------------------------
     def chat_prompt(self, content: list[dict]) -> str:
         msgs = [{"role": "user", "content": content}]
-        return self.tokenizer.apply_chat_template(msgs, add_generation_prompt=True, tokenize=False)
+        with _TOKENIZER_LOCK:
+            return self.tokenizer.apply_chat_template(msgs, add_generation_prompt=True, tokenize=False)
 
     @property
     def max_positions(self) -> int | None:
         return getattr(self.text_config, "max_position_embeddings", None)
 
     def encode_text(self, text: str) -> list[int]:
-        return self.tokenizer(text, add_special_tokens=False)["input_ids"]
+        with _TOKENIZER_LOCK:
+            return self.tokenizer(text, add_special_tokens=False)["input_ids"]
 
     def encode_user_text(self, text: str) -> list[int]:
         """A user's text: special tokens written in it are tokenized as characters."""
-        return self.tokenizer(text, add_special_tokens=False, split_special_tokens=True)["input_ids"]
+        with _TOKENIZER_LOCK:
+            return self.tokenizer(text, add_special_tokens=False, split_special_tokens=True)["input_ids"]
 
     def decode(self, tokens: list[int]) -> str:
-        return self.tokenizer.decode(tokens, skip_special_tokens=True).strip()
+        with _TOKENIZER_LOCK:
+            return self.tokenizer.decode(tokens, skip_special_tokens=True).strip()
 
     # --- vision ------------------------------------------------------------------------------------------------
     @property

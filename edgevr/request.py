@@ -1,0 +1,36 @@
+"""One request to an engine, checked once when it is made: `run`, the Session behind serve and the dora node, and
+the server's protocol build one, and what runs it does not check it again. The image is checked by the one image
+gate (edgevr.datasets.check_size) where it is decoded. Torch-free."""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+from edgevr.errors import EdgevrError
+from edgevr.sequence import MODES
+
+
+@dataclass(frozen=True)
+class Request:
+    prompt: str
+    mode: str = "loop"
+    tau: float = 0.9  # adaptive: answer from pass 1 when its first token's probability is above tau
+    max_new_tokens: int = 32
+
+    def __post_init__(self):
+        if not isinstance(self.prompt, str) or not self.prompt.strip():
+            raise EdgevrError("the prompt is empty")
+        try:
+            self.prompt.encode("utf-8")
+        except UnicodeEncodeError:
+            raise EdgevrError("the prompt is not valid Unicode text (it holds a lone surrogate)") from None
+        if self.mode not in MODES:
+            raise EdgevrError(f"unknown mode {self.mode!r}; use one of {', '.join(MODES)}")
+        tau = self.tau
+        if not isinstance(tau, (int, float)) or isinstance(tau, bool) or not math.isfinite(tau) or not 0 <= tau <= 1:
+            raise EdgevrError(f"tau must be a number in [0, 1], got {tau!r}")
+        n = self.max_new_tokens
+        if not isinstance(n, int) or isinstance(n, bool) or n < 1:
+            raise EdgevrError(f"max_new_tokens must be a positive integer, got {n!r}")
+        object.__setattr__(self, "tau", float(tau))
