@@ -266,11 +266,13 @@ class Session:
         mode = "loop" if getattr(self.engine, "reasoner", None) is not None else "baseline"
         self.answer(img, "Describe the scene.", mode=mode, max_new_tokens=2)
 
-    def submit(self, image, prompt: str, mode: str = "loop", tau: float = 0.9, max_new_tokens: int = 32,
+    def submit(self, image, prompt: "str | Request", mode: str = "loop", tau: float = 0.9, max_new_tokens: int = 32,
                on_text: Callable[[str], None] | None = None, timeout: float | None = None) -> Job:
         """Queue one request and return at once; `job.future.result()` is its Answer. Raises QueueFull when
-        max_queue requests are already waiting, EdgevrError on bad arguments."""
-        req = Request(prompt, mode, tau, max_new_tokens)
+        max_queue requests are already waiting, EdgevrError on bad arguments. `prompt` may be a Request (already
+        checked: mode, tau and max_new_tokens come from it)."""
+        req = prompt if isinstance(prompt, Request) else Request(prompt, mode, tau, max_new_tokens)
+        prompt, mode = req.prompt, req.mode
         if req.mode not in self.modes:
             raise EdgevrError(f"unknown mode {mode!r} for the {self.backend} backend; use one of {', '.join(self.modes)}")
         n_bytes = len(prompt.encode("utf-8"))

@@ -239,7 +239,7 @@ def build_app(cfg: ServeConfig, session: Session | None = None, loader: Callable
                     pass
 
             job = await run_in_threadpool(  # tokenized and checked in the request's own thread, never the engine's
-                s.submit, image, req.prompt, req.mode, req.tau, req.max_new_tokens,
+                s.submit, image, req.request,
                 on_text=put if req.stream else None, timeout=cfg.request_timeout)
         except Exception as e:  # noqa: BLE001 - every failure is an OpenAI error object
             err = _api_error(e)

@@ -16,6 +16,7 @@ from pathlib import Path
 from urllib.parse import unquote, urlparse
 
 from edgevr.errors import EdgevrError
+from edgevr.request import Request
 
 DATA_URL = re.compile(r"^data:(?P<mime>[\w.+-]+/[\w.+-]+)?(?P<params>(;[^;,]*)*?);base64,(?P<data>.*)$", re.S)
 IMAGE_MIMES = ("image/png", "image/jpeg", "image/jpg")
@@ -54,10 +55,7 @@ class ChatRequest:
     model: str | None
     image_bytes: bytes
     image_source: str  # "data" or the local path
-    prompt: str
-    mode: str
-    tau: float
-    max_new_tokens: int
+    request: Request
     stream: bool
     include_usage: bool
 
@@ -224,12 +222,12 @@ def parse_chat(raw: bytes, limits: Limits) -> ChatRequest:
     mode = ext.get("mode", limits.default_mode)
     if mode not in limits.modes:
         raise bad(f"unknown mode {mode!r}; use one of {', '.join(limits.modes)}", "edgevr.mode", "invalid_mode")
-    tau = ext.get("tau", limits.default_tau)
-    if not isinstance(tau, (int, float)) or isinstance(tau, bool) or not 0.0 <= tau <= 1.0:
-        raise bad(f"edgevr.tau must be a number in [0, 1], got {tau!r}", "edgevr.tau")
+    try:  # the one Request, checked once here; the Session takes it as it is
+        req = Request(prompt, mode, ext.get("tau", limits.default_tau), max_tokens or limits.default_max_tokens)
+    except EdgevrError as e:  # the text, mode and max_tokens were checked above with their own params: tau is left
+        raise (bad(f"edgevr.{e}", "edgevr.tau") if str(e).startswith("tau") else bad(str(e), "messages")) from None
     data, source = _image_bytes(images[0], limits)
-    return ChatRequest(model, data, source, prompt, mode, float(tau), max_tokens or limits.default_max_tokens,
-                       bool(stream), bool(opts.get("include_usage", False)))
+    return ChatRequest(model, data, source, req, bool(stream), bool(opts.get("include_usage", False)))
 
 
 def check_image(data: bytes):
