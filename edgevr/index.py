@@ -5,6 +5,8 @@ runtime both use these; tests check them against transformers' own get_rope_inde
 
 from __future__ import annotations
 
+from dataclasses import dataclass, fields
+
 import numpy as np
 
 
@@ -131,3 +133,39 @@ def causal_mask(start: int, q_len: int, total: int, mask: np.ndarray | None = No
     if mask is None:
         return causal
     return (causal & mask.astype(bool)[:, None, None, :]) | (np.arange(total)[None, :] == q)[None, None]
+
+
+# --- a backbone's attention, as both runtimes apply it --------------------------------------------------------------
+@dataclass(frozen=True)
+class AttentionSpec:
+    """How a backbone's LLM places its tokens and whom they attend: each torch adapter makes one
+    (Backbone.attention_spec), the manifest's backbone section carries its fields, and the deploy runtime builds
+    its positions and masks from it (the torch runtime lets transformers build them, checked equal in tests)."""
+
+    mrope: bool = False  # Qwen2.5-VL's 3-axis positions over image grids (else 1-D positions)
+    bidirectional_images: bool = False  # an image's tokens see their whole image block (Gemma 3)
+    sliding_window: int | None = None  # the local layers' window, in positions (Gemma 3)
+    merge_size: int = 1  # patches per LLM token side (M-RoPE's grid step)
+
+    @classmethod
+    def from_section(cls, section: dict) -> "AttentionSpec":
+        return cls(**{f.name: section[f.name] for f in fields(cls)})
+
+    def section(self) -> dict:
+        return {f.name: getattr(self, f.name) for f in fields(self)}
+
+    def positions(self, ids: np.ndarray, mask: np.ndarray, image_token: int, grids: list) -> np.ndarray:
+        if self.mrope:
+            return mrope_positions(ids, mask, image_token, grids, self.merge_size)
+        return linear_positions(mask)
+
+    def prefill_masks(self, ids: np.ndarray, mask: np.ndarray, start: int, stop: int,
+                      image_token: int) -> tuple[np.ndarray, np.ndarray]:
+        """(full, sliding) bool masks of columns [start, stop) over keys [0, stop)."""
+        if self.bidirectional_images:
+            return gemma_masks(ids[:, :stop], mask[:, :stop], stop - start, image_token, self.sliding_window or stop)
+        m = mask[:, :stop]
+        return (causal_mask(start, stop - start, stop, None if m.all() else m),) * 2
+
+    def decode_masks(self, mask: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        return decode_masks(mask, self.sliding_window)

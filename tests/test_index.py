@@ -136,3 +136,22 @@ def test_mrope_positions_of_a_video_equal_get_rope_index(fps):
     t = got[0, 0][ids[0] == bb.image_token_id]
     interval = bb.config.vision_config.tokens_per_second * 2 / fps  # 4 or 2.67: truncated per temporal patch
     assert (np.unique(t[:vid.n_tokens]) - t.min()).tolist() == [int(j * interval) for j in range(3)]
+
+
+@pytest.mark.parametrize("name", ["tiny-qwen2.5-vl", "tiny-gemma3", "tiny-llava-ov-1.5"])
+def test_the_attention_spec_is_what_each_adapter_does(name):
+    """Each adapter's AttentionSpec (what the manifest carries and the deploy runtime applies) gives the adapter's
+    own positions, and the masks its torch attention is built from."""
+    from edgevr.driver import pad_left
+
+    bb = tiny_backbone(name)
+    spec = bb.attention_spec()
+    assert index.AttentionSpec.from_section(bb.attention_section()) == spec
+    imgs, plans = _plans(bb, [(120, 90), (90, 60)])
+    ids, mask = pad_left([p.pass2_ids for p in plans], bb.pad_id)
+    spans = [im for im in imgs for _ in range(2)]
+    assert np.array_equal(spec.positions(ids, mask, bb.image_token_id, [getattr(im, "grid", None) for im in spans]),
+                          bb.positions(ids, mask, spans))
+    full, sliding = spec.prefill_masks(ids, mask, 0, ids.shape[1], bb.image_token_id)
+    assert full.shape == (2, 1, ids.shape[1], ids.shape[1]) and (sliding <= full).all()
+    assert spec.bidirectional_images == (bb.kind == "gemma3") and (spec.sliding_window is not None) == spec.bidirectional_images

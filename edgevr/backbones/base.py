@@ -257,10 +257,13 @@ class Backbone:
         """The manifest's `preprocess` section: what edgevr.deploy.preprocess.build_processor rebuilds."""
         raise NotImplementedError
 
+    def attention_spec(self) -> index.AttentionSpec:
+        """How this LLM places and masks its tokens: what the deploy runtime builds positions and masks from."""
+        return index.AttentionSpec(mrope=self.mrope, bidirectional_images=self.bidirectional_images,
+                                   merge_size=int(getattr(self.config.vision_config, "spatial_merge_size", 1)))
+
     def attention_section(self) -> dict:
-        """What the deploy runtime needs to build positions and masks."""
-        return dict(mrope=self.mrope, bidirectional_images=self.bidirectional_images, sliding_window=None,
-                    merge_size=int(getattr(self.config.vision_config, "spatial_merge_size", 1)))
+        return self.attention_spec().section()
 
     def _common_preprocess(self) -> dict:
         ip = self.image_processor

@@ -4,6 +4,7 @@ layers use a sliding window."""
 
 from __future__ import annotations
 
+import dataclasses
 import math
 
 import torch
@@ -136,8 +137,8 @@ class Gemma3Backbone(Backbone):
         return dict(kind="gemma", size=int(ip.size["height"]), patches_side=self.patches_side,
                     tokens_side=self.tokens_side, **self._common_preprocess())
 
-    def attention_section(self):
-        return {**super().attention_section(), "sliding_window": self.window}
+    def attention_spec(self):
+        return dataclasses.replace(super().attention_spec(), sliding_window=self.window)
 
 
 def _as_mask(m, attn_impl: str, dtype) -> torch.Tensor:

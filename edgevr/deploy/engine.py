@@ -4,6 +4,7 @@ artifact's vision and decoder graphs, the token-embedding table and the fused re
 from __future__ import annotations
 
 import contextlib
+from dataclasses import fields
 from pathlib import Path
 
 import numpy as np
@@ -19,7 +20,7 @@ from edgevr.framecache import FrameCache
 from edgevr.result import Result
 from edgevr.sequence import Video
 
-ATTENTION_KEYS = ("mrope", "bidirectional_images", "sliding_window", "merge_size")
+ATTENTION_KEYS = tuple(f.name for f in fields(index.AttentionSpec))
 
 
 def providers_for(device: str) -> list[str]:
@@ -92,6 +93,7 @@ class OnnxBackend:
         if missing:
             raise EdgevrError(f"artifact {self.root}: the manifest's backbone section lacks {', '.join(missing)} "
                               f"(exported by an older edgevr); re-export it")
+        self.attn = index.AttentionSpec.from_section(self.bb)
         self.providers = providers_for(device)
         self.vision = Graph(self.root / files["vision"], self.providers, threads)
         self.decoder = Graph(self.root / files["decoder"], self.providers, threads)
@@ -149,10 +151,7 @@ class OnnxBackend:
         return self.proc(image)
 
     def positions(self, ids, mask, images):
-        if self.bb["mrope"]:
-            return index.mrope_positions(ids, mask, self.image_token_id, [px.grid for px in images],
-                                         self.bb["merge_size"])
-        return index.linear_positions(mask)
+        return self.attn.positions(ids, mask, self.image_token_id, [getattr(px, "grid", None) for px in images])
 
     def encode(self, images):
         return [self.encode_one(px) for px in images]
@@ -193,7 +192,7 @@ class OnnxBackend:
         return [int(np.argmax(logits[0]))], [softmax_max(logits[0])]
 
     def step(self, seq, tokens, cache):
-        masks = index.decode_masks(seq.mask, self.bb["sliding_window"])
+        masks = self.attn.decode_masks(seq.mask)
         logits, _, cache = self._run(self.embed(np.asarray(tokens), None), seq.positions[..., -1:], cache, masks)
         return logits, cache
 
@@ -202,11 +201,7 @@ class OnnxBackend:
 
     # --- graphs -------------------------------------------------------------------------------------------------
     def _masks(self, seq, start: int, stop: int):
-        if self.bb["bidirectional_images"]:
-            return index.gemma_masks(seq.ids[:, :stop], seq.mask[:, :stop], stop - start, self.image_token_id,
-                                     self.bb["sliding_window"] or stop)
-        m = seq.mask[:, :stop]
-        return (index.causal_mask(start, stop - start, stop, None if m.all() else m),) * 2
+        return self.attn.prefill_masks(seq.ids, seq.mask, start, stop, self.image_token_id)
 
     def _run(self, x, pos, cache, masks):
         full, sliding = masks
