@@ -22,6 +22,19 @@ def tiny_backbone(name: str):
     return load_backbone(name)
 
 
+def lora_backbone(name: str, scale: float = 0.2):
+    """A fresh tiny backbone with a LoRA adapter whose B matrices are random (a zero B would change nothing)."""
+    import torch
+
+    bb = tiny_backbone(name)
+    bb.add_lora()
+    with torch.no_grad():
+        for n, p in bb.model.named_parameters():
+            if "lora_B" in n:
+                p.normal_(0, scale)
+    return bb
+
+
 @pytest.fixture(params=TINY)
 def tiny_name(request):
     return request.param

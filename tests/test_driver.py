@@ -4,8 +4,7 @@ and generation stops when asked — on the torch backend and (one backbone) the 
 import threading
 
 import pytest
-import torch
-from conftest import TINY, random_image, tiny_backbone
+from conftest import TINY, lora_backbone, random_image, tiny_backbone
 
 from edgevr.framecache import FrameCache, image_digest
 from edgevr.reasoner import resolve_reasoner
@@ -97,12 +96,7 @@ def test_batch_streams_each_sample_under_its_index():
 
 
 def test_lora_engine_with_frame_cache_still_equals_naive():
-    bb = tiny_backbone("tiny-qwen2.5-vl")
-    bb.add_lora()
-    with torch.no_grad():
-        for n, p in bb.model.named_parameters():
-            if "lora_B" in n:
-                p.normal_(0, 0.2)
+    bb = lora_backbone("tiny-qwen2.5-vl")
     eng = Engine(bb, resolve_reasoner("random:4", bb), keep_logits=True, frame_cache=FrameCache.from_mb(64))
     img = random_image(8)
     for q in QUESTIONS[:2]:

@@ -7,7 +7,7 @@ import json
 import numpy as np
 import pytest
 import torch
-from conftest import TINY, random_image, tiny_backbone
+from conftest import TINY, lora_backbone, random_image, tiny_backbone
 
 from edgevr.reasoner import resolve_reasoner
 from edgevr.runtime import Engine
@@ -79,12 +79,7 @@ def test_batch_of_two_image_prompts_equals_one_by_one(name):
 
 
 def test_lora_with_two_images_equals_naive():
-    bb = tiny_backbone("tiny-gemma3")
-    bb.add_lora()
-    with torch.no_grad():
-        for n, p in bb.model.named_parameters():
-            if "lora_B" in n:
-                p.normal_(0, 0.2)
+    bb = lora_backbone("tiny-gemma3")
     eng = Engine(bb, resolve_reasoner("random:4", bb), keep_logits=True)
     imgs = _frames(2, seed=3)
     _close(eng.answer(imgs, PROMPT, "loop", max_new_tokens=4), eng.answer(imgs, PROMPT, "naive", max_new_tokens=4))
