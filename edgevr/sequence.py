@@ -12,9 +12,10 @@ pass 2, by the pass-2 layout:
          prefix at the first re-encoding.
   suffix: pass 1 + [k more image spans] + ANSWER_CUE, token for token: the second images come after the
          assistant cue, and all of pass 1 is the shared prefix (kept for comparison).
-Plan.reuse is the shared prefix's length (the longest common prefix of the two token lists): the fast loop keeps
-pass 1's cache, masks pass 1's columns from `reuse` on out of pass 2 (they are pass 1's own question/cue) and
-prefills pass2_ids[reuse:] on top. The k new spans hold the re-encoded images, in order (or, for
+Plan.reuse is the shared prefix's length (the longest common prefix of the two token lists): the fast loop's pass 1
+stops there in loop mode (adaptive runs it to its cue, then drops those columns), and pass2_ids[reuse:] is
+prefilled on top of that cache; in a batch, a row whose prefix ends before the widest one masks its pass-1 columns
+past its own (edgevr.driver.layout). The k new spans hold the re-encoded images, in order (or, for
 `duplicate_image`, the k originals again). `no_original` is the one layout that shares nothing: pass 2 is pass
 1's tokens with the k re-encoded images in its k image spans (in both layouts).
 Each image i is re-encoded with the hint from z_i, the LLM's last-layer states at pass 1's span i.
