@@ -19,7 +19,7 @@ from edgevr.errors import EdgevrError
 # imported (train/export pull in torch; `edgevr run --backend onnx` and `--help` should not wait for it).
 COMMANDS = {"bench": "edgevr.bench", "train": "edgevr.train.cli", "sweep": "edgevr.train.cli",
             "merge": "edgevr.train.cli", "eval": "edgevr.eval.cli", "ablate": "edgevr.ablate",
-            "report": "edgevr.report", "export": "edgevr.export", "data": "edgevr.synth", "serve": "edgevr.serve",
+            "report": "edgevr.report", "export": "edgevr.export.cli", "data": "edgevr.synth", "serve": "edgevr.serve",
             "dora-node": "edgevr.dora_node"}
 
 

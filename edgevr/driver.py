@@ -18,7 +18,7 @@ import numpy as np
 
 from edgevr import index
 from edgevr.errors import EdgevrError
-from edgevr.framecache import FrameCache, image_digest, sizeof
+from edgevr.framecache import FrameCache, FrameEntry, PrefixEntry, image_digest
 from edgevr.result import Result, Stopwatch
 from edgevr.sequence import (MODES, ORIGINAL, REENCODED, Plan, build_plan, check_context, check_layout,  # noqa: F401
                              frames)
@@ -64,17 +64,37 @@ class Backend(Protocol):
     def host(self, logits) -> tuple[list[int], list[float]]: ...  # per row: argmax and max probability
     def step(self, seq: Seq, tokens: list[int], cache) -> tuple: ...  # one new column -> (logits, cache)
     def row_logits(self, logits, b: int) -> Any: ...
+    def nbytes(self, x) -> int: ...  # bytes held by what this backend handed out (images, embeddings, caches, lists)
 
 
-@dataclass
-class PrefixEntry:
-    """The frame cache's question-independent pass-1 work on one frame (image_first, one sample, no LoRA): z per
-    image, pass 1's cache up to the end of the last image span (forked for each use), and the re-encoded images,
-    made on their first use. Keyed by ("prefix", image digests, the prefix's token ids)."""
+class Held:
+    """The frame-cache entries one request uses: each checked out once (pinned), committed once with the
+    backend's byte count when the request succeeds, released when it fails."""
 
-    z: list
-    cache: Any
-    reencoded: list | None = None
+    def __init__(self, cache: FrameCache | None, size: Callable[[Any], int]):
+        self.cache, self.size, self.entries = cache, size, {}
+
+    def get(self, key, make=lambda: None) -> tuple[Any, bool]:
+        """(entry, hit); make() builds the entry of a miss (None: the request fills it in with put)."""
+        if key not in self.entries:
+            self.entries[key] = self.cache.checkout(key, make)
+        return self.entries[key]
+
+    def put(self, key, entry) -> None:
+        self.entries[key] = (entry, self.entries[key][1])
+
+    def commit(self) -> None:
+        for key, (entry, _) in self.entries.items():
+            if entry is None:
+                self.cache.release(key)
+            else:
+                self.cache.commit(key, entry, entry.nbytes(self.size))
+        self.entries = {}
+
+    def release(self) -> None:
+        for key in self.entries:
+            self.cache.release(key)
+        self.entries = {}
 
 
 @dataclass
@@ -150,10 +170,22 @@ class Driver:
             raise EdgevrError("a prompt needs at least one image")
         if call.mode == "adaptive" and len(frames) > 1:  # each sample takes its own branch
             return [self.answer_batch([f], [p], call)[0] for f, p in zip(frames, prompts)]
+        held = Held(self.frame_cache, self.be.nbytes) if self.frame_cache is not None else None
+        try:
+            out = self._answer(frames, prompts, call, held)
+        except BaseException:
+            if held is not None:
+                held.release()
+            raise
+        if held is not None:
+            held.commit()
+        return out
+
+    def _answer(self, frames, prompts, call: Call, held: Held | None) -> list[Result]:
         sw = Stopwatch(self.be.sync)
         with sw("preprocess"):
-            digests = [[image_digest(im) for im in f] for f in frames] if self.frame_cache is not None else None
-            imgs = [[self._preprocess(im, digests and digests[b][i]) for i, im in enumerate(f)]
+            digests = [[image_digest(im) for im in f] for f in frames] if held is not None else None
+            imgs = [[self._preprocess(im, held, digests and digests[b][i]) for i, im in enumerate(f)]
                     for b, f in enumerate(frames)]
             plans = [self.plan(im, p, baseline=call.mode == "baseline") for im, p in zip(imgs, prompts)]
         if len({tuple(p.pass2_images) for p in plans}) > 1 or len({len(f) for f in frames}) > 1:
@@ -163,30 +195,33 @@ class Driver:
             check_context(p, n_new, self.be.text.max_positions, pass2=call.mode != "baseline")
         if call.mode != "baseline" and plans[0].needs_reasoner and not self.be.has_reasoner():
             raise EdgevrError("this mode needs a reasoner: pass --reasoner DIR or random:SEED")
-        return self._run(imgs, plans, digests, call, sw)
+        return self._run(imgs, plans, digests, held, call, sw)
 
     # --- stages ------------------------------------------------------------------------------------------------
-    def _preprocess(self, image, digest):
-        if digest is None:
+    def _preprocess(self, image, held: Held | None, digest):
+        if held is None:
             return self.be.preprocess(image)
-        return self.frame_cache.get_or_make(("pixels", digest), lambda: self.be.preprocess(image))
+        entry, _ = held.get(("frame", digest), FrameEntry)
+        if entry.pixels is None:
+            entry.pixels = self.be.preprocess(image)
+        return entry.pixels
 
-    def _encode(self, imgs: list[list], digests) -> tuple[list[list], bool]:
+    def _encode(self, imgs: list[list], digests, held: Held | None) -> tuple[list[list], bool]:
         """The originals, encoded once, in one encoder call (per frame, with the frame cache)."""
         flat = [im for row in imgs for im in row]
-        keys = None if digests is None else [("vision", d) for row in digests for d in row]
-        got = [None] * len(flat) if keys is None else [self.frame_cache.get(k) for k in keys]
+        entries = None if held is None else [held.get(("frame", d))[0] for row in digests for d in row]
+        got = [None] * len(flat) if entries is None else [e.vision for e in entries]
         todo = [j for j, g in enumerate(got) if g is None]
         if todo:
             for j, h in zip(todo, self.be.encode([flat[j] for j in todo])):
                 got[j] = h
-                if keys is not None:
-                    self.frame_cache.put(keys[j], h)
+                if entries is not None:
+                    entries[j].vision = h
         out, j = [], 0
         for row in imgs:
             out.append(got[j:j + len(row)])
             j += len(row)
-        return out, keys is not None and not todo
+        return out, entries is not None and not todo
 
     def _prefix_key(self, plans, digests, seq: Seq):
         """The question-independent prefix of pass 1: in image_first order, everything up to the end of the last
@@ -197,21 +232,21 @@ class Driver:
         k = index.span_end(seq.ids[0, :seq.L1], self.be.image_token_id, len(digests[0]) - 1)
         return ("prefix", tuple(digests[0]), tuple(int(t) for t in seq.ids[0, :k])), k
 
-    def _run(self, imgs, plans, digests, call: Call, sw: Stopwatch) -> list[Result]:
+    def _run(self, imgs, plans, digests, held: Held | None, call: Call, sw: Stopwatch) -> list[Result]:
         be, B = self.be, len(plans)
         pass2_possible = call.mode != "baseline" and plans[0].pass2_ids is not None
         with sw("layout"):
             seq, seq2 = layout(be, imgs, plans, pass2_possible)
         with sw("vision"):
-            h_v, hit = self._encode(imgs, digests)
+            h_v, hit = self._encode(imgs, digests, held)
         key, k = self._prefix_key(plans, digests, seq)
-        entry = self.frame_cache.get(key) if key is not None else None
+        entry = held.get(key)[0] if key is not None else None
         hit = hit or entry is not None
         need_z = pass2_possible and plans[0].needs_reasoner
         # pass 2 continues pass 1's cache at its shared prefix: pass 1 stops there, and computes its own question /
         # answer cue after it only where its logits are needed (adaptive's decision)
         shared = seq2.L1 if pass2_possible and plans[0].prefix_reuse else seq.L1
-        logits, cache, z, entry = self._pass1(seq, h_v, need_z, key, k, entry, sw, shared)
+        logits, cache, z, entry = self._pass1(seq, h_v, need_z, key, k, entry, held, sw, shared)
         run_pass2 = pass2_possible and call.mode in ("loop", "adaptive")
         if call.mode == "adaptive":
             if shared < seq.L1:
@@ -226,7 +261,7 @@ class Driver:
             if run_pass2:
                 with sw("reasoner+reencode"):
                     second = be.cat([e for b in range(B) for e in
-                                     self._second(imgs[b], h_v[b], z[b] if z else None, plans[b], entry, key)])
+                                     self._second(imgs[b], h_v[b], z[b] if z else None, plans[b], entry)])
                 with sw("pass2"):
                     seq = seq2
                     if plans[0].prefix_reuse:
@@ -240,7 +275,7 @@ class Driver:
                        logits=[be.row_logits(x, b) for x in kept[:len(tokens[b])]] if call.keep_logits else None)
                 for b in range(B)]
 
-    def _pass1(self, seq: Seq, h_v: list[list], need_z: bool, key, k: int, entry, sw: Stopwatch, stop: int):
+    def _pass1(self, seq: Seq, h_v: list[list], need_z: bool, key, k: int, entry, held, sw: Stopwatch, stop: int):
         """Pass-1 prefill of columns [0, stop) -> (last logits or None, the plain model's cache, z[b][i] per sample
         and image or None, frame-cache entry)."""
         be, B = self.be, seq.ids.shape[0]
@@ -263,7 +298,7 @@ class Driver:
                 if entry is None:
                     hidden_k, _, cache = be.prefill(seq, 0, k, h_all, be.new_cache())
                     entry = PrefixEntry(self._z(hidden_k, seq, 0, 0, n_img), be.fork(cache))
-                    self.frame_cache.put(key, entry)
+                    held.put(key, entry)
                 else:
                     cache = be.fork(entry.cache)
                 if stop > k:
@@ -277,7 +312,7 @@ class Driver:
         return [self.be.rows(hidden, b, index.span_rows(ids, self.be.image_token_id, i) - start)
                 for i in range(n_img)]
 
-    def _second(self, imgs, h_v, z, plan: Plan, entry, key) -> list:
+    def _second(self, imgs, h_v, z, plan: Plan, entry) -> list:
         """What fills pass 2's k new image spans (no_original: its only k): the originals again, or each image
         re-encoded with the hint from its own z_i."""
         kinds = plan.pass2_images[-len(imgs):]
@@ -287,7 +322,6 @@ class Driver:
         if entry is not None:
             if entry.reencoded is None:
                 entry.reencoded = [self.be.reencode(im, zi) for im, zi in zip(imgs, z)]
-                self.frame_cache.add_bytes(key, sizeof(entry.reencoded))
             return entry.reencoded
         return [self.be.reencode(im, zi) for im, zi in zip(imgs, z)]
 

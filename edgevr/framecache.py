@@ -1,12 +1,17 @@
 """An exact frame cache: what a frame costs that does not depend on the question, kept for the next question
-about the same frame. Keyed by the decoded image's content hash (and, for pass 1's prefix, its token ids), a
-bounded LRU in bytes; max_bytes 0 disables it. Thread-safe. Torch-free."""
+about the same frame. Two kinds of entries: a FrameEntry per image (its preprocessed pixels and vision
+embeddings, keyed by the decoded image's content hash) and a PrefixEntry per pass-1 prefix (keyed by the images'
+hashes and the prefix's token ids). A bounded LRU in bytes (each entry sized by the backend that made it);
+max_bytes 0 disables it. A request checks an entry out (pinned: never evicted while in use), fills what it lacks,
+and commits it once with its size. Thread-safe. Torch-free."""
 
 from __future__ import annotations
 
 import hashlib
 import threading
-from collections import OrderedDict
+from collections import Counter, OrderedDict
+from dataclasses import dataclass
+from typing import Any
 
 
 def image_digest(image) -> str:
@@ -22,23 +27,29 @@ def image_digest(image) -> str:
     return h.hexdigest()
 
 
-def sizeof(obj, _seen=None) -> int:
-    """Bytes held by arrays/tensors inside obj (numpy arrays and torch tensors both have .nbytes), walking
-    dicts, sequences and plain objects such as transformers' cache layers."""
-    seen = set() if _seen is None else _seen
-    if id(obj) in seen or obj is None or isinstance(obj, (str, bytes, int, float, bool)):
-        return 0
-    seen.add(id(obj))
-    n = getattr(obj, "nbytes", None)
-    if isinstance(n, int):
-        return n
-    if isinstance(obj, dict):
-        return sum(sizeof(v, seen) for v in obj.values())
-    if isinstance(obj, (list, tuple)):
-        return sum(sizeof(v, seen) for v in obj)
-    if hasattr(obj, "__dict__"):
-        return sum(sizeof(v, seen) for v in vars(obj).values())
-    return 0
+@dataclass
+class FrameEntry:
+    """One image's question-independent work: its preprocessed input and its vision embeddings."""
+
+    pixels: Any = None
+    vision: Any = None
+
+    def nbytes(self, size) -> int:
+        return size(self.pixels) + size(self.vision)
+
+
+@dataclass
+class PrefixEntry:
+    """Pass 1's question-independent prefix on one sample's frames (image_first, one sample, no LoRA): z per
+    image, pass 1's cache up to the end of the last image span (forked for each use), and the re-encoded images,
+    made on their first use."""
+
+    z: list
+    cache: Any
+    reencoded: list | None = None
+
+    def nbytes(self, size) -> int:
+        return size(self.z) + size(self.cache) + size(self.reencoded)
 
 
 class FrameCache:
@@ -47,6 +58,7 @@ class FrameCache:
             raise ValueError("max_bytes must be >= 0")
         self.max_bytes = int(max_bytes)
         self._items: OrderedDict = OrderedDict()  # key -> [value, nbytes]
+        self._pins: Counter = Counter()  # key -> requests holding it
         self._lock = threading.Lock()
         self.hits = self.misses = self.evictions = self.bytes = 0
 
@@ -57,48 +69,50 @@ class FrameCache:
     def __len__(self) -> int:
         return len(self._items)
 
-    def get(self, key):
+    def checkout(self, key, make):
+        """(entry, hit): the entry under key, or make() on a miss; pinned until commit(key, ...) or release(key)."""
         with self._lock:
             item = self._items.get(key)
             if item is None:
                 self.misses += 1
-                return None
-            self._items.move_to_end(key)
-            self.hits += 1
-            return item[0]
+            else:
+                self._items.move_to_end(key)
+                self.hits += 1
+            self._pins[key] += 1
+        return (make(), False) if item is None else (item[0], True)
 
-    def put(self, key, value, nbytes: int | None = None) -> None:
-        n = sizeof(value) if nbytes is None else int(nbytes)
+    def commit(self, key, entry, nbytes: int) -> None:
+        """Stores entry under key at its current size and unpins it; an entry larger than the cache is dropped."""
         with self._lock:
+            self._unpin(key)
             if key in self._items:
                 self.bytes -= self._items.pop(key)[1]
-            if n > self.max_bytes:
-                return
-            self._items[key] = [value, n]
-            self.bytes += n
+            if nbytes <= self.max_bytes:
+                self._items[key] = [entry, int(nbytes)]
+                self.bytes += int(nbytes)
             self._evict()
 
-    def add_bytes(self, key, n: int) -> None:
-        """An entry grew (e.g. a lazily computed part was added to it)."""
+    def release(self, key) -> None:
+        """Unpins without storing (the request failed: what it made is not kept)."""
         with self._lock:
-            if key in self._items:
-                self._items[key][1] += n
-                self.bytes += n
-                self._evict()
+            self._unpin(key)
+            self._evict()
 
-    def get_or_make(self, key, make):
-        value = self.get(key)
-        if value is None:
-            value = make()
-            self.put(key, value)
-        return value
+    def _unpin(self, key) -> None:
+        self._pins[key] -= 1
+        if self._pins[key] <= 0:
+            del self._pins[key]
 
     def _evict(self) -> None:
-        while self.bytes > self.max_bytes and self._items:
-            _, (_, n) = self._items.popitem(last=False)
-            self.bytes -= n
-            self.evictions += 1
+        """Least recently used first, skipping pinned entries (the cache may exceed max_bytes only by those)."""
+        for key in list(self._items):
+            if self.bytes <= self.max_bytes:
+                return
+            if key not in self._pins:
+                self.bytes -= self._items.pop(key)[1]
+                self.evictions += 1
 
     def stats(self) -> dict:
-        return dict(hits=self.hits, misses=self.misses, evictions=self.evictions, bytes=self.bytes,
-                    entries=len(self._items), max_bytes=self.max_bytes)
+        with self._lock:
+            return dict(hits=self.hits, misses=self.misses, evictions=self.evictions, bytes=self.bytes,
+                        entries=len(self._items), pinned=len(self._pins), max_bytes=self.max_bytes)

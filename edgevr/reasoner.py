@@ -177,7 +177,7 @@ def load_reasoner(path: str | Path) -> VisualReasoner:
     (names, shapes, finiteness) before anything is allocated. Every problem is a one-line EdgevrError."""
     from safetensors import safe_open
 
-    from edgevr.presets import nonfinite_tensor
+    from edgevr.checks import nonfinite_tensor
 
     d = Path(path)
     meta, weights = d / "reasoner.json", d / "reasoner.safetensors"
@@ -230,7 +230,7 @@ def resolve_reasoner(spec: str | None, bb, no_mlp: bool | None = None,
                      order: str | None = None) -> VisualReasoner | None:
     """'auto' (random:0 for a preset, an error for a checkpoint), 'random:SEED', 'init' (untrained), a directory,
     or None. A directory's lora/ adapter, if any, is checked
-    (presets.check_adapter_dir) and loaded into bb (bb.add_lora), so the engine runs pass 1 with it and pass 2
+    (edgevr.checks.check_adapter_dir) and loaded into bb (bb.add_lora), so the engine runs pass 1 with it and pass 2
     without.
     no_mlp: whether the no_mlp ablation is on (None: don't check). A directory's reasoner must agree: one
     trained without the MLP is refused without the ablation, and one with an MLP under it.
@@ -282,7 +282,7 @@ def resolve_reasoner(spec: str | None, bb, no_mlp: bool | None = None,
                               f"pass --order {r.cfg.order} or a reasoner trained for {order}")
         lora = Path(spec) / "lora"  # a stage-2 run's LoRA adapter (pass 1 only) travels with its reasoner
         if lora.exists() and bb.peft_model is None:
-            from edgevr.presets import check_adapter_dir
+            from edgevr.checks import check_adapter_dir
 
             check_adapter_dir(lora)
             bb.add_lora(path=str(lora))

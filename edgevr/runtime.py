@@ -10,6 +10,7 @@ import torch
 from transformers import DynamicCache
 from transformers.cache_utils import Cache, DynamicLayer
 
+from edgevr.backbones.base import ImageInput
 from edgevr.driver import Call, Driver
 from edgevr.errors import EdgevrError
 from edgevr.framecache import FrameCache
@@ -159,6 +160,20 @@ class TorchBackend:
 
     def row_logits(self, logits, b):
         return logits[b]
+
+    def nbytes(self, x) -> int:
+        """Bytes held by tensors, preprocessed images, KV caches (their allocated buffers) or lists of them."""
+        if x is None:
+            return 0
+        if isinstance(x, (list, tuple)):
+            return sum(self.nbytes(v) for v in x)
+        if isinstance(x, torch.Tensor):
+            return x.nbytes
+        if isinstance(x, ImageInput):
+            return sum(t.nbytes for t in x.tensors.values() if isinstance(t, torch.Tensor))
+        if isinstance(x, KVCache):
+            return sum(self.nbytes([layer._k, layer._v]) for layer in x.layers)
+        raise TypeError(f"TorchBackend.nbytes: not one of this backend's values: {type(x).__name__}")
 
 
 class Engine:

@@ -103,7 +103,7 @@ def test_incomplete_checkpoint_dir(capsys, tmp_path, frame):
 
 
 def test_real_checkpoint_dir_round_trip(capsys, tmp_path, frame):
-    from edgevr.presets import load_preset
+    from edgevr.backbones.load import load_preset
 
     model, tok, _, _ = load_preset("tiny-qwen2.5-vl")
     model.save_pretrained(tmp_path / "ck")

@@ -6,6 +6,7 @@ import threading
 import pytest
 from conftest import TINY, lora_backbone, random_image, tiny_backbone
 
+from edgevr.errors import EdgevrError
 from edgevr.framecache import FrameCache, image_digest
 from edgevr.reasoner import resolve_reasoner
 from edgevr.runtime import Engine
@@ -67,6 +68,40 @@ def test_frame_cache_is_bounded_and_evicts_least_recently_used():
     st = small.frame_cache.stats()
     assert st["bytes"] <= st["max_bytes"] and st["evictions"] > 0
     assert small.answer(random_image(2), QUESTIONS[1], max_new_tokens=2).cache_hit  # the newest frame stayed
+
+
+def test_cache_entries_are_sized_by_the_backend_and_never_left_pinned():
+    eng = _engine("tiny-qwen2.5-vl", cache_mb=64)
+    eng.answer(random_image(0), QUESTIONS[0], max_new_tokens=2)
+    cache, be = eng.frame_cache, eng.driver.be
+    kinds = sorted(type(v).__name__ for v, _ in cache._items.values())
+    assert kinds == ["FrameEntry", "PrefixEntry"]
+    assert cache.bytes == sum(v.nbytes(be.nbytes) for v, _ in cache._items.values()) > 0
+    prefix = next(v for v, _ in cache._items.values() if type(v).__name__ == "PrefixEntry")
+    assert prefix.reencoded is not None  # the re-encoding made on first use is counted in its commit
+    assert cache.stats()["pinned"] == 0
+    with pytest.raises(EdgevrError, match="context"):  # a request refused after preprocessing keeps nothing
+        eng.answer(random_image(5), QUESTIONS[0] * 400, max_new_tokens=2)
+    assert cache.stats()["pinned"] == 0 and len(cache) == 2
+
+
+def test_an_entry_in_use_is_not_evicted():
+    cache = FrameCache(100)
+    entry, hit = cache.checkout("a", dict)
+    assert not hit
+    cache.commit("a", entry, 60)
+    held, hit = cache.checkout("a", dict)  # a request holds "a" ...
+    assert hit and held is entry
+    b, _ = cache.checkout("b", dict)
+    cache.commit("b", b, 60)  # ... so the over-full cache evicts the newer, unpinned "b", not "a"
+    assert list(cache._items) == ["a"] and cache.bytes == 60 and cache.evictions == 1
+    cache.commit("a", held, 60)  # released
+    c, _ = cache.checkout("c", dict)
+    cache.commit("c", c, 60)  # now "a" is the least recently used unpinned entry
+    assert list(cache._items) == ["c"] and cache.evictions == 2
+    cache.checkout("d", dict)
+    cache.release("d")  # a failed request's miss is not stored
+    assert list(cache._items) == ["c"] and cache.stats()["pinned"] == 0
 
 
 def test_image_digest_is_content_not_identity():

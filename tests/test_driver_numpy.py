@@ -112,6 +112,13 @@ class NumpyBackend:
     def row_logits(self, logits, b):
         return logits[b]
 
+    def nbytes(self, x):
+        if isinstance(x, (list, tuple)):
+            return sum(self.nbytes(v) for v in x)
+        if isinstance(x, dict):
+            return sum(self.nbytes(v) for v in x.values())
+        return getattr(x, "nbytes", 0) + getattr(getattr(x, "px", None), "nbytes", 0)
+
 
 def reference(be, image, prompt, order, layout, ablation, n_new, mode="loop"):
     """The contract read literally: whole passes from scratch, no reuse of any kind."""

@@ -187,7 +187,7 @@ def test_large_graphs_use_one_external_data_file(tmp_path, monkeypatch):
 def test_a_models_own_gate_runs_its_scene_fixtures_and_floor(tmp_path, capsys):
     """gate.json beside a model's weights: the gate runs its synthetic-scene MCQ fixtures and its token-agreement
     floor; an artifact below the floor is refused (exit 2, report kept)."""
-    from edgevr.presets import load_preset
+    from edgevr.backbones.load import load_preset
 
     model, tok, ip, _ = load_preset("tiny-qwen2.5-vl")
     ck = tmp_path / "ck"

@@ -160,7 +160,7 @@ def test_lora_is_on_in_pass1_and_off_in_pass2():
 
 def test_reasoner_is_under_1_7_percent_of_the_7b_backbone():
     from edgevr.backbones import ADAPTERS
-    from edgevr.presets import shape_only_model
+    from edgevr.backbones.load import shape_only_model
 
     model, kind = shape_only_model("qwen2.5-vl-7b")
     backbone = sum(p.numel() for p in model.parameters())

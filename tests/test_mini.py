@@ -142,10 +142,11 @@ def test_tokenizer_is_deterministic(tmp_path):
 
 def test_missing_shipped_model_is_one_line(monkeypatch, tmp_path):
     from edgevr import presets
+    from edgevr.backbones.load import load_checkpoint
 
     monkeypatch.setattr(presets, "MODELS_DIR", tmp_path)
     with pytest.raises(EdgevrError, match="not part of this install"):
-        presets.load_checkpoint("mini-social")
+        load_checkpoint("mini-social")
 
 
 def test_vision_targets_name_who_covers_each_image_token():

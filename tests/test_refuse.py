@@ -237,7 +237,7 @@ def test_seal_refuses_a_bad_manifest_and_writes_nothing(art):
 # --- checkpoint directories ----------------------------------------------------------------------------------------
 @pytest.fixture(scope="module")
 def checkpoint(tmp_path_factory):
-    from edgevr.presets import load_preset
+    from edgevr.backbones.load import load_preset
 
     model, tok, ip, _ = load_preset("tiny-qwen2.5-vl")
     d = tmp_path_factory.mktemp("ck") / "ck"
@@ -489,7 +489,7 @@ def test_a_bad_reasoner_dir_is_refused(capsys, tmp_path, reasoner_dir, frame, br
 
 @pytest.mark.parametrize("row", ADAPTER_ROWS, ids=[r[0] for r in ADAPTER_ROWS])
 def test_a_bad_adapter_leaves_the_backbone_unchanged(tmp_path, reasoner_dir, row):
-    from edgevr.presets import check_adapter_dir
+    from edgevr.checks import check_adapter_dir
     from edgevr.reasoner import resolve_reasoner
 
     d = tmp_path / "x" / "r"
@@ -507,7 +507,7 @@ def test_a_bad_adapter_leaves_the_backbone_unchanged(tmp_path, reasoner_dir, row
 
 
 def test_a_good_adapter_loads(tmp_path, reasoner_dir):
-    from edgevr.presets import check_adapter_dir
+    from edgevr.checks import check_adapter_dir
     from edgevr.reasoner import resolve_reasoner
 
     d = tmp_path / "r"

@@ -136,7 +136,7 @@ def test_resume_refuses_another_model_or_settings(capsys, data, run):
 
 
 def test_resume_refuses_a_changed_checkpoint_directory(capsys, data, tmp_path):
-    from edgevr.presets import load_preset
+    from edgevr.backbones.load import load_preset
 
     model, tok, ip, _ = load_preset("tiny-qwen2.5-vl")
     ck = tmp_path / "ck"

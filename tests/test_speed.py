@@ -130,7 +130,7 @@ def test_stream_triad_small():
 
 
 def test_shape_only_preset_stays_shape_only_on_cpu():
-    from edgevr.presets import load_preset
+    from edgevr.backbones.load import load_preset
 
     with pytest.raises(EdgevrError, match="shape-only"):
         load_preset("qwen2.5-vl-7b", device="cpu")
@@ -139,7 +139,8 @@ def test_shape_only_preset_stays_shape_only_on_cpu():
 def test_materialize_builds_on_the_requested_device_and_dtype():
     import torch
 
-    from edgevr.presets import PRESETS, build_config, build_tokenizer, materialize
+    from edgevr.backbones.load import build_config, build_tokenizer, materialize
+    from edgevr.presets import PRESETS
 
     p = PRESETS["tiny-qwen2.5-vl"]
     cfg = build_config(p, build_tokenizer(p.kind))

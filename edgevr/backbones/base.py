@@ -93,7 +93,7 @@ class Backbone:
             raise EdgevrError("LoRA adapters need float linear layers: --quant torch-int8 cannot carry them "
                               "(use --quant none or bnb-*)")
         if path is not None:
-            from edgevr.presets import check_adapter_dir
+            from edgevr.checks import check_adapter_dir
 
             check_adapter_dir(path)  # safetensors only, a sane adapter_config.json, never the hub
             self.peft_model = PeftModel.from_pretrained(self.model, path, is_trainable=False)

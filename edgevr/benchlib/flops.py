@@ -129,15 +129,16 @@ def shape_backbone(name: str):
 
     from edgevr import presets
     from edgevr.backbones import ADAPTERS
+    from edgevr.backbones.load import build_config, build_image_processor, build_tokenizer, model_class
 
     if name not in presets.PRESETS:
         raise EdgevrError(f"--flops-only takes a preset ({', '.join(presets.PRESETS)})")
     p = presets.PRESETS[name]
-    tok = presets.build_tokenizer(p.kind)
-    cfg = presets.build_config(p, tok)  # embedding at the tokenizer's size: the lookup costs no FLOPs
+    tok = build_tokenizer(p.kind)
+    cfg = build_config(p, tok)  # embedding at the tokenizer's size: the lookup costs no FLOPs
     cfg._attn_implementation = "sdpa"
     with init_empty_weights(include_buffers=False):
-        model = presets._model_class(p.kind)(cfg).eval()
+        model = model_class(p.kind)(cfg).eval()
     MetaCounted = _meta_wrapper()
     wrapped = []
     for mname, mod in list(model.named_modules()):
@@ -159,7 +160,7 @@ def shape_backbone(name: str):
                 mod._parameters[pn] = nn.Parameter(torch.randn(par.shape, generator=g) * 0.02, requires_grad=False)
     model.generation_config.eos_token_id = None  # decode exactly max_new_tokens
     model.generation_config.pad_token_id = cfg.get_text_config().pad_token_id
-    bb = ADAPTERS[p.kind](model, tok, presets.build_image_processor(p.kind, p.image), name=p.name)
+    bb = ADAPTERS[p.kind](model, tok, build_image_processor(p.kind, p.image), name=p.name)
     bb.eos_ids = set()
     return bb
 
@@ -223,13 +224,14 @@ def flops_report(cfg, command: str) -> dict:
 
     from edgevr import presets
     from edgevr.backbones import ADAPTERS
+    from edgevr.backbones.load import shape_only_model
     from edgevr.benchlib.env import fingerprint, machine_info, software
     from edgevr.benchlib.common import SCHEMA_VERSION
     from edgevr.reasoner import ReasonerConfig, VisualReasoner
 
     if cfg.model not in presets.PRESETS:
         raise EdgevrError(f"--flops-only takes a preset ({', '.join(presets.PRESETS)})")
-    model, kind = presets.shape_only_model(cfg.model)
+    model, kind = shape_only_model(cfg.model)
     tc, vc = model.config.get_text_config(), model.config.vision_config
     with torch.device("meta"):
         r = VisualReasoner(ReasonerConfig(kind, tc.hidden_size, vc.hidden_size, ADAPTERS[kind].slots))

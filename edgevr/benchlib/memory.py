@@ -1,6 +1,6 @@
 """Peak memory per mode, measured so one mode's allocations do not hide another's.
 
-CPU: a fresh subprocess per mode (`python -m edgevr.benchlib.memory CONFIG_JSON MODE`) loads the engine, resets
+CPU: a fresh subprocess per mode (`python -m edgevr.benchlib.memprobe CONFIG_JSON MODE`) loads the engine, resets
 its peak RSS (VmHWM, via /proc/self/clear_refs) after loading, runs one warm-up and one measured call, and
 reports the peak during the calls and the RSS after loading. CUDA: in-process, the allocator's peak is reset
 before each mode's call and torch.cuda.max_memory_allocated read after it."""
@@ -13,7 +13,7 @@ import sys
 from dataclasses import asdict
 
 
-def _status(key: str) -> float | None:
+def proc_status(key: str) -> float | None:
     try:
         with open("/proc/self/status") as f:
             for line in f:
@@ -35,7 +35,7 @@ def reset_hwm() -> bool:
 
 
 def peak_rss_mb() -> float | None:
-    v = _status("VmHWM")
+    v = proc_status("VmHWM")
     if v is None:
         import resource
 
@@ -54,25 +54,11 @@ def cuda_peak(call) -> float:
     return torch.cuda.max_memory_allocated() / 2**20
 
 
-def measure_mode(cfg, mode: str) -> dict:
-    """In this (fresh) process: load, reset the peak, warm up once, call once; MB."""
-    from edgevr.benchlib.run import make_runners
-
-    runners, _ = make_runners(cfg, [mode])
-    loaded = _status("VmRSS")
-    load_peak = peak_rss_mb()
-    reset = reset_hwm()
-    runners[mode]()
-    runners[mode]()
-    return dict(peak_rss_mb=peak_rss_mb(), loaded_rss_mb=loaded, load_peak_rss_mb=load_peak, hwm_reset=reset,
-                method="subprocess")
-
-
 def subprocess_peaks(cfg, modes: list[str], timeout: float = 600) -> dict:
     out = {}
     conf = json.dumps(asdict(cfg))
     for m in modes:
-        p = subprocess.run([sys.executable, "-m", "edgevr.benchlib.memory", conf, m], capture_output=True, text=True,
+        p = subprocess.run([sys.executable, "-m", "edgevr.benchlib.memprobe", conf, m], capture_output=True, text=True,
                            timeout=timeout)
         lines = [ln for ln in p.stdout.splitlines() if ln.startswith("{")]
         if p.returncode != 0 or not lines:
@@ -81,22 +67,3 @@ def subprocess_peaks(cfg, modes: list[str], timeout: float = 600) -> dict:
         else:
             out[m] = json.loads(lines[-1])
     return out
-
-
-def main(argv=None) -> int:
-    import os
-
-    os.environ.setdefault("HF_HUB_OFFLINE", "1")
-    os.environ.setdefault("TOKENIZERS_PARALLELISM", "false")
-    from edgevr.benchlib.common import BenchConfig
-
-    argv = sys.argv[1:] if argv is None else argv
-    d = json.loads(argv[0])
-    d["image_size"] = tuple(d["image_size"])
-    cfg = BenchConfig(**d)
-    print(json.dumps(measure_mode(cfg, argv[1])))
-    return 0
-
-
-if __name__ == "__main__":
-    raise SystemExit(main())

@@ -12,7 +12,7 @@ import onnxruntime as ort
 
 from edgevr import index
 from edgevr.deploy.artifact import artifact_layout, load_manifest
-from edgevr.deploy.preprocess import build_processor
+from edgevr.deploy.preprocess import Pixels, build_processor
 from edgevr.deploy.text import Text
 from edgevr.driver import FAST_MODES, Call, Driver
 from edgevr.errors import EdgevrError
@@ -77,6 +77,9 @@ def softmax_max(logits: np.ndarray) -> float:
     x = logits.astype(np.float64)
     e = np.exp(x - x.max())
     return float(e.max() / e.sum())
+
+
+_ORT_ITEMSIZE = {"tensor(float)": 4, "tensor(float16)": 2, "tensor(bfloat16)": 2, "tensor(int64)": 8}
 
 
 class OnnxBackend:
@@ -198,6 +201,22 @@ class OnnxBackend:
 
     def row_logits(self, logits, b):
         return logits[b]
+
+    def nbytes(self, x) -> int:
+        """Bytes held by arrays, OrtValues, preprocessed images, KV caches (dicts of arrays) or lists of them."""
+        if x is None:
+            return 0
+        if isinstance(x, (list, tuple)):
+            return sum(self.nbytes(v) for v in x)
+        if isinstance(x, dict):
+            return sum(self.nbytes(v) for v in x.values())
+        if isinstance(x, np.ndarray):
+            return x.nbytes
+        if isinstance(x, Pixels):
+            return self.nbytes(x.feeds)
+        if isinstance(x, ort.OrtValue):
+            return int(np.prod(x.shape())) * _ORT_ITEMSIZE[x.data_type()]
+        raise TypeError(f"OnnxBackend.nbytes: not one of this backend's values: {type(x).__name__}")
 
     # --- graphs -------------------------------------------------------------------------------------------------
     def _masks(self, seq, start: int, stop: int):

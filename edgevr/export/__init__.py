@@ -129,9 +129,3 @@ def export_artifact(cfg: ExportConfig, bb=None, reasoner=None, progress: bool = 
         bar.close()
         if not keep:
             shutil.rmtree(tmp, ignore_errors=True)
-
-
-def add_parser(sub) -> None:
-    from edgevr.export.cli import add_parser as add
-
-    add(sub)

@@ -508,7 +508,7 @@ def new_backbone(b: Budget, tok, seed: int):
     import transformers
 
     from edgevr.backbones import ADAPTERS
-    from edgevr.presets import build_config, build_image_processor
+    from edgevr.backbones.load import build_config, build_image_processor
 
     p = architecture(b)
     cfg = build_config(p, tok)
@@ -730,9 +730,9 @@ def save_checkpoint_dir(bb, path: Path) -> None:
 
     from edgevr.files import atomic_dir
 
-    from edgevr.presets import _quiet_transformers
+    from edgevr.backbones.load import quiet_transformers
 
-    with atomic_dir(path) as tmp, _quiet_transformers():
+    with atomic_dir(path) as tmp, quiet_transformers():
         m = copy.deepcopy(bb.model).to(torch.float16)
         m.save_pretrained(str(tmp))
         bb.tokenizer.save_pretrained(str(tmp))
