@@ -139,7 +139,6 @@ def decode_bench(args, bw: dict) -> dict:
         torch.set_num_threads(args.threads)
 
     from edgevr.backbones import load_backbone
-    from edgevr.driver import Call
     from edgevr.export import ExportConfig, export_artifact, fixture_image
     from edgevr.reasoner import resolve_reasoner
     from edgevr.engine import EngineSpec, open_engine
@@ -157,7 +156,7 @@ def decode_bench(args, bw: dict) -> dict:
     from edgevr.driver import layout
 
     im = [bb.preprocess(frame)]
-    L0 = layout(eng.backend, [im], [eng.driver.plan(im, PROMPT, baseline=False)], pass2=True)[1].ids.shape[1]
+    L0 = layout(eng.backend, [im], [eng.plan(im, PROMPT)], pass2=True)[1].ids.shape[1]
     runners, info = {}, {}
     engines = {"torch": eng}
     if "torch-dynamic" in args.backends:  # before/after: transformers' DynamicCache (a torch.cat per token)
@@ -168,8 +167,7 @@ def decode_bench(args, bw: dict) -> dict:
     for name, e in engines.items():
         if name in args.backends:
             def torch_run(e=e):
-                with torch.no_grad():  # as Engine.answer_batch runs the driver
-                    return e.driver.answer_batch([frame], [PROMPT], Call("loop", force_tokens=forced))[0]
+                return e.answer(frame, PROMPT, mode="loop", force_tokens=forced)
 
             runners[name] = torch_run
             info[name] = dict(weight_bytes=_llm_weight_bytes_torch(bb), threads=torch.get_num_threads())
@@ -184,8 +182,7 @@ def decode_bench(args, bw: dict) -> dict:
             export_artifact(ExportConfig(model=args.model, out=str(art)), bb=bb, reasoner=reasoner, progress=False)
         dep = open_engine(EngineSpec(backend="onnx", artifact=str(art), device="cpu", threads=args.threads))
         wb = weight_bytes(Path(art) / "decoder.onnx")["total"]
-        call = Call("loop", force_tokens=forced)
-        runners["onnx"] = lambda: dep.driver.answer_batch([frame], [PROMPT], call)[0]
+        runners["onnx"] = lambda: dep.answer(frame, PROMPT, mode="loop", force_tokens=forced)
         info["onnx"] = dict(weight_bytes=wb, threads=args.threads or "ORT default",
                             artifact=str(args.onnx_artifact or "fp32 export of --model"))
     runs = {k: [] for k in runners}

@@ -156,7 +156,6 @@ def torch_main(args, argv) -> int:
     from bench_onnx import PROMPT, STAGES, timed
     from edgevr.backbones import load_backbone
     from edgevr.constants import TORCH_QUANTS
-    from edgevr.driver import Call
     from edgevr.export import fixture_image
     from edgevr.engine import EngineSpec, open_engine
     from edgevr.export.config import FIXTURES
@@ -176,9 +175,7 @@ def torch_main(args, argv) -> int:
         engines[q] = open_engine(EngineSpec(reasoner="random:0", keep_logits=True), bb=bb)
 
     def answer(eng, img, prompt, n, forced=None):
-        with torch.no_grad():
-            call = Call("loop", max_new_tokens=n, keep_logits=True, force_tokens=forced)
-            return eng.driver.answer_batch([img], [prompt], call)[0]
+        return eng.answer(img, prompt, mode="loop", max_new_tokens=n, force_tokens=forced)
 
     refs = [answer(engines["none"], *c) for c in cases + [(frame, PROMPT, args.tokens)]]
     report = dict(model=args.model, frame=[w, h], tokens=args.tokens, machine=machine(), torch=torch.__version__,

@@ -15,6 +15,7 @@ from edgevr.driver import Call, Driver
 from edgevr.errors import EdgevrError
 from edgevr.framecache import FrameCache
 from edgevr.loop import prepare, reencode, run_naive
+from edgevr.loopengine import LoopEngine
 from edgevr.result import Result
 from edgevr.sequence import MODES, check_context
 
@@ -176,17 +177,17 @@ class TorchBackend:
         raise TypeError(f"TorchBackend.nbytes: not one of this backend's values: {type(x).__name__}")
 
 
-class Engine:
+class Engine(LoopEngine):
+    """The loop on a torch backbone; mode "naive" runs the independent oracle (edgevr.loop) instead."""
+
+    modes = MODES
+
     def __init__(self, bb, reasoner=None, order: str = "image_first", ablation: str | None = None,
                  keep_logits: bool = False, frame_cache: FrameCache | None = None, pass2_layout: str = "user_turn"):
         self.bb, self.reasoner, self.order, self.ablation = bb, reasoner, order, ablation
         self.keep_logits, self.pass2_layout = keep_logits, pass2_layout
         self.backend = TorchBackend(bb, reasoner)
         self.driver = Driver(self.backend, order, ablation, frame_cache, pass2_layout)
-
-    @property
-    def frame_cache(self) -> FrameCache | None:
-        return self.driver.frame_cache
 
     def describe(self) -> dict:
         """What this engine resolved to (edgevr.engine's describe contract)."""
@@ -210,21 +211,19 @@ class Engine:
         eng.model = model
         return eng
 
-    def answer(self, image, prompt: str, mode: str = "loop", tau: float = 0.9, max_new_tokens: int = 32,
-               **kw) -> Result:
-        return self.answer_batch([image], [prompt], mode, tau, max_new_tokens, **kw)[0]
-
     @torch.no_grad()
-    def answer_batch(self, images, prompts, mode="loop", tau=0.9, max_new_tokens=32, on_token=None,
-                     should_stop=None) -> list[Result]:
-        if mode not in MODES:
-            raise EdgevrError(f"unknown mode {mode!r}; use one of {', '.join(MODES)}")
-        if mode == "naive":
-            abl = None if self.ablation == "no_mlp" else self.ablation
-            prepared = [prepare(self.bb, im, p, self.order, abl, False, self.pass2_layout)
-                        for im, p in zip(images, prompts)]
-            for _, plan in prepared:
-                check_context(plan, max_new_tokens, self.bb.max_positions, pass2=True)
-            return [run_naive(self.bb, self.reasoner, im, plan, max_new_tokens) for im, plan in prepared]
-        call = Call(mode, tau, max_new_tokens, self.keep_logits, on_token=on_token, should_stop=should_stop)
-        return self.driver.answer_batch(images, prompts, call)
+    def _run(self, images, prompts, call: Call) -> list[Result]:
+        if call.mode != "naive":
+            return self.driver.answer_batch(images, prompts, call)
+        if call.force_tokens is not None:
+            raise EdgevrError("the naive oracle runs transformers' generate: it takes no forced tokens")
+        abl = None if self.ablation == "no_mlp" else self.ablation
+        prepared = [prepare(self.bb, im, p, self.order, abl, False, self.pass2_layout) for im, p in zip(images, prompts)]
+        for _, plan in prepared:
+            check_context(plan, call.max_new_tokens, self.bb.max_positions, pass2=True)
+        out = [run_naive(self.bb, self.reasoner, im, plan, call.max_new_tokens) for im, plan in prepared]
+        if call.on_token is not None:  # generate runs to its end: its tokens are handed on after it, in order
+            for b, r in enumerate(out):
+                for t in r.tokens:
+                    call.on_token(b, t)
+        return out

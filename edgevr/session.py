@@ -34,8 +34,6 @@ from edgevr.constants import DEFAULT_MODEL
 from edgevr.errors import EdgevrError
 from edgevr.request import Request
 
-TORCH_MODES = ("baseline", "naive", "loop", "adaptive")
-ONNX_MODES = ("baseline", "loop", "adaptive")
 BATCHABLE_MODES = ("baseline", "loop")  # adaptive and naive run sample by sample inside the engine anyway
 
 
@@ -212,15 +210,11 @@ class Session:
             raise EdgevrError("max_prompt_bytes and max_prompt_tokens must be >= 1")
         self.max_prompt_bytes, self.max_prompt_tokens = max_prompt_bytes, max_prompt_tokens
         self.engine, self.backend, self.model_id = engine, backend, model_id
-        self.max_batch = max_batch if backend == "torch" and hasattr(engine, "answer_batch") else 1
+        self.max_batch = max_batch if engine.batch_rows is None else min(max_batch, engine.batch_rows)
         self.batch_wait_ms, self.max_queue, self.frame_cache = batch_wait_ms, max_queue, frame_cache
-        self.modes = TORCH_MODES if backend == "torch" else ONNX_MODES
-        self.order = getattr(engine, "order", "image_first")
-        ablation = getattr(engine, "ablation", None)
-        self._abl = None if ablation == "no_mlp" else ablation
-        self.driver = engine.driver  # both engines answer through the one loop driver
-        self._decode = self.driver.be.text.decode
-        self.eos = set(self.driver.be.eos_ids)
+        self.modes = engine.modes
+        self._decode = engine.text.decode
+        self.eos = engine.eos_ids
         self._n_tokens: dict = {}  # image size -> image tokens (every supported processor: a function of size)
         self._pending: deque[Job] = deque()
         self._cv = threading.Condition()
@@ -263,7 +257,7 @@ class Session:
         import numpy as np
 
         img = Image.fromarray(np.random.RandomState(0).randint(0, 255, (224, 224, 3), dtype=np.uint8))
-        mode = "loop" if getattr(self.engine, "reasoner", None) is not None else "baseline"
+        mode = "loop" if self.engine.has_reasoner else "baseline"
         self.answer(img, "Describe the scene.", mode=mode, max_new_tokens=2)
 
     def submit(self, image, prompt: "str | Request", mode: str = "loop", tau: float = 0.9, max_new_tokens: int = 32,
@@ -411,7 +405,7 @@ class Session:
         own tokens against max_prompt_tokens, and the passes + the answer against the model's context."""
         from edgevr.sequence import check_context
 
-        text = self.driver.be.text
+        text = self.engine.text
         cap = self.max_prompt_tokens or text.max_positions
         n = len(text.encode_user_text(job.prompt))
         if cap is not None and n > cap:
@@ -419,9 +413,8 @@ class Session:
                               + (" (--max-prompt-tokens)" if self.max_prompt_tokens else " (the model's context)"))
         size = job.image.size
         if size not in self._n_tokens:
-            self._n_tokens[size] = self.driver.be.preprocess(job.image).n_tokens
-        plan = self.driver.plan(SimpleNamespace(n_tokens=self._n_tokens[size]), job.prompt,
-                                baseline=job.mode == "baseline")
+            self._n_tokens[size] = self.engine.preprocess(job.image).n_tokens
+        plan = self.engine.plan([SimpleNamespace(n_tokens=self._n_tokens[size])], job.prompt, mode=job.mode)
         check_context(plan, job.max_new_tokens, text.max_positions, pass2=job.mode != "baseline")
         return len(plan.pass1_ids)
 
@@ -469,8 +462,7 @@ class Session:
         kw["should_stop"] = lambda jobs=jobs: all(j.stopped() for j in jobs)
         j0 = jobs[0]
         if len(jobs) == 1:
-            return [self.engine.answer(j0.image, j0.prompt, mode=j0.mode, tau=j0.tau,
-                                       max_new_tokens=j0.max_new_tokens, **kw)]
+            return [self.engine.answer_request(j0.image, j0.request, **kw)]
         self.stats["batches"] += 1
         self.stats["batched_requests"] += len(jobs)
         return self.engine.answer_batch([j.image for j in jobs], [j.prompt for j in jobs], mode=j0.mode, tau=j0.tau,

@@ -14,10 +14,10 @@ from edgevr import index
 from edgevr.deploy.artifact import artifact_layout, load_manifest
 from edgevr.deploy.preprocess import Pixels, build_processor
 from edgevr.deploy.text import Text
-from edgevr.driver import FAST_MODES, Call, Driver
+from edgevr.driver import Driver
 from edgevr.errors import EdgevrError
 from edgevr.framecache import FrameCache
-from edgevr.result import Result
+from edgevr.loopengine import LoopEngine
 from edgevr.sequence import Video
 
 ATTENTION_KEYS = tuple(f.name for f in fields(index.AttentionSpec))
@@ -273,8 +273,11 @@ class OnnxBackend:
         return x[None]
 
 
-class DeployEngine:
-    """Answers with the loop on an artifact. Settings (order, ablation) come from the artifact's manifest."""
+class DeployEngine(LoopEngine):
+    """Answers with the loop on an artifact. Settings (order, ablation) come from the artifact's manifest. The
+    graphs run batch 1: a batch is answered one sample at a time."""
+
+    batch_rows = 1
 
     def __init__(self, artifact: str | Path, device: str = "auto", threads: int = 0, keep_logits: bool = False,
                  check_hashes: bool = True, backbone: str | None = None, kernel_threads: int = 0,
@@ -288,10 +291,6 @@ class DeployEngine:
         self.encode, self.hint = be.encode_one, be.hint
 
     @property
-    def frame_cache(self) -> FrameCache | None:
-        return self.driver.frame_cache
-
-    @property
     def reasoner(self):
         return self.backend.reasoner
 
@@ -300,24 +299,6 @@ class DeployEngine:
         return dict(backend="onnx", model=str(self.backend.root),
                     reasoner="artifact" if self.backend.reasoner is not None else None, order=self.order,
                     ablation=self.ablation, pass2_layout=self.pass2_layout)
-
-    def answer(self, image, prompt: str, mode: str = "loop", tau: float = 0.9, max_new_tokens: int = 32,
-               force_tokens: list[int] | None = None, on_token=None, should_stop=None) -> Result:
-        """force_tokens (validation): decode by feeding these tokens instead of the argmax (teacher forcing);
-        `tokens` is still each step's argmax, so it can be compared step by step against a reference."""
-        if mode not in FAST_MODES:
-            raise EdgevrError(f"unknown mode {mode!r} for the onnx backend; use one of {', '.join(FAST_MODES)}")
-        call = Call(mode, tau, max_new_tokens, self.keep_logits, force_tokens, on_token, should_stop)
-        return self.driver.answer_batch([image], [prompt], call)[0]
-
-    def answer_batch(self, images, prompts, mode="loop", tau=0.9, max_new_tokens=32, on_token=None,
-                     should_stop=None) -> list[Result]:
-        """One sample at a time (the graphs run batch 1); on_token gets each sample's index in the batch."""
-        out = []
-        for b, (im, p) in enumerate(zip(images, prompts)):
-            tok = None if on_token is None else (lambda _, t, b=b: on_token(b, t))
-            out.append(self.answer(im, p, mode, tau, max_new_tokens, on_token=tok, should_stop=should_stop))
-        return out
 
 
 def _check_finite(table: np.ndarray, path: Path, rows: int = 4096) -> None:

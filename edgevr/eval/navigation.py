@@ -26,11 +26,11 @@ def prompt_for(goal_text: str, n_views: int) -> str:
 
 def check_history_fits(ctx: Context, view, prompt: str) -> None:
     """A K-view prompt that the model's context cannot hold for two passes fails before the episode starts."""
-    driver = getattr(ctx.engine, "driver", None)  # the torch and deploy engines (a scripted test engine has none)
-    if driver is None:
+    eng = ctx.engine
+    if not hasattr(eng, "plan"):  # a scripted test engine
         return
     try:
-        driver.plan([driver.be.preprocess(view)] * ctx.cfg.history, prompt, baseline=ctx.cfg.mode == "baseline")
+        eng.plan([eng.preprocess(view)] * ctx.cfg.history, prompt, mode=ctx.cfg.mode)
     except EdgevrError as e:
         raise EdgevrError(f"--history {ctx.cfg.history}: {e}") from None
 

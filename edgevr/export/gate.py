@@ -101,7 +101,7 @@ def validate(bb, reasoner, root: Path, cfg: ExportConfig, fixtures=None) -> dict
             e_rel = _rel(ob.encode([px])[0], h_ref[0].numpy())
             r_rel = 0.0
             if reasoner is not None:
-                seq, _ = layout(tb, [[im]], [eng.driver.plan([im], prompt, baseline=True)], pass2=False)
+                seq, _ = layout(tb, [[im]], [eng.plan([im], prompt, mode="baseline")], pass2=False)
                 hidden, _, _ = tb.prefill(seq, 0, seq.L1, tb.cat(h_ref), None)
                 z = eng.driver._z(hidden, seq, 0, 0, 1)[0]
                 r_rel = _rel(ob.reencode(px, z.numpy()), tb.reencode(im, z).numpy())

@@ -117,7 +117,7 @@ def cmd_serve(args) -> int:
 
     def load() -> Session:
         session = _load()
-        limit = session.driver.be.text.max_positions
+        limit = session.engine.text.max_positions
         if limit is not None and args.max_tokens >= limit:
             session.close()
             raise EdgevrError(f"--max-tokens {args.max_tokens} does not fit the model's context of {limit} positions")
