@@ -34,16 +34,25 @@ _INDEX_DTYPES = (torch.int32, torch.int64)
 _NATIVE = {"cpu": _C if HAVE_C else None, "cuda": _C_cuda}  # device type -> native module (None: cannot run)
 
 
+def gated_mlp(z, w1, b1, w2, b2, wp, bp, wg, bg, no_mlp: bool = False, drop=None) -> Tensor:
+    """sigmoid(W_g z) * W_p(Dropout(W_2 GELU(W_1 z))): the reasoner's token map, (T, d) -> (T, d). The one
+    Python definition: the module (edgevr.reasoner, with its dropout), the op's reference and fake impl use it."""
+    if no_mlp:
+        return z
+    h = F.linear(F.gelu(F.linear(z, w1, b1)), w2, b2)
+    return torch.sigmoid(F.linear(z, wg, bg)) * F.linear(h if drop is None else drop(h), wp, bp)
+
+
+def unmerge_hint(r, wu, bu, patch_token, patch_slot, V: int) -> Tensor:
+    """Each patch's slot of its LLM token's unmerged vector: (T, d) -> (P, V)."""
+    return F.linear(r, wu, bu).view(r.shape[0], -1, V)[patch_token.long(), patch_slot.long()]
+
+
 def reasoner_reference(z, w1, b1, w2, b2, wp, bp, wg, bg, wu, bu, patch_token, patch_slot, patch_embeds,
                        no_mlp: bool = False) -> Tensor:
     """PyTorch eager of the fused op's math, in the inputs' dtype."""
-    if no_mlp:
-        r = z
-    else:
-        m = F.linear(F.linear(F.gelu(F.linear(z, w1, b1)), w2, b2), wp, bp)
-        r = torch.sigmoid(F.linear(z, wg, bg)) * m
-    u = F.linear(r, wu, bu).view(z.shape[0], -1, patch_embeds.shape[1])
-    return patch_embeds + u[patch_token.long(), patch_slot.long()]
+    r = gated_mlp(z, w1, b1, w2, b2, wp, bp, wg, bg, no_mlp)
+    return patch_embeds + unmerge_hint(r, wu, bu, patch_token, patch_slot, patch_embeds.shape[1])
 
 
 def reasoner_flops(T: int, d: int, H: int, nV: int, no_mlp: bool = False) -> int:

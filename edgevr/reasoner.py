@@ -62,16 +62,14 @@ class VisualReasoner(nn.Module):
 
     def tokens(self, z: torch.Tensor) -> torch.Tensor:
         """Gated MLP over LLM image-token states: (T, d) -> (T, d)."""
-        if self.cfg.no_mlp:
-            return z
-        m = self.wp(self.drop(self.w2(nn.functional.gelu(self.w1(z)))))
-        return torch.sigmoid(self.wg(z)) * m
+        return kernels.gated_mlp(z, *(p for lin in (self.w1, self.w2, self.wp, self.wg) for p in (lin.weight, lin.bias)),
+                                 no_mlp=self.cfg.no_mlp, drop=self.drop)
 
     def hint(self, z: torch.Tensor, patch_token: torch.Tensor, patch_slot: torch.Tensor) -> torch.Tensor:
         """(T, d) token states -> (P, vision_width) patch hints."""
         z = z.float()
-        u = self.unmerge(self.tokens(z)).view(z.shape[0], self.cfg.slots, self.cfg.vision_width)
-        return u[patch_token, patch_slot]
+        return kernels.unmerge_hint(self.tokens(z), self.unmerge.weight, self.unmerge.bias, patch_token, patch_slot,
+                                    self.cfg.vision_width)
 
     def add_hint(self, z, patch_embeds, patch_token, patch_slot) -> torch.Tensor:
         """patch_embeds + hint, in the patch embeddings' dtype. Inference (eval, no grad) on CPU or CUDA runs the

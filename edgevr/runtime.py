@@ -85,6 +85,7 @@ class _Text:
         self.bb = bb
         self.placeholder, self.image_span = bb.placeholder, bb.image_span
         self.chat_prompt, self.encode_text, self.decode = bb.chat_prompt, bb.encode_text, bb.decode
+        self.decode_stream = bb.decode_stream
         self.encode_user_text = bb.encode_user_text
 
     @property

@@ -132,6 +132,7 @@ class Job:
         self.deadline = None if timeout is None else self.t_submit + timeout
         self.tokens: list[int] = []
         self.emitted = ""
+        self.stream = None  # a TextStream while the engine decodes this job with on_text set
         self.prompt_tokens = 0
 
     @property
@@ -147,17 +148,24 @@ class Job:
     def stopped(self) -> bool:
         return self.cancelled.is_set() or self.expired()
 
-    def _emit(self, text: str, final: bool = False) -> None:
-        if self.on_text is None:
+    def _on_token(self, token: int) -> None:
+        self.tokens.append(int(token))
+        if self.stream is not None:
+            self._send(self.stream.step(token))
+
+    def _finish_text(self, answer: str) -> None:
+        """What the stream has not sent of the final answer (its pieces already concatenate to a prefix of it)."""
+        if self.on_text is not None and answer.startswith(self.emitted):
+            self._send(answer[len(self.emitted):])
+
+    def _send(self, delta: str) -> None:
+        if not delta or self.on_text is None:
             return
-        if not final:  # hold back an incomplete UTF-8 sequence (decoded as U+FFFD) until its bytes arrive
-            text = text.rstrip("\ufffd")
-        if len(text) > len(self.emitted) and text.startswith(self.emitted):
-            delta, self.emitted = text[len(self.emitted):], text
-            try:
-                self.on_text(delta)
-            except Exception:  # a consumer that went away must not break the batch it shares
-                self.cancel()
+        self.emitted += delta
+        try:
+            self.on_text(delta)
+        except Exception:  # a consumer that went away must not break the batch it shares
+            self.cancel()
 
 
 class Stream:
@@ -213,7 +221,6 @@ class Session:
         self.max_batch = max_batch if engine.batch_rows is None else min(max_batch, engine.batch_rows)
         self.batch_wait_ms, self.max_queue, self.frame_cache = batch_wait_ms, max_queue, frame_cache
         self.modes = engine.modes
-        self._decode = engine.text.decode
         self.eos = engine.eos_ids
         self._n_tokens: dict = {}  # image size -> image tokens (every supported processor: a function of size)
         self._pending: deque[Job] = deque()
@@ -451,14 +458,9 @@ class Session:
         kw = {}
         for j in jobs:
             j.tokens = []
+            j.stream = self.engine.text.decode_stream() if j.on_text is not None else None
         if any(j.on_text is not None for j in jobs):
-            def on_token(i: int, tok: int, jobs=jobs) -> None:
-                j = jobs[i]
-                j.tokens.append(int(tok))
-                if j.on_text is not None:
-                    j._emit(self._decode(j.tokens))
-
-            kw["on_token"] = on_token
+            kw["on_token"] = lambda i, tok, jobs=jobs: jobs[i]._on_token(tok)
         kw["should_stop"] = lambda jobs=jobs: all(j.stopped() for j in jobs)
         j0 = jobs[0]
         if len(jobs) == 1:
@@ -481,7 +483,7 @@ class Session:
                 self.stats["errors"] += 1
                 j.future.set_exception(RequestTimeout("the request timed out; its generation was stopped"))
                 continue
-            j._emit(r.answer, final=True)
+            j._finish_text(r.answer)
             if r.tokens and r.tokens[-1] in self.eos:
                 reason = "stop"
             elif len(r.tokens) >= j.max_new_tokens:

@@ -150,7 +150,8 @@ def test_a_tampered_artifact_is_rejected(copied):
 
 @pytest.mark.parametrize("breakage, message", [
     (lambda a: _edit_manifest(a, lambda m: m.update(version=99)), "manifest version 99 is not supported"),
-    (lambda a: _edit_manifest(a, lambda m: m["backbone"].update(kind="llama")), "unknown backbone"),
+    (lambda a: _edit_manifest(a, lambda m: m["backbone"].pop("bidirectional_images")),
+     "backbone.bidirectional_images is missing"),
     (lambda a: _edit_manifest(a, lambda m: (m["backbone"].update(llm_width=128), m["reasoner"].update(llm_width=128))),
      "do not match the manifest"),
     (lambda a: (a / "tokenizer.json").unlink(), "tokenizer.json is missing"),

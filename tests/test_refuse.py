@@ -162,7 +162,8 @@ ARTIFACT_ROWS = [
     ("eos empty", resealed(_set("backbone.eos_ids", [])), "backbone.eos_ids must be a non-empty list"),
     ("eos out of vocab", resealed(_set("backbone.eos_ids", [10 ** 6])), "backbone.eos_ids[0] must be in"),
     ("image token", resealed(_set("backbone.image_token_id", -1)), "backbone.image_token_id must be in"),
-    ("mrope flipped", resealed(_set("backbone.mrope", False)), "backbone.mrope must be true"),
+    ("mrope missing", resealed(lambda m: m["backbone"].pop("mrope")), "backbone.mrope is missing"),
+    ("window a string", resealed(_set("backbone.sliding_window", "16")), "backbone.sliding_window must be an integer"),
     ("mean of 2", resealed(_set("preprocess.image_mean", [0.5, 0.5])), "image_mean must be a list of 3"),
     ("mean a string", resealed(_set("preprocess.image_mean", ["a", 0.5, 0.5])), "image_mean[0] must be a finite"),
     ("std zero", resealed(_set("preprocess.image_std", [0.0, 1.0, 1.0])), "image_std[0] must be > 0"),
@@ -191,6 +192,7 @@ ARTIFACT_ROWS = [
     ("image token id", resealed(_set("backbone.image_token_id", 5)), "backbone.image_token_id 5 is not the tokenizer's"),
     ("patch size", resealed(_set("preprocess.patch_size", 16)), "pixel values 1176 != 1536"),
     ("merge size", resealed(_set("preprocess.merge_size", 4)), "preprocess.merge_size 4 does not match backbone"),
+    ("mrope flipped", resealed(_set("backbone.mrope", False)), "backbone.mrope is false but decoder.onnx takes rank-3"),
     ("template raises", rehashed(lambda a: (a / "chat_template.jinja").write_text("{{ raise_exception('broken') }}")),
      "chat_template.jinja does not render: TemplateError: broken"),
     # validation.passed must be true to run (issue 10 item 3, run side)

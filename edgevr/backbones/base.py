@@ -138,6 +138,12 @@ class Backbone:
         with _TOKENIZER_LOCK:
             return self.tokenizer.decode(tokens, skip_special_tokens=True).strip()
 
+    def decode_stream(self):
+        """An incremental decode (edgevr.textstream.TextStream) whose pieces concatenate to decode(tokens)."""
+        from edgevr.textstream import TextStream
+
+        return TextStream(self.tokenizer.backend_tokenizer, _TOKENIZER_LOCK)
+
     # --- vision ------------------------------------------------------------------------------------------------
     @property
     def vision_width(self) -> int:

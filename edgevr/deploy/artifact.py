@@ -22,15 +22,14 @@ from pathlib import Path, PurePosixPath
 
 from edgevr.errors import EdgevrError
 from edgevr.constants import DEFAULT_MODEL
+from edgevr.deploy.preprocess import PROCESSORS
 from edgevr.sequence import ABLATIONS, ORDERS, PASS2_LAYOUTS
 
 FORMAT = "edgevr-artifact"
 MANIFEST_VERSION = 1
-KINDS = ("qwen2_5_vl", "gemma3", "llava_ov_1_5")
 REQUIRED_FILES = ("vision", "decoder", "embed", "tokenizer", "chat_template")
 OPTIONAL_FILES = ("preprocessor", "reasoner")
 MANIFEST, DIGEST = "manifest.json", "manifest.sha256"
-PREPROCESS_KINDS = {"qwen2_5_vl": "qwen", "llava_ov_1_5": "qwen", "gemma3": "gemma"}
 MAX_DIM = 1 << 24  # no width, vocab or layer count is anywhere near this; bounds the allocations a manifest asks for
 
 
@@ -203,10 +202,8 @@ def validate_manifest(m, root: Path | None = None, require_passed: bool = True,
         raise EdgevrError(f"{where}: manifest version {version!r} is not supported by this edgevr "
                           f"(it reads version {MANIFEST_VERSION}); re-export it or upgrade edgevr")
     bb = s.obj(s.get(m, "backbone", ""), "backbone")
-    kind = bb.get("kind")
-    if kind not in KINDS:
-        raise EdgevrError(f"{where}: unknown backbone {kind!r} (supported: {', '.join(KINDS)})")
     g = lambda key, required=True: s.get(bb, key, "backbone.", required)  # noqa: E731
+    kind = s.str_(g("kind"), "backbone.kind", empty=False)  # the exporting adapter's family: what the runtime needs is the spec below
     s.str_(g("name"), "backbone.name")
     for key in ("llm_width", "vision_width", "n_layers", "n_kv_heads", "head_dim", "vocab"):
         s.int_(g(key), f"backbone.{key}", lo=1)
@@ -219,12 +216,10 @@ def validate_manifest(m, root: Path | None = None, require_passed: bool = True,
         s.fail("backbone.eos_ids", f"must be a non-empty list of token ids, got {_show(eos)}")
     for i, e in enumerate(eos):
         s.int_(e, f"backbone.eos_ids[{i}]", lo=0, hi=vocab - 1)
-    if s.bool_(g("mrope"), "backbone.mrope") != (kind == "qwen2_5_vl"):
-        s.fail("backbone.mrope", f"must be {str(kind == 'qwen2_5_vl').lower()} for {kind}")
-    if kind == "gemma3":
-        s.int_(g("sliding_window"), "backbone.sliding_window", lo=1, hi=None)
-    else:
-        s.int_(g("sliding_window", required=False), "backbone.sliding_window", lo=1, hi=None, null=True)
+    # the attention spec (edgevr.index.AttentionSpec), which the runtime builds positions and masks from
+    mrope = s.bool_(g("mrope"), "backbone.mrope")
+    s.bool_(g("bidirectional_images"), "backbone.bidirectional_images")
+    s.int_(g("sliding_window"), "backbone.sliding_window", lo=1, hi=None, null=True)
     if "params" in bb:
         s.int_(bb["params"], "backbone.params", lo=0, hi=None)
 
@@ -279,9 +274,10 @@ def validate_manifest(m, root: Path | None = None, require_passed: bool = True,
     s.int_(mp, "sequence.max_positions", lo=2, hi=None, null=True)
 
     pp = s.obj(s.get(m, "preprocess", ""), "preprocess")
-    pk = s.enum(s.get(pp, "kind", "preprocess."), "preprocess.kind", tuple(sorted(set(PREPROCESS_KINDS.values()))))
-    if pk != PREPROCESS_KINDS[kind]:
-        s.fail("preprocess.kind", f"{pk!r} does not fit backbone {kind} (expected {PREPROCESS_KINDS[kind]!r})")
+    pk = s.enum(s.get(pp, "kind", "preprocess."), "preprocess.kind", tuple(PROCESSORS))
+    if mrope and pk != "qwen":
+        s.fail("preprocess.kind", f"{pk!r} does not fit backbone.mrope (M-RoPE positions need the image grids of "
+                                  f"preprocess kind 'qwen')")
     gp = lambda key, required=True: s.get(pp, key, "preprocess.", required)  # noqa: E731
     for key in ("image_mean", "image_std"):
         v = gp(key)

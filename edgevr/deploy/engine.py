@@ -4,7 +4,6 @@ artifact's vision and decoder graphs, the token-embedding table and the fused re
 from __future__ import annotations
 
 import contextlib
-from dataclasses import fields
 from pathlib import Path
 
 import numpy as np
@@ -20,7 +19,6 @@ from edgevr.framecache import FrameCache
 from edgevr.loopengine import LoopEngine
 from edgevr.sequence import Video
 
-ATTENTION_KEYS = tuple(f.name for f in fields(index.AttentionSpec))
 
 
 def providers_for(device: str) -> list[str]:
@@ -92,10 +90,6 @@ class OnnxBackend:
         self.root, self.kernel_threads = Path(artifact), kernel_threads
         self.manifest = m = load_manifest(artifact, backbone=backbone, check_hashes=check_hashes)
         files, self.bb = m["files"], m["backbone"]
-        missing = [k for k in ATTENTION_KEYS if k not in self.bb]
-        if missing:
-            raise EdgevrError(f"artifact {self.root}: the manifest's backbone section lacks {', '.join(missing)} "
-                              f"(exported by an older edgevr); re-export it")
         self.attn = index.AttentionSpec.from_section(self.bb)
         self.providers = providers_for(device)
         self.vision = Graph(self.root / files["vision"], self.providers, threads)
@@ -137,6 +131,10 @@ class OnnxBackend:
         if bad:
             raise EdgevrError(f"artifact {self.root}: files do not match the manifest's dims "
                               f"({'; '.join(bad)})")
+        rank = len(self.decoder.inputs["position_ids"].shape)  # (3, B, L) for M-RoPE, (B, L) for 1-D positions
+        if (rank == 3) != self.attn.mrope:
+            raise EdgevrError(f"artifact {self.root}: backbone.mrope is {str(self.attn.mrope).lower()} but "
+                              f"decoder.onnx takes rank-{rank} position_ids; re-export the artifact")
 
     # --- the protocol -------------------------------------------------------------------------------------------
     def sync(self) -> None:

@@ -163,12 +163,14 @@ class GemmaProcessor:
         return index.pool_patch_map(self.patches_side, self.tokens_side)
 
 
+# the manifest's preprocess.kind: grid patches (Qwen2.5-VL, LLaVA-OneVision-1.5; M-RoPE's grids), a square (Gemma 3)
+PROCESSORS = {"qwen": QwenProcessor, "gemma": GemmaProcessor}
+
+
 def build_processor(cfg: dict):
     """From the artifact manifest's `preprocess` section."""
     cfg = dict(cfg)
     kind = cfg.pop("kind")
-    if kind == "qwen":
-        return QwenProcessor(**cfg)
-    if kind == "gemma":
-        return GemmaProcessor(**cfg)
-    raise EdgevrError(f"unknown image processor kind {kind!r} in the artifact")
+    if kind not in PROCESSORS:
+        raise EdgevrError(f"unknown image processor kind {kind!r} in the artifact")
+    return PROCESSORS[kind](**cfg)

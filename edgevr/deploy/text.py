@@ -15,6 +15,7 @@ from tokenizers import Tokenizer
 
 from edgevr.errors import EdgevrError
 from edgevr.sequence import Plan, build_plan
+from edgevr.textstream import TextStream
 
 
 def _raise(message):
@@ -61,6 +62,9 @@ class Text:
 
     def decode(self, ids: list[int]) -> str:
         return self.tok.decode(ids, skip_special_tokens=True).strip()
+
+    def decode_stream(self) -> TextStream:
+        return TextStream(self.tok)
 
     def span(self, n_tokens: int) -> str:
         s = self.seq
