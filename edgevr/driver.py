@@ -61,10 +61,9 @@ class Backend(Protocol):
     # columns [start, stop) of seq on top of cache (None: keep no cache) -> (hidden, last-column logits, cache)
     def prefill(self, seq: Seq, start: int, stop: int, image_embeds, cache) -> tuple: ...
     def rows(self, hidden, b: int, rows: np.ndarray) -> Any: ...  # hidden[b, rows]
-    def host(self, logits) -> tuple[list[int], list[float]]: ...  # per row: argmax and max probability
+    def host(self, logits) -> tuple[list[int], list[float]]: ...  # per row: argmax and max probability (logits[b]: row b)
     def step(self, seq: Seq, tokens: list[int], cache) -> tuple: ...  # one new column -> (logits, cache)
-    def row_logits(self, logits, b: int) -> Any: ...
-    def nbytes(self, x) -> int: ...  # bytes held by what this backend handed out (images, embeddings, caches, lists)
+    def nbytes(self, x) -> int: ...  # bytes held by one value it handed out (framecache.total_bytes walks lists)
 
 
 class Held:
@@ -272,7 +271,7 @@ class Driver:
             tokens, kept = self._greedy(logits, cache, seq, call, sw)
         return [Result(tokens[b], be.text.decode(tokens[b]), call.mode, dict(sw.ms), skipped_pass2=not run_pass2,
                        first_token_prob=probs[b], spans=list(sw.spans), cache_hit=hit,
-                       logits=[be.row_logits(x, b) for x in kept[:len(tokens[b])]] if call.keep_logits else None)
+                       logits=[x[b] for x in kept[:len(tokens[b])]] if call.keep_logits else None)
                 for b in range(B)]
 
     def _pass1(self, seq: Seq, h_v: list[list], need_z: bool, key, k: int, entry, held, sw: Stopwatch, stop: int):

@@ -27,6 +27,17 @@ def image_digest(image) -> str:
     return h.hexdigest()
 
 
+def total_bytes(x, leaf) -> int:
+    """Bytes of x: 0 for None, lists, tuples and dicts summed, anything else leaf(x) (a backend's own count)."""
+    if x is None:
+        return 0
+    if isinstance(x, (list, tuple)):
+        return sum(total_bytes(v, leaf) for v in x)
+    if isinstance(x, dict):
+        return sum(total_bytes(v, leaf) for v in x.values())
+    return leaf(x)
+
+
 @dataclass
 class FrameEntry:
     """One image's question-independent work: its preprocessed input and its vision embeddings."""
@@ -35,7 +46,7 @@ class FrameEntry:
     vision: Any = None
 
     def nbytes(self, size) -> int:
-        return size(self.pixels) + size(self.vision)
+        return total_bytes([self.pixels, self.vision], size)
 
 
 @dataclass
@@ -49,7 +60,7 @@ class PrefixEntry:
     reencoded: list | None = None
 
     def nbytes(self, size) -> int:
-        return size(self.z) + size(self.cache) + size(self.reencoded)
+        return total_bytes([self.z, self.cache, self.reencoded], size)
 
 
 class FrameCache:

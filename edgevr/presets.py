@@ -27,17 +27,25 @@ _QWEN_TINY_VISION = dict(depth=2, hidden_size=64, intermediate_size=128, num_hea
                          temporal_patch_size=2, spatial_merge_size=2, window_size=56, out_hidden_size=64,
                          fullatt_block_indexes=[1])
 
+def _qwen25(name: str, text: dict, rope: tuple, vision: dict, max_tokens: int, shape_only: bool = False) -> Preset:
+    """A Qwen2.5-VL shape: rope = (theta, mrope_section); the vision tower's 14 px patches, 2 frames, 2x2 merge;
+    images of up to max_tokens LLM tokens (28 x 28 px each)."""
+    theta, section = rope
+    text = dict(text, rope_parameters=dict(rope_type="default", rope_theta=theta, mrope_section=section))
+    vision = dict(vision, patch_size=14, temporal_patch_size=2, spatial_merge_size=2)
+    return Preset(name, "qwen2_5_vl", text, vision, image=dict(min_pixels=56 * 56, max_pixels=28 * 28 * max_tokens),
+                  shape_only=shape_only)
+
+
 PRESETS = {
     "tiny-qwen2.5-vl": Preset("tiny-qwen2.5-vl", "qwen2_5_vl", _QWEN_TINY_TEXT, _QWEN_TINY_VISION,
                               image=dict(min_pixels=56 * 56, max_pixels=28 * 28 * 48)),
-    "small-qwen2.5-vl": Preset(
-        "small-qwen2.5-vl", "qwen2_5_vl",
+    "small-qwen2.5-vl": _qwen25(
+        "small-qwen2.5-vl",
         dict(hidden_size=512, num_hidden_layers=12, num_attention_heads=8, num_key_value_heads=4,
-             intermediate_size=1408, rope_parameters=dict(rope_type="default", rope_theta=1e6,
-                                                          mrope_section=[8, 12, 12])),
-        dict(depth=8, hidden_size=384, intermediate_size=1024, num_heads=6, patch_size=14, temporal_patch_size=2,
-             spatial_merge_size=2, window_size=112, out_hidden_size=512, fullatt_block_indexes=[3, 7]),
-        image=dict(min_pixels=56 * 56, max_pixels=28 * 28 * 1280)),
+             intermediate_size=1408), (1e6, [8, 12, 12]),
+        dict(depth=8, hidden_size=384, intermediate_size=1024, num_heads=6, window_size=112, out_hidden_size=512,
+             fullatt_block_indexes=[3, 7]), 1280),
     "tiny-gemma3": Preset(
         "tiny-gemma3", "gemma3",
         dict(hidden_size=64, num_hidden_layers=2, num_attention_heads=4, num_key_value_heads=2, head_dim=16,
@@ -54,14 +62,12 @@ PRESETS = {
              out_hidden_size=64),
         image=dict(min_pixels=56 * 56, max_pixels=28 * 28 * 48, temporal_patch_size=1)),
     # The public checkpoints' shapes, never allocated: FLOP and memory accounting only.
-    "qwen2.5-vl-7b": Preset(
-        "qwen2.5-vl-7b", "qwen2_5_vl",
+    "qwen2.5-vl-7b": _qwen25(
+        "qwen2.5-vl-7b",
         dict(hidden_size=3584, num_hidden_layers=28, num_attention_heads=28, num_key_value_heads=4,
-             intermediate_size=18944, vocab_size=152064,
-             rope_parameters=dict(rope_type="default", rope_theta=1e6, mrope_section=[16, 24, 24])),
-        dict(depth=32, hidden_size=1280, intermediate_size=3420, num_heads=16, patch_size=14, temporal_patch_size=2,
-             spatial_merge_size=2, window_size=112, out_hidden_size=3584, fullatt_block_indexes=[7, 15, 23, 31]),
-        image=dict(min_pixels=56 * 56, max_pixels=28 * 28 * 1280), shape_only=True),
+             intermediate_size=18944, vocab_size=152064), (1e6, [16, 24, 24]),
+        dict(depth=32, hidden_size=1280, intermediate_size=3420, num_heads=16, window_size=112, out_hidden_size=3584,
+             fullatt_block_indexes=[7, 15, 23, 31]), 1280, shape_only=True),
     "gemma3-4b": Preset(
         "gemma3-4b", "gemma3",
         dict(hidden_size=2560, num_hidden_layers=34, num_attention_heads=8, num_key_value_heads=4, head_dim=256,
@@ -85,14 +91,12 @@ MODELS_DIR = Path(__file__).resolve().parent / "models"
 # reasoner/, and TRAINING.json). The Preset is the architecture the recipe trains (training/mini/); the vocabulary
 # comes from the model's own tokenizer.
 SHIPPED = {
-    "mini-social": Preset(
-        "mini-social", "qwen2_5_vl",
+    "mini-social": _qwen25(
+        "mini-social",
         dict(hidden_size=192, num_hidden_layers=4, num_attention_heads=6, num_key_value_heads=2,
-             intermediate_size=512, max_position_embeddings=2048,
-             rope_parameters=dict(rope_type="default", rope_theta=1e4, mrope_section=[4, 6, 6])),
-        dict(depth=3, hidden_size=128, intermediate_size=256, num_heads=4, patch_size=14, temporal_patch_size=2,
-             spatial_merge_size=2, window_size=112, out_hidden_size=192, fullatt_block_indexes=[2]),
-        image=dict(min_pixels=56 * 56, max_pixels=28 * 28 * 48)),
+             intermediate_size=512, max_position_embeddings=2048), (1e4, [4, 6, 6]),
+        dict(depth=3, hidden_size=128, intermediate_size=256, num_heads=4, window_size=112, out_hidden_size=192,
+             fullatt_block_indexes=[2]), 48),
 }
 
 

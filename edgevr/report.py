@@ -136,16 +136,11 @@ BENCH_FIELDS = [("tflops_per_sample", "TFLOPs / sample", "{:.4g}"), ("samples_pe
 
 
 def table3(bench_paths) -> list[dict]:
+    from edgevr.benchlib.compare import read_report
+
     rows = []
     for p in bench_paths:
-        try:
-            b = json.loads(Path(p).read_text())
-        except FileNotFoundError:
-            raise EdgevrError(f"--bench {p}: file not found") from None
-        except ValueError:
-            raise EdgevrError(f"--bench {p}: not valid JSON") from None
-        if not isinstance(b, dict) or not isinstance(b.get("modes"), dict) or not b["modes"]:
-            raise EdgevrError(f"--bench {p}: expected an `edgevr bench --json` file with a 'modes' object")
+        b = read_report(p, "--bench")
         params = b.get("params") or {}
         for mode, m in b["modes"].items():
             rows.append({"model": b.get("model", Path(p).stem), "mode": mode, "bench": str(p),

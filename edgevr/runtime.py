@@ -13,7 +13,7 @@ from transformers.cache_utils import Cache, DynamicLayer
 from edgevr.backbones.base import ImageInput
 from edgevr.driver import Call, Driver
 from edgevr.errors import EdgevrError
-from edgevr.framecache import FrameCache
+from edgevr.framecache import FrameCache, total_bytes
 from edgevr.loop import prepare, reencode, run_naive
 from edgevr.loopengine import LoopEngine
 from edgevr.result import Result
@@ -160,21 +160,14 @@ class TorchBackend:
         hidden, cache = bb.llm(x, pos, bb.decode_attention(seq.mask), cache=cache, use_cache=True)
         return bb.logits(hidden[:, -1]).float(), cache
 
-    def row_logits(self, logits, b):
-        return logits[b]
-
     def nbytes(self, x) -> int:
-        """Bytes held by tensors, preprocessed images, KV caches (their allocated buffers) or lists of them."""
-        if x is None:
-            return 0
-        if isinstance(x, (list, tuple)):
-            return sum(self.nbytes(v) for v in x)
+        """Bytes held by a tensor, a preprocessed image or a KV cache (its allocated buffers)."""
         if isinstance(x, torch.Tensor):
             return x.nbytes
         if isinstance(x, ImageInput):
             return sum(t.nbytes for t in x.tensors.values() if isinstance(t, torch.Tensor))
         if isinstance(x, KVCache):
-            return sum(self.nbytes([layer._k, layer._v]) for layer in x.layers)
+            return total_bytes([[layer._k, layer._v] for layer in x.layers], self.nbytes)
         raise TypeError(f"TorchBackend.nbytes: not one of this backend's values: {type(x).__name__}")
 
 

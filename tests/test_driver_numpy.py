@@ -109,14 +109,7 @@ class NumpyBackend:
         _, logits, cache = self.prefill(seq, seq.ids.shape[1] - 1, seq.ids.shape[1], None, cache)
         return logits, cache
 
-    def row_logits(self, logits, b):
-        return logits[b]
-
     def nbytes(self, x):
-        if isinstance(x, (list, tuple)):
-            return sum(self.nbytes(v) for v in x)
-        if isinstance(x, dict):
-            return sum(self.nbytes(v) for v in x.values())
         return getattr(x, "nbytes", 0) + getattr(getattr(x, "px", None), "nbytes", 0)
 
 

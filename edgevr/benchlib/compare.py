@@ -13,15 +13,21 @@ from edgevr.benchlib.common import SCHEMA_VERSION, STAGES
 from edgevr.errors import EdgevrError
 
 
-def load(path: str) -> dict:
+def read_report(path, flag: str = "--compare") -> dict:
+    """An `edgevr bench --json` report (a 'modes' object), or a one-line error naming the flag it came from."""
     try:
         r = json.loads(Path(path).read_text())
     except FileNotFoundError:
-        raise EdgevrError(f"--compare {path}: file not found") from None
+        raise EdgevrError(f"{flag} {path}: file not found") from None
     except ValueError:
-        raise EdgevrError(f"--compare {path}: not valid JSON") from None
-    if not isinstance(r, dict) or not isinstance(r.get("modes"), dict):
-        raise EdgevrError(f"--compare {path}: not an `edgevr bench --json` report")
+        raise EdgevrError(f"{flag} {path}: not valid JSON") from None
+    if not isinstance(r, dict) or not isinstance(r.get("modes"), dict) or not r["modes"]:
+        raise EdgevrError(f"{flag} {path}: expected an `edgevr bench --json` report with a 'modes' object")
+    return r
+
+
+def load(path: str) -> dict:
+    r = read_report(path)
     v = r.get("schema_version", 1)
     if v > SCHEMA_VERSION:
         raise EdgevrError(f"--compare {path}: schema version {v} is newer than this edgevr's ({SCHEMA_VERSION})")

@@ -18,6 +18,7 @@ import sys
 import time
 
 from edgevr.benchlib.common import PROMPT, samples
+from edgevr.benchlib import memory
 from edgevr.errors import EdgevrError
 
 _SDPA_CPU_REGISTERED = False
@@ -178,17 +179,6 @@ def real_param_bytes(module) -> int:
     return sum(q.numel() * q.element_size() for q in module.parameters() if q.device.type != "meta")
 
 
-def _rss_mb() -> float | None:
-    try:
-        with open("/proc/self/status") as f:
-            for line in f:
-                if line.startswith("VmRSS:"):
-                    return int(line.split()[1]) / 1024
-    except OSError:
-        return None
-    return None
-
-
 def count_flops_shapes(name: str, modes: list[str], image_size: tuple, max_new_tokens: int, tau: float,
                        reasoner: str = "random:0", batch_size: int = 1, progress: bool = False,
                        images: int = 1, pass2_layout: str = "user_turn") -> dict:
@@ -197,7 +187,7 @@ def count_flops_shapes(name: str, modes: list[str], image_size: tuple, max_new_t
     from edgevr.runtime import Engine
 
     t = time.perf_counter()
-    say = (lambda s: print(f"flops: {s} ({time.perf_counter() - t:.1f} s, RSS {_rss_mb() or 0:.0f} MB)",
+    say = (lambda s: print(f"flops: {s} ({time.perf_counter() - t:.1f} s, RSS {memory.proc_status('VmRSS') or 0:.0f} MB)",
                            file=sys.stderr, flush=True)) if progress else (lambda s: None)
     register_cpu_attention_flops()
     bb = shape_backbone(name)
@@ -244,7 +234,7 @@ def flops_report(cfg, command: str) -> dict:
     report = dict(schema_version=SCHEMA_VERSION, kind="flops", model=cfg.model, command=command,
                   machine=machine_info("cpu"), fingerprint=fingerprint("cpu"), software=software(),
                   config=asdict(cfg), method="meta-device layers inside FlopCounterMode (exact, not extrapolated)",
-                  seconds=time.perf_counter() - t, peak_rss_mb=_peak_rss_mb(), real_weight_mb=_LAST_BUILD.get("mb"),
+                  seconds=time.perf_counter() - t, peak_rss_mb=memory.proc_status('VmHWM'), real_weight_mb=_LAST_BUILD.get("mb"),
                   params=dict(backbone=sum(p.numel() for p in model.parameters()),
                               reasoner=sum(p.numel() for p in r.parameters())),
                   modes={m: dict(tflops_per_sample=f / 1e12 / cfg.batch_size) for m, f in flops.items()})
@@ -256,17 +246,6 @@ def flops_report(cfg, command: str) -> dict:
         if base:
             v["flops_vs_baseline"] = v["tflops_per_sample"] / base["tflops_per_sample"]
     return report
-
-
-def _peak_rss_mb() -> float | None:
-    try:
-        with open("/proc/self/status") as f:
-            for line in f:
-                if line.startswith("VmHWM:"):
-                    return int(line.split()[1]) / 1024
-    except OSError:
-        return None
-    return None
 
 
 def flops_table(report: dict) -> str:

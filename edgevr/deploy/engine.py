@@ -15,7 +15,7 @@ from edgevr.deploy.preprocess import Pixels, build_processor
 from edgevr.deploy.text import Text
 from edgevr.driver import Driver
 from edgevr.errors import EdgevrError
-from edgevr.framecache import FrameCache
+from edgevr.framecache import FrameCache, total_bytes
 from edgevr.loopengine import LoopEngine
 from edgevr.sequence import Video
 
@@ -197,21 +197,12 @@ class OnnxBackend:
         logits, _, cache = self._run(self.embed(np.asarray(tokens), None), seq.positions[..., -1:], cache, masks)
         return logits, cache
 
-    def row_logits(self, logits, b):
-        return logits[b]
-
     def nbytes(self, x) -> int:
-        """Bytes held by arrays, OrtValues, preprocessed images, KV caches (dicts of arrays) or lists of them."""
-        if x is None:
-            return 0
-        if isinstance(x, (list, tuple)):
-            return sum(self.nbytes(v) for v in x)
-        if isinstance(x, dict):
-            return sum(self.nbytes(v) for v in x.values())
+        """Bytes held by an array, an OrtValue or a preprocessed image (a KV cache is a dict of arrays)."""
         if isinstance(x, np.ndarray):
             return x.nbytes
         if isinstance(x, Pixels):
-            return self.nbytes(x.feeds)
+            return total_bytes(x.feeds, self.nbytes)
         if isinstance(x, ort.OrtValue):
             return int(np.prod(x.shape())) * _ORT_ITEMSIZE[x.data_type()]
         raise TypeError(f"OnnxBackend.nbytes: not one of this backend's values: {type(x).__name__}")
