@@ -185,9 +185,11 @@ class Engine(LoopEngine):
 
     def describe(self) -> dict:
         """What this engine resolved to (edgevr.engine's describe contract)."""
+        params = dict(backbone=sum(p.numel() for p in self.bb.model.parameters()),
+                      reasoner=sum(p.numel() for p in self.reasoner.parameters()) if self.reasoner else 0)
         return dict(backend="torch", model=getattr(self, "model", None) or self.bb.name,
                     reasoner=getattr(self.reasoner, "source", None), order=self.order, ablation=self.ablation,
-                    pass2_layout=self.pass2_layout)
+                    pass2_layout=self.pass2_layout, params=params)
 
     @classmethod
     def load(cls, model: str, reasoner: str | None = "auto", dtype: str = "fp32", order="image_first",

@@ -31,22 +31,16 @@ def make_runners(cfg, modes: list[str]):
     images = samples(cfg.batch_size, cfg.images, cfg.image_size)
     prompts = [PROMPT] * cfg.batch_size
     kw = dict(tau=cfg.tau, max_new_tokens=cfg.max_new_tokens)
-    if cfg.backend == "onnx":
-        if cfg.batch_size != 1:
-            raise EdgevrError("--backend onnx benchmarks one sample at a time: use --batch-size 1")
-        dep = open_engine(EngineSpec(backend="onnx", artifact=cfg.artifact, model=cfg.model, reasoner=cfg.reasoner,
-                                     dtype=cfg.dtype, threads=cfg.threads, pass2_layout=cfg.pass2_layout))
-        runners = {m: (lambda m=m: [dep.answer(images[0], prompts[0], mode=m, **kw)]) for m in modes
-                   if m != "naive"}  # naive is the transformers oracle: torch only
-        return runners, dict(engine=dep, params=getattr(dep, "params", {}), images=images, prompts=prompts)
-    eng = open_engine(EngineSpec(model=cfg.model, reasoner=cfg.reasoner, dtype=cfg.dtype, device=cfg.device,
-                                 threads=cfg.threads, pass2_layout=cfg.pass2_layout))
-    runners = {m: (lambda m=m: eng.answer_batch(images, prompts, mode=m, **kw)) for m in modes if m in
-               ("baseline", "naive", "loop", "adaptive")}
+    eng = open_engine(EngineSpec(backend=cfg.backend, artifact=cfg.artifact, model=cfg.model, reasoner=cfg.reasoner,
+                                 dtype=cfg.dtype, device=cfg.device, threads=cfg.threads,
+                                 pass2_layout=cfg.pass2_layout))
+    if eng.batch_rows is not None and cfg.batch_size > eng.batch_rows:
+        raise EdgevrError(f"--backend {cfg.backend} benchmarks {eng.batch_rows} sample(s) at a time: use "
+                          f"--batch-size {eng.batch_rows}")
+    runners = {m: (lambda m=m: eng.answer_batch(images, prompts, mode=m, **kw)) for m in modes if m in eng.modes}
     if "hf_generate" in modes:
         runners["hf_generate"] = lambda: hf_generate(eng, images, prompts, max_new_tokens=cfg.max_new_tokens)
-    params = dict(backbone=sum(p.numel() for p in eng.bb.model.parameters()),
-                  reasoner=sum(p.numel() for p in eng.reasoner.parameters()) if eng.reasoner else 0)
+    params = eng.describe()["params"]
     return runners, dict(engine=eng, params=params, images=images, prompts=prompts)
 
 

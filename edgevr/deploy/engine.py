@@ -285,9 +285,11 @@ class DeployEngine(LoopEngine):
 
     def describe(self) -> dict:
         """What this engine resolved to (edgevr.engine's describe contract): the artifact is the model."""
-        return dict(backend="onnx", model=str(self.backend.root),
-                    reasoner="artifact" if self.backend.reasoner is not None else None, order=self.order,
-                    ablation=self.ablation, pass2_layout=self.pass2_layout)
+        r = self.backend.reasoner
+        params = dict(backbone=self.manifest["backbone"].get("params"),
+                      reasoner=sum(int(v.size) for v in r.values()) if r is not None else 0)
+        return dict(backend="onnx", model=str(self.backend.root), reasoner="artifact" if r is not None else None,
+                    order=self.order, ablation=self.ablation, pass2_layout=self.pass2_layout, params=params)
 
 
 def _check_finite(table: np.ndarray, path: Path, rows: int = 4096) -> None:
