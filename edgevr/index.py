@@ -9,6 +9,8 @@ from dataclasses import dataclass, fields
 
 import numpy as np
 
+from edgevr.errors import EdgevrError
+
 
 # --- patches -> tokens ------------------------------------------------------------------------------------------
 def merge_patch_map(n_patches: int, unit: int) -> tuple[np.ndarray, np.ndarray]:
@@ -169,3 +171,9 @@ class AttentionSpec:
 
     def decode_masks(self, mask: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         return decode_masks(mask, self.sliding_window)
+
+
+def check_vocab(lo: int, hi: int, vocab: int) -> None:
+    """Token ids with min lo and max hi index a table of `vocab` rows (both backends' embedding lookup)."""
+    if lo < 0 or hi >= vocab:
+        raise EdgevrError(f"token id outside the vocabulary (0..{vocab - 1})")

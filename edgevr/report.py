@@ -135,9 +135,20 @@ BENCH_FIELDS = [("tflops_per_sample", "TFLOPs / sample", "{:.4g}"), ("samples_pe
                 ("latency_ms_p90", "latency p90 (ms)", "{:.1f}")]
 
 
-def table3(bench_paths) -> list[dict]:
-    from edgevr.benchlib.compare import read_report
+def read_report(path, flag: str = "--compare") -> dict:
+    """An `edgevr bench --json` report (a 'modes' object), or a one-line error naming the flag it came from."""
+    try:
+        r = json.loads(Path(path).read_text())
+    except FileNotFoundError:
+        raise EdgevrError(f"{flag} {path}: file not found") from None
+    except ValueError:
+        raise EdgevrError(f"{flag} {path}: not valid JSON") from None
+    if not isinstance(r, dict) or not isinstance(r.get("modes"), dict) or not r["modes"]:
+        raise EdgevrError(f"{flag} {path}: expected an `edgevr bench --json` report with a 'modes' object")
+    return r
 
+
+def table3(bench_paths) -> list[dict]:
     rows = []
     for p in bench_paths:
         b = read_report(p, "--bench")

@@ -121,6 +121,40 @@ def _package_imports(package: str) -> set[str]:
     return set().union(*(_edgevr_imports(p) for p in (ROOT / "edgevr" / package).glob("*.py")))
 
 
+def _module_graph() -> dict[str, set[str]]:
+    """edgevr module -> the edgevr modules it imports (top level and inside functions; `from pkg import mod` counts
+    as importing pkg.mod)."""
+    files = {".".join(p.relative_to(ROOT).with_suffix("").parts).removesuffix(".__init__"): p
+             for p in (ROOT / "edgevr").rglob("*.py")}
+    graph = {}
+    for mod, path in files.items():
+        deps = set()
+        for node in ast.walk(ast.parse(path.read_text())):
+            if isinstance(node, ast.ImportFrom) and node.module and node.module.startswith("edgevr"):
+                deps |= {f"{node.module}.{a.name}" if f"{node.module}.{a.name}" in files else node.module
+                         for a in node.names}
+            elif isinstance(node, ast.Import):
+                deps |= {a.name for a in node.names if a.name.startswith("edgevr")}
+        graph[mod] = {d for d in deps if d in files and d != mod}
+    return graph
+
+
+def test_the_import_graph_has_no_circle():
+    graph, state = _module_graph(), {}
+
+    def visit(m, path):
+        state[m] = "open"
+        for d in sorted(graph[m]):
+            assert state.get(d) != "open", f"import circle: {' -> '.join(path + [d])}"
+            if d not in state:
+                visit(d, path + [d])
+        state[m] = "done"
+
+    for m in sorted(graph):
+        if m not in state:
+            visit(m, [m])
+
+
 def test_leaf_modules_and_no_import_circles():
     assert _edgevr_imports(ROOT / "edgevr" / "cliargs.py") <= {"edgevr.errors", "edgevr.constants"}
     assert _edgevr_imports(ROOT / "edgevr" / "constants.py") <= {"edgevr.sequence"}

@@ -176,8 +176,8 @@ class Backbone:
     def embed(self, ids: torch.Tensor, image_embeds: torch.Tensor | None) -> torch.Tensor:
         """Token embeddings with the image embeddings scattered into the image-token positions, in order."""
         ids = torch.as_tensor(ids)
-        if ids.numel() and (int(ids.min()) < 0 or int(ids.max()) >= self.vocab):  # on the host: no device sync
-            raise EdgevrError(f"token id outside the vocabulary (0..{self.vocab - 1})")
+        if ids.numel():  # on the host: no device sync
+            index.check_vocab(int(ids.min()), int(ids.max()), self.vocab)
         ids = ids.to(self.device)
         x = self.model.get_input_embeddings()(ids)
         if image_embeds is not None:

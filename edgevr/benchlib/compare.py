@@ -11,19 +11,7 @@ from pathlib import Path
 from edgevr.benchlib import stats
 from edgevr.benchlib.common import SCHEMA_VERSION, STAGES
 from edgevr.errors import EdgevrError
-
-
-def read_report(path, flag: str = "--compare") -> dict:
-    """An `edgevr bench --json` report (a 'modes' object), or a one-line error naming the flag it came from."""
-    try:
-        r = json.loads(Path(path).read_text())
-    except FileNotFoundError:
-        raise EdgevrError(f"{flag} {path}: file not found") from None
-    except ValueError:
-        raise EdgevrError(f"{flag} {path}: not valid JSON") from None
-    if not isinstance(r, dict) or not isinstance(r.get("modes"), dict) or not r["modes"]:
-        raise EdgevrError(f"{flag} {path}: expected an `edgevr bench --json` report with a 'modes' object")
-    return r
+from edgevr.report import read_report
 
 
 def load(path: str) -> dict:

@@ -253,8 +253,8 @@ class OnnxBackend:
 
     def embed(self, ids, image_embeds: np.ndarray | None) -> np.ndarray:
         ids = np.asarray(ids, dtype=np.int64)
-        if ids.size and (ids.min() < 0 or ids.max() >= self.embed_table.shape[0]):
-            raise EdgevrError(f"token id outside the vocabulary (0..{self.embed_table.shape[0] - 1})")
+        if ids.size:
+            index.check_vocab(int(ids.min()), int(ids.max()), self.embed_table.shape[0])
         x = np.asarray(self.embed_table[ids], dtype=np.float32)
         if image_embeds is not None:
             at = np.flatnonzero(ids == self.image_token_id)
