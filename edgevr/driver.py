@@ -11,12 +11,13 @@ columns past its shared prefix.
 from __future__ import annotations
 
 import contextlib
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import Any, Callable, Protocol
 
 import numpy as np
 
 from edgevr import index
+from edgevr.constraint import Guide
 from edgevr.errors import EdgevrError
 from edgevr.framecache import FrameCache, FrameEntry, PrefixEntry, image_digest
 from edgevr.result import Result, Stopwatch
@@ -62,6 +63,7 @@ class Backend(Protocol):
     def prefill(self, seq: Seq, start: int, stop: int, image_embeds, cache) -> tuple: ...
     def rows(self, hidden, b: int, rows: np.ndarray) -> Any: ...  # hidden[b, rows]
     def host(self, logits) -> tuple[list[int], list[float]]: ...  # per row: argmax and max probability (logits[b]: row b)
+    def mask(self, logits, allowed: np.ndarray) -> Any: ...  # the logits with -inf where allowed (B, V) is False
     def step(self, seq: Seq, tokens: list[int], cache) -> tuple: ...  # one new column -> (logits, cache)
     def nbytes(self, x) -> int: ...  # bytes held by one value it handed out (framecache.total_bytes walks lists)
 
@@ -107,6 +109,7 @@ class Call:
     force_tokens: list | None = None  # teacher forcing (export gate): feed these instead of the argmax
     on_token: Callable[[int, int], None] | None = None  # (sample, token) as each token is decoded
     should_stop: Callable[[], bool] | None = None  # checked before each decode step
+    constraints: list | None = None  # per row: an edgevr.constraint.Constraint or None (free); None: all free
 
 
 def pad_left(rows: list[list[int]], pad: int) -> tuple[np.ndarray, np.ndarray]:
@@ -152,6 +155,15 @@ class Driver:
                  frame_cache: FrameCache | None = None, pass2_layout: str = "user_turn"):
         self.be, self.order, self.ablation, self.frame_cache = backend, order, ablation, frame_cache
         self.pass2_layout = check_layout(pass2_layout)
+        self._tok = None
+
+    def guide(self, constraints: list) -> Guide:
+        """One call's matchers over this backend's tokenizer (llguidance's, built once)."""
+        if self._tok is None:
+            from edgevr.constraint import tokenizer
+
+            self._tok = tokenizer(self.be.text.tokenizer_json, self.be.eos_ids)
+        return Guide(constraints, self._tok)
 
     def plan(self, imgs, prompt: str, baseline: bool) -> Plan:
         abl = None if self.ablation == "no_mlp" else self.ablation  # no_mlp is a property of the reasoner
@@ -167,8 +179,12 @@ class Driver:
         frames = as_frames(images)
         if any(not f for f in frames):
             raise EdgevrError("a prompt needs at least one image")
+        if call.constraints is not None and (len(call.constraints) != len(frames) or call.force_tokens is not None):
+            raise EdgevrError("constraints: one per sample, and none with forced tokens")
         if call.mode == "adaptive" and len(frames) > 1:  # each sample takes its own branch
-            return [self.answer_batch([f], [p], call)[0] for f, p in zip(frames, prompts)]
+            rows = call.constraints or [None] * len(frames)
+            return [self.answer_batch([f], [p], replace(call, constraints=None if c is None else [c]))[0]
+                    for f, p, c in zip(frames, prompts, rows)]
         held = Held(self.frame_cache, self.be.nbytes) if self.frame_cache is not None else None
         try:
             out = self._answer(frames, prompts, call, held)
@@ -247,11 +263,12 @@ class Driver:
         shared = seq2.L1 if pass2_possible and plans[0].prefix_reuse else seq.L1
         logits, cache, z, entry = self._pass1(seq, h_v, need_z, key, k, entry, held, sw, shared)
         run_pass2 = pass2_possible and call.mode in ("loop", "adaptive")
+        guide = None if call.constraints is None else self.guide(call.constraints)
         if call.mode == "adaptive":
             if shared < seq.L1:
                 with sw("pass1"), be.lora(False):
                     _, logits, cache = be.prefill(seq, shared, seq.L1, None, cache)
-            _, probs = be.host(logits)
+            _, probs = be.host(self._masked(logits, guide, sw))  # the first token's probability under the constraint
             if all(p > call.tau for p in probs):
                 run_pass2 = False
             elif shared < seq.L1:
@@ -267,9 +284,11 @@ class Driver:
                         _, logits, cache = be.prefill(seq, seq.L1, seq.ids.shape[1], second, cache)
                     else:  # no_original: the re-encoded images replace the originals, nothing to reuse
                         _, logits, cache = be.prefill(seq, 0, seq.ids.shape[1], second, be.new_cache())
-            _, probs = be.host(logits)
-            tokens, kept = self._greedy(logits, cache, seq, call, sw)
-        return [Result(tokens[b], be.text.decode(tokens[b]), call.mode, dict(sw.ms), skipped_pass2=not run_pass2,
+            _, probs = be.host(self._masked(logits, guide, sw))
+            tokens, kept = self._greedy(logits, cache, seq, call, sw, guide)
+        texts = [guide and guide.text(b, tokens[b], be.eos_ids) for b in range(B)]
+        return [Result(tokens[b], be.text.decode(tokens[b]) if texts[b] is None else texts[b], call.mode,
+                       dict(sw.ms), skipped_pass2=not run_pass2,
                        first_token_prob=probs[b], spans=list(sw.spans), cache_hit=hit,
                        logits=[x[b] for x in kept[:len(tokens[b])]] if call.keep_logits else None)
                 for b in range(B)]
@@ -324,7 +343,13 @@ class Driver:
             return entry.reencoded
         return [self.be.reencode(im, zi) for im, zi in zip(imgs, z)]
 
-    def _greedy(self, logits, cache, seq: Seq, call: Call, sw: Stopwatch):
+    def _masked(self, logits, guide: Guide | None, sw: Stopwatch):
+        if guide is None:
+            return logits
+        with sw("constraint"):
+            return self.be.mask(logits, guide.allowed(logits.shape[-1]))
+
+    def _greedy(self, logits, cache, seq: Seq, call: Call, sw: Stopwatch, guide: Guide | None = None):
         be, B = self.be, seq.ids.shape[0]
         forced = call.force_tokens
         n = call.max_new_tokens if forced is None else len(forced)
@@ -333,10 +358,13 @@ class Driver:
         for step in range(n):
             if call.keep_logits:
                 kept.append(logits)
-            top, _ = be.host(logits)
+            top, _ = be.host(self._masked(logits, guide, sw))
             for b in range(B):
                 if alive[b]:
                     out[b].append(top[b])
+                    if guide is not None:
+                        with sw("constraint"):
+                            guide.advance(b, top[b])
                     if call.on_token is not None:
                         call.on_token(b, top[b])
                     if forced is None and top[b] in be.eos_ids:

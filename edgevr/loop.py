@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import numpy as np
 import torch
+from transformers import LogitsProcessor
 
 from edgevr import index
 from edgevr.errors import EdgevrError
@@ -21,7 +22,8 @@ def image_states(bb, hidden: torch.Tensor, ids, image_index: int = 0) -> torch.T
 def hint_fn(bb, reasoner, hints: list, stats: dict | None = None):
     """The patch-embedding transform of one encoder call that adds r(z) to the patches of each hinted image:
     hints = [(image, z, n_before)], n_before the patches of the images before it in the call; every other
-    patch passes through. `stats` gets the first hint's mean hint/patch norms."""
+    patch passes through. `stats` gets the first hint's mean hint/patch norms (and their ratio as a tensor, with
+    its gradient)."""
     todo = sorted(((im, z, n0, *(t.to(z.device) for t in bb.patch_map(im))) for im, z, n0 in hints),
                   key=lambda h: h[2])
 
@@ -33,8 +35,10 @@ def hint_fn(bb, reasoner, hints: list, stats: dict | None = None):
                 hinted = reasoner.add_hint(z, mine, pt, ps)
             else:
                 h = reasoner.hint(z, pt, ps)
+                patch = mine.detach().float().norm(dim=-1).mean()
+                stats["hint_ratio_t"] = h.norm(dim=-1).mean() / patch.clamp_min(1e-12)  # in the graph: a penalty
                 stats["hint_norm"] = float(h.detach().norm(dim=-1).mean())
-                stats["patch_norm"] = float(mine.detach().float().norm(dim=-1).mean())
+                stats["patch_norm"] = float(patch)
                 hinted = (mine.float() + h).to(mine.dtype)
             parts += [pe[at:n0], hinted]
             at = n0 + im.n_patches
@@ -57,11 +61,30 @@ def prepare(bb, images, prompt: str, order: str, ablation: str | None, baseline:
     return (imgs if isinstance(images, (list, tuple)) else imgs[0]), plan
 
 
-def _generate(bb, ids: torch.Tensor, images, max_new_tokens: int):
+class GuideProcessor(LogitsProcessor):
+    """A transformers logits processor applying an edgevr.constraint.Guide's mask (one row) to generate's scores:
+    the oracle's constrained decoding. Each call first feeds the guide the token generate chose last."""
+
+    def __init__(self, guide, prompt_len: int):
+        self.guide, self.prompt_len = guide, prompt_len
+
+    def __call__(self, input_ids: torch.LongTensor, scores: torch.FloatTensor) -> torch.FloatTensor:
+        if input_ids.shape[1] > self.prompt_len:
+            self.guide.advance(0, int(input_ids[0, -1]))
+        allowed = torch.from_numpy(self.guide.allowed(scores.shape[-1])).to(scores.device)
+        return scores.masked_fill(~allowed, float("-inf"))
+
+
+def _generate(bb, ids: torch.Tensor, images, max_new_tokens: int, guide=None):
+    extra = {} if guide is None else {"logits_processor": [GuideProcessor(guide, ids.shape[1])]}
     out = bb.model.generate(**bb.hf_inputs(ids, images), max_new_tokens=max_new_tokens, do_sample=False,
                             num_beams=1, temperature=None, top_p=None, top_k=None, output_logits=True,
-                            return_dict_in_generate=True)
+                            return_dict_in_generate=True, **extra)
     return out.sequences[0, ids.shape[1]:].tolist(), [x[0].float() for x in out.logits]
+
+
+def _text(bb, tokens: list[int], guide) -> str:
+    return bb.decode(tokens) if guide is None else guide.text(0, tokens, bb.eos_ids)
 
 
 def pass2_images(plan: Plan, images: list) -> list[tuple]:
@@ -71,17 +94,18 @@ def pass2_images(plan: Plan, images: list) -> list[tuple]:
 
 
 @torch.no_grad()
-def run_naive(bb, reasoner, images, plan: Plan, max_new_tokens: int = 16) -> Result:
+def run_naive(bb, reasoner, images, plan: Plan, max_new_tokens: int = 16, guide=None) -> Result:
     """The oracle: pass 1 is a full forward of the transformers model; pass 2 re-runs everything (all 2k
     images through the encoder in one call, the whole sequence through the LLM) with transformers' own
-    generate. images: one preprocessed image or the k of the plan."""
+    generate. images: one preprocessed image or the k of the plan. guide: an edgevr.constraint.Guide of one row
+    (constrained decoding through a logits processor)."""
     images = frames(images)
     sw = Stopwatch()
     ids1 = torch.tensor([plan.pass1_ids])
     if plan.pass2_ids is None:
         with sw("generate"), bb.lora(False):  # the plain model
-            tokens, logits = _generate(bb, ids1, images, max_new_tokens)
-        return Result(tokens, bb.decode(tokens), "baseline", sw.ms, logits=logits)
+            tokens, logits = _generate(bb, ids1, images, max_new_tokens, guide)
+        return Result(tokens, _text(bb, tokens, guide), "baseline", sw.ms, logits=logits)
     z = None
     if plan.needs_reasoner:
         if reasoner is None:
@@ -97,8 +121,8 @@ def run_naive(bb, reasoner, images, plan: Plan, max_new_tokens: int = 16) -> Res
             hints.append((im, z[i], n_before))
         n_before += im.n_patches
     with sw("pass2"), bb.lora(False), bb.hinted(hint_fn(bb, reasoner, hints) if hints else None):
-        tokens, logits = _generate(bb, ids2, [im for im, _, _ in spans], max_new_tokens)
-    return Result(tokens, bb.decode(tokens), "naive", sw.ms, logits=logits)
+        tokens, logits = _generate(bb, ids2, [im for im, _, _ in spans], max_new_tokens, guide)
+    return Result(tokens, _text(bb, tokens, guide), "naive", sw.ms, logits=logits)
 
 
 def _pad_right(rows: list[list[int]], pad: int) -> tuple[torch.Tensor, torch.Tensor]:

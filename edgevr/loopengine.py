@@ -4,6 +4,7 @@ use only this surface; nothing outside the engines reaches into their driver or 
 
 from __future__ import annotations
 
+from edgevr.constraint import per_row
 from edgevr.driver import FAST_MODES, Call, Driver
 from edgevr.errors import EdgevrError
 from edgevr.framecache import FrameCache
@@ -49,24 +50,30 @@ class LoopEngine:
 
     def answer_request(self, image, req: Request, **hooks) -> Result:
         """A Request, already checked when it was made."""
-        return self.answer(image, req.prompt, req.mode, req.tau, req.max_new_tokens, **hooks)
+        return self.answer(image, req.prompt, req.mode, req.tau, req.max_new_tokens, constraint=req.constraint,
+                           **hooks)
 
     def answer_batch(self, images, prompts, mode: str = "loop", tau: float = 0.9, max_new_tokens: int = 32,
-                     force_tokens: list[int] | None = None, on_token=None, should_stop=None) -> list[Result]:
+                     force_tokens: list[int] | None = None, on_token=None, should_stop=None,
+                     constraint=None) -> list[Result]:
         """images[b]: sample b's image, or its k images. force_tokens (validation): decode by feeding these tokens
         instead of the argmax (teacher forcing); `tokens` is still each step's argmax. on_token(b, token) as each
-        token is decoded; should_stop() is checked before each decode step."""
+        token is decoded; should_stop() is checked before each decode step. constraint: an
+        edgevr.constraint.Constraint for every sample, or a list with one per sample (None: free text)."""
         if mode not in self.modes:
             raise EdgevrError(f"unknown mode {mode!r} for the {self.describe()['backend']} backend; use one of "
                               f"{', '.join(self.modes)}")
-        call = Call(mode, tau, max_new_tokens, self.keep_logits, force_tokens, on_token, should_stop)
+        rows = per_row(constraint, len(images))
+        call = Call(mode, tau, max_new_tokens, self.keep_logits, force_tokens, on_token, should_stop, rows)
         if self.batch_rows is None or len(images) <= self.batch_rows:
             return self._run(images, prompts, call)
         out = []
         for b in range(0, len(images), self.batch_rows):
+            part = slice(b, b + self.batch_rows)
             hook = None if on_token is None else (lambda i, t, b=b: on_token(b + i, t))
-            part = Call(mode, tau, max_new_tokens, self.keep_logits, force_tokens, hook, should_stop)
-            out += self._run(images[b:b + self.batch_rows], prompts[b:b + self.batch_rows], part)
+            call = Call(mode, tau, max_new_tokens, self.keep_logits, force_tokens, hook, should_stop,
+                        rows and per_row(rows[part], len(images[part])))
+            out += self._run(images[part], prompts[part], call)
         return out
 
     def _run(self, images, prompts, call: Call) -> list[Result]:

@@ -7,6 +7,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
+from edgevr.constraint import Constraint
 from edgevr.errors import EdgevrError
 from edgevr.sequence import MODES
 
@@ -17,6 +18,7 @@ class Request:
     mode: str = "loop"
     tau: float = 0.9  # adaptive: answer from pass 1 when its first token's probability is above tau
     max_new_tokens: int = 32
+    constraint: Constraint | None = None  # structured output (edgevr.constraint): checked when it was made
 
     def __post_init__(self):
         if not isinstance(self.prompt, str) or not self.prompt.strip():
@@ -33,4 +35,6 @@ class Request:
         n = self.max_new_tokens
         if not isinstance(n, int) or isinstance(n, bool) or n < 1:
             raise EdgevrError(f"max_new_tokens must be a positive integer, got {n!r}")
+        if self.constraint is not None and not isinstance(self.constraint, Constraint):
+            raise EdgevrError(f"constraint must be an edgevr.constraint.Constraint, got {type(self.constraint).__name__}")
         object.__setattr__(self, "tau", float(tau))

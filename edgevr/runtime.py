@@ -92,6 +92,10 @@ class _Text:
     def max_positions(self):
         return self.bb.max_positions
 
+    @property
+    def tokenizer_json(self) -> str:
+        return self.bb.tokenizer_json()
+
 
 class TorchBackend:
     def __init__(self, bb, reasoner=None):
@@ -152,6 +156,9 @@ class TorchBackend:
     def host(self, logits):
         p, top = logits.softmax(-1).max(-1)
         return top.tolist(), p.tolist()
+
+    def mask(self, logits, allowed):
+        return logits.masked_fill(~torch.from_numpy(allowed).to(logits.device), float("-inf"))
 
     def step(self, seq, tokens, cache):
         bb = self.bb
@@ -217,7 +224,9 @@ class Engine(LoopEngine):
         prepared = [prepare(self.bb, im, p, self.order, abl, False, self.pass2_layout) for im, p in zip(images, prompts)]
         for _, plan in prepared:
             check_context(plan, call.max_new_tokens, self.bb.max_positions, pass2=True)
-        out = [run_naive(self.bb, self.reasoner, im, plan, call.max_new_tokens) for im, plan in prepared]
+        rows = call.constraints or [None] * len(prepared)
+        out = [run_naive(self.bb, self.reasoner, im, plan, call.max_new_tokens, c and self.driver.guide([c]))
+               for (im, plan), c in zip(prepared, rows)]
         if call.on_token is not None:  # generate runs to its end: its tokens are handed on after it, in order
             for b, r in enumerate(out):
                 for t in r.tokens:

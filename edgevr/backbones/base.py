@@ -138,6 +138,11 @@ class Backbone:
         with _TOKENIZER_LOCK:
             return self.tokenizer.decode(tokens, skip_special_tokens=True).strip()
 
+    def tokenizer_json(self) -> str:
+        """The fast tokenizer as tokenizer.json text, added tokens included (llguidance's input)."""
+        with _TOKENIZER_LOCK:
+            return self.tokenizer.backend_tokenizer.to_str()
+
     def decode_stream(self):
         """An incremental decode (edgevr.textstream.TextStream) whose pieces concatenate to decode(tokens)."""
         from edgevr.textstream import TextStream

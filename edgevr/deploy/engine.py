@@ -192,6 +192,9 @@ class OnnxBackend:
     def host(self, logits):
         return [int(np.argmax(logits[0]))], [softmax_max(logits[0])]
 
+    def mask(self, logits, allowed):
+        return np.where(allowed, logits, -np.inf).astype(np.float32)
+
     def step(self, seq, tokens, cache):
         masks = self.attn.decode_masks(seq.mask)
         logits, _, cache = self._run(self.embed(np.asarray(tokens), None), seq.positions[..., -1:], cache, masks)

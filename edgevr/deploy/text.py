@@ -35,6 +35,7 @@ class Text:
     """`seq` is the manifest's sequence section: placeholder, span pieces, cue, template variables."""
 
     def __init__(self, tokenizer_json: str, template: str, seq: dict):
+        self.tokenizer_json = tokenizer_json  # what llguidance builds its tokenizer from (edgevr.constraint)
         self.tok = Tokenizer.from_str(tokenizer_json)
         self.user_tok = Tokenizer.from_str(tokenizer_json)
         self.user_tok.encode_special_tokens = True  # a user's text: special tokens stay characters
