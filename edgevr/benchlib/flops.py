@@ -183,15 +183,14 @@ def count_flops_shapes(name: str, modes: list[str], image_size: tuple, max_new_t
                        reasoner: str = "random:0", batch_size: int = 1, progress: bool = False,
                        images: int = 1, pass2_layout: str = "user_turn") -> dict:
     """FLOPs per call of each mode at a preset's full shapes (see the module docstring), by mode."""
-    from edgevr.reasoner import resolve_reasoner
-    from edgevr.runtime import Engine
+    from edgevr.engine import EngineSpec, open_engine
 
     t = time.perf_counter()
     say = (lambda s: print(f"flops: {s} ({time.perf_counter() - t:.1f} s, RSS {memory.proc_status('VmRSS') or 0:.0f} MB)",
                            file=sys.stderr, flush=True)) if progress else (lambda s: None)
     register_cpu_attention_flops()
     bb = shape_backbone(name)
-    eng = Engine(bb, resolve_reasoner(reasoner, bb), pass2_layout=pass2_layout)
+    eng = open_engine(EngineSpec(reasoner=reasoner, pass2_layout=pass2_layout), bb=bb)
     _LAST_BUILD.update(mb=real_param_bytes(bb.model) / 2**20, on_meta=all(
         q.device.type == "meta" for lst in _module_lists(bb.model) for m in lst for q in m.parameters()),
                        layers=sum(len(lst) for lst in _module_lists(bb.model)))

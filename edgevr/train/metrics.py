@@ -71,17 +71,18 @@ def eval_loss(bb, reasoner, ex: Examples, batch_size: int = 4, plain: bool = Fal
 
 
 def mcq_accuracy(bb, reasoner, path: str, limit: int, image_height: int, mode: str = "loop",
-                 order: str = "image_first", max_new_tokens: int = 8) -> float:
+                 order: str = "image_first", max_new_tokens: int = 16, pass2_layout: str = "user_turn") -> float:
     """Greedy answers of the engine on intentions rows, read with answers.parse_choice."""
     from edgevr.answers import parse_choice
     from edgevr.datasets import load_image, read_intentions, resize_to_height
-    from edgevr.runtime import Engine
+    from edgevr.engine import EngineSpec, open_engine
     from edgevr.synth import format_mcq
 
     rows = read_intentions(path).records[:limit]
     hits = 0
     with eval_mode(bb, reasoner):
-        eng = Engine(bb, reasoner, order=order)
+        eng = open_engine(EngineSpec(reasoner=None, order=order, pass2_layout=pass2_layout), bb=bb,
+                          reasoner=reasoner)
         for r in rows:
             img = load_image(r.image_path)
             img = resize_to_height(img, image_height) if image_height else img
