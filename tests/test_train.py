@@ -322,3 +322,19 @@ def test_rows_with_several_images_train_over_k_spans(data, tmp_path):
     bad.write_text(json.dumps(dict(rows[0], image="images/0.png")) + "\n")
     with pytest.raises(EdgevrError, match="'image' or 'images'"):
         read_train(bad)
+
+
+
+def test_a_bounded_hint_stays_near_its_bound_where_a_free_one_grows(data, tmp_path):
+    """--hint-max penalises the hint/patch norm ratio above the bound: at a learning rate that blows the free
+    hint up, the bounded run's ratio stays far lower (and both losses stay finite)."""
+    ratios = {}
+    for name, bound in (("free", 0.0), ("bounded", BOUND)):
+        train(cfg(data, tmp_path / name, steps=12, lr=1e-2, hint_max=bound, hint_weight=100.0))
+        rows = [json.loads(x) for x in (tmp_path / name / "metrics.jsonl").read_text().splitlines()]
+        assert len(rows) == 12 and all(math.isfinite(r["loss"]) for r in rows)
+        ratios[name] = max(r["hint_ratio"] for r in rows[-4:])
+    assert ratios["free"] > 4 * BOUND and ratios["bounded"] < 2 * BOUND, ratios
+
+
+BOUND = 0.5

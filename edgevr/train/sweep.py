@@ -120,7 +120,9 @@ def score_dir(cfg: TrainConfig, reasoner_dir: str, val: str, mcq: int) -> dict:
     ex = Examples(bb, read_train(val, image_root=cfg.image_root, skip_bad=cfg.skip_bad).records, cfg, device)
     res = {"merged_val_loss": eval_loss(bb, reasoner, ex, cfg.batch_size, max_batches=cfg.val_batches)}
     if mcq:
-        res["merged_val_mcq_acc"] = mcq_accuracy(bb, reasoner, val, mcq, cfg.image_height, order=cfg.order)
+        res["merged_val_mcq_acc"] = mcq_accuracy(bb, reasoner, cfg.mcq_data or val, mcq, cfg.image_height,
+                                                 order=cfg.order, max_new_tokens=cfg.mcq_tokens,
+                                                 pass2_layout=cfg.pass2_layout)
     return res
 
 

@@ -39,10 +39,12 @@ def train(cfg: TrainConfig) -> dict:
     return train_model(cfg)[0]
 
 
-def accumulate(t: Trainable, ex: Examples, micro_batches: list[list[int]], total_tokens: int, amp) -> tuple:
+def accumulate(t: Trainable, ex: Examples, micro_batches: list[list[int]], total_tokens: int, amp,
+               hint_max: float = 0.0, hint_weight: float = 1.0) -> tuple:
     """Backward of every micro-batch's summed token loss / total_tokens (the whole global batch's answer
     tokens), so the accumulated .grad is the gradient of the global batch's mean token loss, whatever the
-    split. Returns (summed loss, hint norms, patch norms)."""
+    split; with hint_max > 0, plus hint_weight * relu(hint/patch ratio - hint_max)^2 of each micro-batch's first
+    hint, averaged over the micro-batches (the bounded hint). Returns (summed loss, hint norms, patch norms)."""
     from edgevr.loop import two_pass_loss
 
     loss_sum, hint, patch = torch.zeros((), dtype=torch.float64, device="cpu"), [], []
@@ -53,7 +55,10 @@ def accumulate(t: Trainable, ex: Examples, micro_batches: list[list[int]], total
         expected = sum(ex.n_tokens(i) for i in mb)
         if st["n_tokens"] != expected:  # the normaliser must count exactly what the loss sums
             raise EdgevrError(f"{st['n_tokens']} answer tokens in the loss, expected {expected}")
-        (loss / total_tokens).backward()
+        objective = loss / total_tokens
+        if hint_max > 0 and "hint_ratio_t" in st:
+            objective = objective + hint_weight * torch.relu(st["hint_ratio_t"] - hint_max) ** 2 / len(micro_batches)
+        objective.backward()
         loss_sum += loss.detach().double().cpu()
         if "hint_norm" in st:
             hint.append(st["hint_norm"])
@@ -154,7 +159,8 @@ def _train(cfg: TrainConfig, d: Dist, out: Path) -> tuple[dict, Trainable | None
     for step in range(start, steps):
         batch = global_batch(step, len(ex), gbs, cfg.seed)
         total_tokens = sum(ex.n_tokens(i) for i in batch)
-        loss_sum, hint, patch = accumulate(t, ex, shard(batch, d, cfg.batch_size, cfg.grad_accum), total_tokens, amp)
+        loss_sum, hint, patch = accumulate(t, ex, shard(batch, d, cfg.batch_size, cfg.grad_accum), total_tokens, amp,
+                                           cfg.hint_max, cfg.hint_weight)
         loss_sum = all_reduce_grads(params, loss_sum, d)
         grad_norm = float(torch.nn.utils.clip_grad_norm_(params, cfg.max_grad_norm))
         lr = sched.get_last_lr()[0]
@@ -226,6 +232,7 @@ def validate(cfg: TrainConfig, t: Trainable, val, val_path: str | None, d: Dist,
     vex = Examples(t.bb, val.records, cfg, d.device)
     res = {"val_loss": eval_loss(t.bb, t.reasoner, vex, cfg.batch_size, max_batches=cfg.val_batches, amp=amp)}
     if cfg.mcq_eval:
-        res["val_mcq_acc"] = mcq_accuracy(t.bb, t.reasoner, val_path, cfg.mcq_eval, cfg.image_height,
-                                          order=cfg.order)
+        res["val_mcq_acc"] = mcq_accuracy(t.bb, t.reasoner, cfg.mcq_data or val_path, cfg.mcq_eval,
+                                          cfg.image_height, order=cfg.order, max_new_tokens=cfg.mcq_tokens,
+                                          pass2_layout=cfg.pass2_layout)
     return res
