@@ -40,8 +40,35 @@ def add_run_parser(sub) -> None:
     p.add_argument("--artifact", default=None,
                    help="artifact directory for --backend onnx (default: the shipped model's int8 artifact)")
     p.add_argument("--json", action="store_true", help="print one JSON object")
+    add_constraint_args(p)
     add_max_pixels(p)
     p.set_defaults(func=cmd_run)
+
+
+def add_constraint_args(p) -> None:
+    """Structured output: at most one constraint (edgevr.constraint; needs the `structured` extra)."""
+    g = p.add_mutually_exclusive_group()
+    g.add_argument("--json-schema", metavar="FILE", help="answer JSON that validates against this JSON schema")
+    g.add_argument("--regex", metavar="R", help="answer text that matches this regular expression")
+    g.add_argument("--choice", metavar="A,B,C", help="answer exactly one of these comma-separated strings")
+    g.add_argument("--grammar", metavar="FILE", help="answer text of this Lark (or GBNF) grammar")
+
+
+def constraint_from_args(args):
+    from edgevr.constraint import Constraint, schema_file
+
+    if args.json_schema:
+        return schema_file(args.json_schema)
+    if args.regex is not None:
+        return Constraint.regex(args.regex)
+    if args.choice is not None:
+        return Constraint.choice(args.choice.split(","))
+    if args.grammar:
+        path = Path(args.grammar)
+        if not path.is_file():
+            raise EdgevrError(f"{path}: no such grammar file")
+        return Constraint.lark(path.read_text(encoding="utf-8"))
+    return None
 
 
 def cmd_run(args) -> int:
@@ -59,7 +86,7 @@ def cmd_run(args) -> int:
         image = Video(frames, fps=args.fps)
     from edgevr.request import Request
 
-    req = Request(args.prompt, args.mode, args.tau, args.max_new_tokens)  # checked once, here
+    req = Request(args.prompt, args.mode, args.tau, args.max_new_tokens, constraint_from_args(args))  # checked once
     if args.backend is None:
         args.backend = default_backend()
     if args.backend == "onnx" and args.artifact is None and args.model == DEFAULT_MODEL:
@@ -78,7 +105,7 @@ def cmd_run(args) -> int:
         ablation=args.ablation, pass2_layout=args.pass2_layout, dtype=args.dtype, quant=args.quant, seed=args.seed,
         device="auto" if args.backend == "onnx" else "cpu"))
     check_new_tokens(eng, req.max_new_tokens)
-    res = eng.answer(image, req.prompt, mode=req.mode, tau=req.tau, max_new_tokens=req.max_new_tokens)
+    res = eng.answer_request(image, req)
     if args.json:
         d = eng.describe()
         print(json.dumps(dict(answer=res.answer, tokens=res.tokens, mode=res.mode, model=d["model"],
@@ -88,6 +115,8 @@ def cmd_run(args) -> int:
                               **({"video_frames": len(frames)} if args.video else {}),
                               skipped_pass2=res.skipped_pass2,
                               first_token_prob=res.first_token_prob,
+                              finish_reason="stop" if res.tokens and res.tokens[-1] in eng.eos_ids else "length",
+                              constraint=req.constraint and req.constraint.describe(),
                               timings_ms={k: round(v, 3) for k, v in res.timings_ms.items()})))
     else:
         print(printable(res.answer))

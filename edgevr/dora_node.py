@@ -6,8 +6,9 @@ Inputs (by id, like dora's VLM nodes):
   *text*   a question (an Arrow array of strings; the first non-empty one is used)
 Output:
   text     the answer, as a one-element string array, with metadata image_id (when the frame had one), question,
-           mode, skipped_pass2, first_token_prob, cache_hit, latency_ms (frame received -> answer sent) and
-           dropped_frames (stale frames dropped so far)
+           mode, skipped_pass2, first_token_prob, cache_hit, latency_ms (frame received -> answer sent),
+           dropped_frames (stale frames dropped so far) and finish_reason (stop, or length: max_new_tokens ran out)
+           With --schema FILE (EDGEVR_SCHEMA) every answer is JSON valid against that JSON schema (when it stops).
 
 Only the newest frame is kept: a frame that is replaced before it was answered is dropped and counted, never
 queued. A question is answered about the newest frame (it waits for the first one). With a default question
@@ -67,6 +68,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help=f"frame cache size in MiB (default {DEFAULT_CACHE_MB}; 0 disables)")
     p.add_argument("--threads", type=Range(int, 0, 4096), default=_env("THREADS", "0"))
     p.add_argument("--output", default=_env("OUTPUT", "text"), help="the output id answers go to")
+    p.add_argument("--schema", default=_env("SCHEMA"), metavar="FILE",
+                   help="a JSON schema every answer is constrained to (needs the structured extra)")
     add_max_pixels(p, default=_env("MAX_PIXELS"))
 
 
@@ -127,8 +130,8 @@ class FrameNode:
     it answers with `send(output_id, pyarrow array, metadata)`."""
 
     def __init__(self, session, send, mode="loop", tau=0.9, max_new_tokens=32, question=None, output="text",
-                 log=lambda msg: print(msg, file=sys.stderr, flush=True)):
-        self.session, self.send, self.log = session, send, log
+                 log=lambda msg: print(msg, file=sys.stderr, flush=True), constraint=None):
+        self.session, self.send, self.log, self.constraint = session, send, log, constraint
         self.mode, self.tau, self.max_new_tokens, self.question, self.output = mode, tau, max_new_tokens, question, output
         self.frame = None  # (value, metadata, received_at) of the newest frame
         self.answered = True  # whether the newest frame has been answered
@@ -163,7 +166,8 @@ class FrameNode:
             return
         for q in todo:
             try:
-                ans = self.session.answer(image, q, mode=self.mode, tau=self.tau, max_new_tokens=self.max_new_tokens)
+                ans = self.session.answer(image, q, mode=self.mode, tau=self.tau, max_new_tokens=self.max_new_tokens,
+                                          constraint=self.constraint)
             except EdgevrError as e:
                 self.stats["errors"] += 1
                 self.log(f"edgevr dora-node: error: {e}")
@@ -173,7 +177,8 @@ class FrameNode:
             out = dict(question=q, mode=ans.mode, skipped_pass2=ans.skipped_pass2,
                        first_token_prob=float(ans.first_token_prob or 0.0), cache_hit=ans.cache_hit,
                        latency_ms=round((time.perf_counter() - t_in) * 1e3, 3),
-                       engine_ms=round(ans.timings_ms.get("total", 0.0), 3), dropped_frames=self.stats["dropped"])
+                       engine_ms=round(ans.timings_ms.get("total", 0.0), 3), dropped_frames=self.stats["dropped"],
+                       finish_reason=ans.finish_reason)
             image_id = meta.get("image_id", meta.get("id"))
             if image_id is not None:
                 out["image_id"] = str(image_id)
@@ -191,6 +196,11 @@ def run(args) -> int:
     from edgevr.datasets import apply_max_pixels
 
     apply_max_pixels(args)
+    constraint = None
+    if args.schema:
+        from edgevr.constraint import schema_file
+
+        constraint = schema_file(args.schema)  # a bad schema fails before the model loads
     session = Session.load(args.model, reasoner=args.reasoner, backend=args.backend, artifact=args.artifact,
                            dtype=args.dtype, order=args.order, ablation=args.ablation, quant=args.quant, seed=args.seed,
                            pass2_layout=args.pass2_layout,
@@ -202,7 +212,7 @@ def run(args) -> int:
         raise EdgevrError("edgevr dora-node runs as a node of a dora dataflow (`dora run dataflow.yml`), not on its "
                           f"own: {' '.join(str(e).split())[:200]}") from None
     fn = FrameNode(session, lambda o, v, m: node.send_output(o, v, m), args.mode, args.tau, args.max_new_tokens,
-                   args.question, args.output)
+                   args.question, args.output, constraint=constraint)
     try:
         while True:
             event = node.next()

@@ -174,11 +174,12 @@ class Stream:
 
     _END = object()
 
-    def __init__(self, session: "Session", image, prompt, mode, tau, max_new_tokens, timeout=None):
+    def __init__(self, session: "Session", image, prompt, mode, tau, max_new_tokens, timeout=None, constraint=None):
         self._q: deque = deque()
         self._cv = threading.Condition()
         self.answer: Answer | None = None
-        self.job = session.submit(image, prompt, mode, tau, max_new_tokens, on_text=self._push, timeout=timeout)
+        self.job = session.submit(image, prompt, mode, tau, max_new_tokens, on_text=self._push, timeout=timeout,
+                                  constraint=constraint)
         self.job.future.add_done_callback(lambda f: self._push(self._END))
 
     def _push(self, x) -> None:
@@ -268,11 +269,12 @@ class Session:
         self.answer(img, "Describe the scene.", mode=mode, max_new_tokens=2)
 
     def submit(self, image, prompt: "str | Request", mode: str = "loop", tau: float = 0.9, max_new_tokens: int = 32,
-               on_text: Callable[[str], None] | None = None, timeout: float | None = None) -> Job:
+               on_text: Callable[[str], None] | None = None, timeout: float | None = None, constraint=None) -> Job:
         """Queue one request and return at once; `job.future.result()` is its Answer. Raises QueueFull when
         max_queue requests are already waiting, EdgevrError on bad arguments. `prompt` may be a Request (already
-        checked: mode, tau and max_new_tokens come from it)."""
-        req = prompt if isinstance(prompt, Request) else Request(prompt, mode, tau, max_new_tokens)
+        checked: mode, tau, max_new_tokens and the constraint come from it). constraint: an
+        edgevr.constraint.Constraint the answer must satisfy (structured output)."""
+        req = prompt if isinstance(prompt, Request) else Request(prompt, mode, tau, max_new_tokens, constraint)
         prompt, mode = req.prompt, req.mode
         if req.mode not in self.modes:
             raise EdgevrError(f"unknown mode {mode!r} for the {self.backend} backend; use one of {', '.join(self.modes)}")
@@ -294,21 +296,22 @@ class Session:
         return job
 
     def answer(self, image, prompt: str, mode: str = "loop", tau: float = 0.9, max_new_tokens: int = 32,
-               timeout: float | None = None) -> Answer:
-        job = self.submit(image, prompt, mode, tau, max_new_tokens, timeout=timeout)
+               timeout: float | None = None, constraint=None) -> Answer:
+        job = self.submit(image, prompt, mode, tau, max_new_tokens, timeout=timeout, constraint=constraint)
         return self.wait(job, timeout)
 
     def answer_batch(self, images, prompts, mode: str = "loop", tau: float = 0.9, max_new_tokens: int = 32,
-                     timeout: float | None = None) -> list[Answer]:
+                     timeout: float | None = None, constraint=None) -> list[Answer]:
         """Several requests at once (the worker batches those with the same layout, up to max_batch)."""
         if isinstance(prompts, str):
             prompts = [prompts] * len(images)
-        jobs = [self.submit(im, p, mode, tau, max_new_tokens, timeout=timeout) for im, p in zip(images, prompts)]
+        jobs = [self.submit(im, p, mode, tau, max_new_tokens, timeout=timeout, constraint=constraint)
+                for im, p in zip(images, prompts)]
         return [self.wait(j, timeout) for j in jobs]
 
     def stream(self, image, prompt: str, mode: str = "loop", tau: float = 0.9, max_new_tokens: int = 32,
-               timeout: float | None = None) -> Stream:
-        return Stream(self, image, prompt, mode, tau, max_new_tokens, timeout)
+               timeout: float | None = None, constraint=None) -> Stream:
+        return Stream(self, image, prompt, mode, tau, max_new_tokens, timeout, constraint)
 
     def wait(self, job: Job, timeout: float | None = None) -> Answer:
         try:
@@ -468,7 +471,8 @@ class Session:
         self.stats["batches"] += 1
         self.stats["batched_requests"] += len(jobs)
         return self.engine.answer_batch([j.image for j in jobs], [j.prompt for j in jobs], mode=j0.mode, tau=j0.tau,
-                                        max_new_tokens=j0.max_new_tokens, **kw)
+                                        max_new_tokens=j0.max_new_tokens,
+                                        constraint=[j.request.constraint for j in jobs], **kw)
 
     def _finish(self, jobs: list[Job], results, engine_s: float) -> None:
         now = time.perf_counter()

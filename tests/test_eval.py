@@ -34,10 +34,11 @@ class Scripted:
     """An engine whose reply is reply(prompt, call index); it records what it was shown."""
 
     def __init__(self, reply):
-        self.reply, self.calls = reply, []
+        self.reply, self.calls, self.constraints = reply, [], []
 
-    def answer(self, image, prompt, mode="loop", tau=0.9, max_new_tokens=32):
+    def answer(self, image, prompt, mode="loop", tau=0.9, max_new_tokens=32, constraint=None):
         self.calls.append((image, prompt, mode))
+        self.constraints.append(constraint)
         return Result([], self.reply(prompt, len(self.calls) - 1), mode, skipped_pass2=mode == "baseline")
 
 
@@ -308,6 +309,25 @@ def test_navigation_turns_move_nothing_and_are_not_malformed(tmp_path):
     assert s["malformed"] == 0 and len(engine.calls) == 8
     assert all(r["final_distance"] == pytest.approx(r["start_distance"]) for r in recs)
     assert "go to the" in engine.calls[0][1] and engine.calls[0][0].size == (32, 24)
+
+
+def test_navigation_replies_are_constrained_to_the_action_schema_unless_free_text(tmp_path):
+    _, _, engine = _nav(tmp_path, lambda p, i: '{"action": "left"}', "schema", max_steps=1)
+    schema = engine.constraints[0].schema
+    assert schema["properties"]["action"]["enum"] == ["stay", "forward", "left", "right"]
+    assert all(c == engine.constraints[0] for c in engine.constraints)
+    cfg = EvalConfig("navigation", model="tiny-qwen2.5-vl", episodes=1, max_steps=1, size=(32, 24), free_text=True,
+                     out=str(tmp_path / "free"))
+    free = Scripted(lambda p, i: '{"action": "left"}')
+    s = run_eval(cfg, engine=free, progress=False)
+    assert free.constraints == [None] and s["constrained"] is False
+
+
+def test_navigation_on_a_random_model_is_never_malformed_when_constrained(cli, tmp_path):
+    js = tmp_path / "s.json"
+    assert cli(NAVIGATION + ["--out", str(tmp_path / "run"), "--json", str(js)]) == 0
+    s = json.loads(js.read_text())
+    assert s["constrained"] and s["malformed"] == 0 and s["steps"] == 6
 
 
 def test_malformed_replies_skip_the_step_and_count_for_every_step_left(tmp_path):

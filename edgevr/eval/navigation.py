@@ -1,6 +1,7 @@
 """navigation: the paper's protocol in the offline navsim room (or habitat-sim). A goal in words, the egocentric
 view, a JSON reply {"action": ...} (constants.ACTIONS) moving navsim.STEP_M or turning navsim.TURN_DEG; metric:
-the final distance to the goal averaged over episodes; malformed replies skip the step and are counted."""
+the final distance to the goal averaged over episodes; malformed replies skip the step and are counted. Replies
+are constrained to the action schema (edgevr.constraint) unless --free-text."""
 
 from __future__ import annotations
 
@@ -8,6 +9,7 @@ import json
 from pathlib import Path
 
 from edgevr.answers import parse_action
+from edgevr.constants import ACTIONS
 from edgevr.errors import EdgevrError
 from edgevr.eval.config import EvalConfig
 from edgevr.eval.task import Context, Item, mean, timed_answer
@@ -95,7 +97,10 @@ class Navigation:
         return [Item(ep.id or f"episode {i}", ep) for i, ep in enumerate(episodes)], 0
 
     def setup(self, ctx: Context, judge=None) -> None:
+        from edgevr.constraint import Constraint, action_schema
+
         ctx.sim = make_sim(ctx.cfg, ctx.cfg.size or self.size)
+        ctx.constraint = None if ctx.cfg.free_text else Constraint.json_schema(action_schema(ACTIONS))
 
     def run(self, ctx: Context, item: Item) -> dict:
         """max_steps steps, or fewer: when a step leaves the pose unchanged (stay, a blocked forward, a malformed
@@ -114,7 +119,8 @@ class Navigation:
         steps, malformed = [], 0
         for k in range(cfg.max_steps):
             views = hist.frames
-            res, ms = timed_answer(ctx, views if cfg.history > 1 else views[0], prompt_for(ep.goal_text, len(views)))
+            res, ms = timed_answer(ctx, views if cfg.history > 1 else views[0], prompt_for(ep.goal_text, len(views)),
+                                   ctx.constraint)
             action = parse_action(res.answer)
             moved = sim.step(action) if action is not None else False
             malformed += action is None
@@ -137,12 +143,13 @@ class Navigation:
              "mean_start_distance": mean(r["start_distance"] for r in good),
              "malformed": sum(r["malformed"] for r in good), "steps": len(good) * cfg.max_steps}
         s["malformed_rate"] = s["malformed"] / s["steps"] if good else None
+        s["constrained"] = not cfg.free_text
         s["success_rate"] = mean(float(r["success"]) for r in good)
         s["mean_latency_ms"] = mean(st["latency_ms"] for r in good for st in r["steps"])
         return s
 
     def describe(self, s: dict) -> str:
-        return f"malformed={s['malformed']}/{s['steps']} steps"
+        return f"malformed={s['malformed']}/{s['steps']} steps" + ("" if s.get("constrained", True) else " (free text)")
 
 
 TASK = Navigation()

@@ -30,6 +30,7 @@ class Context:
     engine: object
     judge: object = None  # mementos
     sim: object = None  # navigation
+    constraint: object = None  # navigation: the action schema (edgevr.constraint), None for --free-text
 
 
 class Task(Protocol):
@@ -97,9 +98,11 @@ def mean(xs):
     return sum(xs) / len(xs) if xs else None
 
 
-def timed_answer(ctx: Context, image, prompt: str) -> tuple[object, float]:
+def timed_answer(ctx: Context, image, prompt: str, constraint=None) -> tuple[object, float]:
     t = time.perf_counter()
-    res = ctx.engine.answer(image, prompt, mode=ctx.cfg.mode, tau=ctx.cfg.tau, max_new_tokens=ctx.cfg.max_new_tokens)
+    kw = {} if constraint is None else {"constraint": constraint}
+    res = ctx.engine.answer(image, prompt, mode=ctx.cfg.mode, tau=ctx.cfg.tau, max_new_tokens=ctx.cfg.max_new_tokens,
+                            **kw)
     return res, (time.perf_counter() - t) * 1e3
 
 

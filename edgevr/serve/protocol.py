@@ -3,7 +3,10 @@
 One request is one user turn with exactly one image: `messages` is a single user message whose content parts
 are `text` (joined with newlines into the question) and one `image_url`: a `data:image/png|jpeg;base64,...`
 URL, or a local path / file:// URL under an allow-listed --image-dir. Remote URLs are never fetched. The
-`edgevr` object (mode, tau) picks the loop. Decoding is greedy: temperature/top_p are accepted and ignored."""
+`edgevr` object (mode, tau) picks the loop. Decoding is greedy: temperature/top_p are accepted and ignored.
+Structured outputs: OpenAI's `response_format` (json_object; json_schema, always enforced whatever `strict` says)
+or vLLM's `structured_outputs` (exactly one of json, regex, choice, grammar, json_object), sent by the openai
+client as extra_body."""
 
 from __future__ import annotations
 
@@ -15,6 +18,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from urllib.parse import unquote, urlparse
 
+from edgevr.constraint import Constraint
 from edgevr.errors import EdgevrError
 from edgevr.request import Request
 
@@ -91,6 +95,56 @@ def _sampling(body: dict) -> None:
     if stop is not None and not (isinstance(stop, str) or (isinstance(stop, list) and len(stop) <= 4
                                                             and all(isinstance(x, str) for x in stop))):
         raise bad("'stop' must be a string or a list of at most 4 strings", "stop")
+
+
+STRUCTURED = {"json": "json_schema", "regex": "regex", "choice": "choice", "grammar": "grammar",
+              "json_object": "json_object"}  # vLLM's structured_outputs fields -> edgevr.constraint kinds
+
+
+def _response_format(rf) -> Constraint | None:
+    if not isinstance(rf, dict) or rf.get("type") not in ("text", "json_object", "json_schema"):
+        raise bad("'response_format' must be an object with type 'text', 'json_object' or 'json_schema'",
+                  "response_format")
+    if rf["type"] == "text":
+        return None
+    if rf["type"] == "json_object":
+        return Constraint.json_object()
+    js = rf.get("json_schema")
+    if not isinstance(js, dict) or not isinstance(js.get("name"), str) or not isinstance(js.get("schema"), dict):
+        raise bad("response_format json_schema needs 'json_schema': {'name': ..., 'schema': {...}}",
+                  "response_format")
+    if not isinstance(js.get("strict", True), bool):
+        raise bad("'response_format.json_schema.strict' must be a boolean", "response_format")
+    return Constraint.json_schema(js["schema"])
+
+
+def _structured(so) -> Constraint:
+    if not isinstance(so, dict):
+        raise bad("'structured_outputs' must be an object", "structured_outputs")
+    given = {k: v for k, v in so.items() if v is not None and v is not False}
+    unknown = set(given) - set(STRUCTURED)
+    if unknown or len(given) != 1:
+        raise bad(f"'structured_outputs' takes exactly one of {', '.join(STRUCTURED)}"
+                  + (f" (unknown: {', '.join(sorted(unknown))})" if unknown else ""), "structured_outputs")
+    (name, value), = given.items()
+    if name == "json_object":
+        return Constraint.json_object()
+    return Constraint(STRUCTURED[name], value)
+
+
+def parse_constraint(body: dict) -> Constraint | None:
+    """The request's constraint (None: free text); a bad one is a 400 before any work."""
+    rf, so = body.get("response_format"), body.get("structured_outputs")
+    param = "structured_outputs" if so is not None else "response_format"
+    try:
+        c = None if rf is None else _response_format(rf)
+        if so is not None:
+            if c is not None:
+                raise bad("send either 'response_format' or 'structured_outputs', not both", param)
+            c = _structured(so)
+    except EdgevrError as e:
+        raise bad(str(e), param, "invalid_constraint") from None
+    return c
 
 
 def _text(s: str, where: str) -> str:
@@ -222,8 +276,10 @@ def parse_chat(raw: bytes, limits: Limits) -> ChatRequest:
     mode = ext.get("mode", limits.default_mode)
     if mode not in limits.modes:
         raise bad(f"unknown mode {mode!r}; use one of {', '.join(limits.modes)}", "edgevr.mode", "invalid_mode")
+    constraint = parse_constraint(body)
     try:  # the one Request, checked once here; the Session takes it as it is
-        req = Request(prompt, mode, ext.get("tau", limits.default_tau), max_tokens or limits.default_max_tokens)
+        req = Request(prompt, mode, ext.get("tau", limits.default_tau), max_tokens or limits.default_max_tokens,
+                      constraint)
     except EdgevrError as e:  # the text, mode and max_tokens were checked above with their own params: tau is left
         raise (bad(f"edgevr.{e}", "edgevr.tau") if str(e).startswith("tau") else bad(str(e), "messages")) from None
     data, source = _image_bytes(images[0], limits)
