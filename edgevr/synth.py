@@ -15,6 +15,9 @@ behaviour plus one caption from each of three other behaviours, shuffled, all na
 side. Rendering is supersampled 2x with PIL and only depends on the seed, so the same seed
 gives byte-identical PNGs.
 
+people=True (`edgevr data synth --people`, make_people_sample) is the people split, where the question names one
+of two or three people (see its section below).
+
 hard=True (`edgevr data synth --hard`) draws from its own random stream a harder split: person B is
 smaller, a busy bystander (one of the non-interrupting behaviours) stands on the visitor's side, a
 plant may hide B's lower body, and the frame has lower contrast. The default split is unchanged.
@@ -373,6 +376,138 @@ def make_sample(i: int, seed: int, size: tuple[int, int] = (640, 360), hard: boo
                   answer=answer, answer_text=options[answer], label=label, side=side, info=info)
 
 
+# --- the people split ---------------------------------------------------------------------------------------
+# The people split: scenes where the question decides what to look at.
+#
+# A robot stands behind an information desk. Two or three people stand in front of it, each in a slot (left,
+# middle, right), each with a different behaviour (edgevr.synth.BEHAVIOURS) and a different shirt. The question
+# names one of them, by slot ("the person on the left") or by shirt ("the person in the red shirt"), as the paper's
+# two MCQs per event do; the options are the named person's behaviour and the other people's behaviours (the
+# distractors a model that ignores the question would pick), filled up to four with behaviours nobody shows, all
+# phrased about the named person. People are drawn large (about 0.4-0.5 of the frame height) so that every cue
+# covers a few vision patches; the phone (interact_while_waiting) and the raised hand (calm_signal) stay small on
+# purpose. Rendering is supersampled 2x and depends only on (seed, index): the same seed gives identical PNGs.
+#
+# Each sample's `info` says where every person was drawn (`people`: slot, shirt, behaviour, box as fractions of the
+# frame), so per-person supervision can target each person's own image tokens.
+SLOTS = ("left", "middle", "right")
+REFERENTS = ("slot", "shirt")
+PEOPLE_QUESTIONS = (
+    "The robot at the information desk sees several people. What is {who} doing?",
+    "Several people are near the robot's desk. How is {who} behaving?",
+    "A robot at a reception desk watches the people in front of it. What is {who} doing?",
+)
+
+
+@dataclass
+class PeopleSample:
+    id: str
+    image: Image.Image
+    question: str
+    options: list[str]
+    answer: int
+    answer_text: str
+    label: str  # the named person's behaviour
+    who: str  # how the question names them: "the person on the left", "the person in the red shirt"
+    referent: str  # slot or shirt
+    info: dict = field(default_factory=dict)
+
+    def row(self, image_path: str) -> dict:
+        return {"image": image_path, "question": self.question, "options": self.options, "answer": self.answer,
+                "label": self.label, "answer_text": self.answer_text, "who": self.who, "referent": self.referent,
+                "people": self.info["people"], "asked": self.info["asked"]}
+
+
+def who_phrase(person: dict, referent: str) -> str:
+    if referent == "slot":
+        return "the person in the middle" if person["slot"] == "middle" else f"the person on the {person['slot']}"
+    return f"the person in the {person['shirt']} shirt"
+
+
+def caption(behaviour: str, who: str, rng: random.Random) -> str:
+    """One of the behaviour's captions (edgevr.synth.CAPTIONS), about `who` instead of "the person on the side"."""
+    text = rng.choice(CAPTIONS[behaviour]).replace("The person on the {side}", who[0].upper() + who[1:])
+    return text.replace("{side}", "side")
+
+
+def build_options(rng: random.Random, people: list[dict], asked: int, who: str) -> tuple[list[str], int]:
+    """The asked person's behaviour, every other person's (the distractors), then unshown ones, shuffled."""
+    mine = people[asked]["behaviour"]
+    others = [p["behaviour"] for i, p in enumerate(people) if i != asked]
+    unshown = [b for b in BEHAVIOURS if b != mine and b not in others]
+    chosen = [mine] + others + rng.sample(unshown, 3 - len(others))
+    order = list(range(4))
+    rng.shuffle(order)
+    return [caption(chosen[k], who, rng) for k in order], order.index(0)
+
+
+def render_people(rng: random.Random, people: list[dict], size: tuple[int, int]) -> tuple[Image.Image, list]:
+    """The scene with `people` (slot, behaviour, shirt colour index); returns the image and each person's box."""
+    W0, H0 = size
+    ss = 2
+    W, H = W0 * ss, H0 * ss
+    img = Image.new("RGB", (W, H))
+    d = ImageDraw.Draw(img, "RGBA")
+    _draw_background(d, rng, W, H, H * rng.uniform(0.5, 0.55))
+    cx = W * (0.5 + rng.uniform(-0.02, 0.02))
+    desk_top, desk_bottom = H * 0.50, H * 0.66
+    desk_half = W * rng.uniform(0.12, 0.14)
+    _draw_robot(d, cx, desk_top, H * 0.8, rng.choice(ACCENTS))
+    desk = _jitter(rng, rng.choice(DESKS))
+    d.rectangle([cx - desk_half, desk_top, cx + desk_half, desk_bottom], fill=desk)
+    drawn = []
+    centre = {"left": 0.2, "middle": 0.5, "right": 0.8}
+    middle = any(p["slot"] == "middle" for p in people)
+    for p in people:
+        x = W * (centre[p["slot"]] + rng.uniform(-0.03, 0.03))
+        facing = 1 if x < cx else -1
+        lean, height = 0.0, H * rng.uniform(0.42, 0.48)
+        if p["behaviour"] == "interrupt":  # leaning in; up at the desk's edge when nobody stands in between
+            lean = 0.35
+            if p["slot"] != "middle" and not middle:
+                x = cx - facing * (desk_half + W * rng.uniform(0.0, 0.03))
+        drawn.append(Person(x=x, feet=H * rng.uniform(0.92, 0.97), height=height, facing=facing,
+                            shirt=SHIRTS[p["shirt_index"]], pants=rng.choice(PANTS), skin=rng.choice(SKINS),
+                            hair=rng.choice(HAIRS), pose=p["behaviour"], lean=lean))
+    for person in sorted(drawn, key=lambda q: q.feet):
+        _draw_person(d, person)
+    return img.reduce(ss), [_person_box(q, W, H) for q in drawn]
+
+
+def make_people_sample(i: int, seed: int, size: tuple[int, int] = (320, 180)) -> PeopleSample:
+    """Sample i of the people split: the named person's behaviour cycles through BEHAVIOURS; the rest (how many
+    people, their slots, behaviours and shirts, which one is named and how) comes from the seed."""
+    rng = random.Random(f"edgevr-people:{seed}:{i}")
+    n = rng.choice((2, 3))
+    slots = sorted(rng.sample(SLOTS, n), key=SLOTS.index)
+    asked = rng.randrange(n)
+    label = BEHAVIOURS[i % len(BEHAVIOURS)]
+    behaviours = [label if k == asked else None for k in range(n)]
+    rest = rng.sample([b for b in BEHAVIOURS if b != label], n - 1)
+    behaviours = [b if b is not None else rest.pop() for b in behaviours]
+    shirts = rng.sample(range(len(SHIRTS)), n)
+    people = [dict(slot=s, behaviour=b, shirt_index=c, shirt=SHIRT_NAMES[c]) for s, b, c in zip(slots, behaviours,
+                                                                                                 shirts)]
+    referent = rng.choice(REFERENTS)
+    who = who_phrase(people[asked], referent)
+    options, answer = build_options(rng, people, asked, who)
+    question = rng.choice(PEOPLE_QUESTIONS).format(who=who)
+    image, boxes = render_people(rng, people, size)
+    for p, box in zip(people, boxes):
+        p["box"] = box
+        del p["shirt_index"]
+    info = dict(people=people, asked=asked)
+    return PeopleSample(id=f"p{seed}_{i:06d}", image=image, question=question, options=options, answer=answer,
+                        answer_text=options[answer], label=label, who=who, referent=referent, info=info)
+
+
+def generate_people(n: int, seed: int, size: tuple[int, int] = (320, 180)) -> list[PeopleSample]:
+    size = _check_size(size)
+    if n < 0:
+        raise EdgevrError(f"synth: n must be >= 0, got {n}")
+    return [make_people_sample(i, seed, size) for i in range(n)]
+
+
 def _check_size(size) -> tuple[int, int]:
     try:
         w, h = (int(v) for v in size)
@@ -403,9 +538,11 @@ def split_indices(n: int, seed: int, splits=(0.8, 0.1, 0.1)) -> dict[str, list[i
 
 
 def write_dataset(out_dir, n: int, seed: int, splits=(0.8, 0.1, 0.1), size: tuple[int, int] = (640, 360),
-                  progress: bool = False, hard: bool = False) -> dict[str, int]:
+                  progress: bool = False, hard: bool = False, people: bool = False) -> dict[str, int]:
     """Writes train/val/test.jsonl (intentions rows) and images/*.png; returns rows per split."""
     size = _check_size(size)
+    if hard and people:
+        raise EdgevrError("synth: --hard and --people are different splits; pick one")
     if n < 1:
         raise EdgevrError(f"synth: n must be >= 1, got {n}")
     parts = split_indices(n, seed, splits)
@@ -422,7 +559,7 @@ def write_dataset(out_dir, n: int, seed: int, splits=(0.8, 0.1, 0.1), size: tupl
 
         indices = tqdm(indices, desc="synth", unit="img")
     for i in indices:
-        s = make_sample(i, seed, size, hard)
+        s = make_people_sample(i, seed, size) if people else make_sample(i, seed, size, hard)
         rel = f"images/{s.id}.png"
         s.image.save(out / rel, format="PNG")
         rows[split_of[i]].append(s.row(rel))
@@ -443,6 +580,8 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
     synth.add_argument("--size", type=size_type, default=(640, 360), help="WIDTHxHEIGHT (default 640x360)")
     synth.add_argument("--hard", action="store_true", help="the harder split: smaller, partly hidden person, a "
                        "busy bystander, lower contrast (its own random stream)")
+    synth.add_argument("--people", action="store_true", help="the people split: two or three people, the "
+                       "question names one (by place or shirt), the others' behaviours are the distractors")
     synth.set_defaults(func=main_data)
     data.set_defaults(func=main_data)
     return data
@@ -452,6 +591,6 @@ def main_data(args) -> int:
     if getattr(args, "data_command", None) != "synth":
         raise EdgevrError(f"data: unknown subcommand {getattr(args, 'data_command', None)!r}")
     counts = write_dataset(args.out, args.n, args.seed, size=args.size, progress=True,
-                           hard=getattr(args, "hard", False))
+                           hard=getattr(args, "hard", False), people=getattr(args, "people", False))
     print(f"wrote {sum(counts.values())} images to {args.out}: " + ", ".join(f"{k}={v}" for k, v in counts.items()))
     return 0

@@ -6,6 +6,7 @@ import random
 import numpy as np
 import pytest
 
+from edgevr import synth
 from edgevr.errors import EdgevrError
 from edgevr.synth import (BEHAVIOURS, CAPTIONS, SIDES, add_parser, format_mcq, generate, render_scene,
                           write_dataset)
@@ -116,3 +117,59 @@ def test_cli_parser_and_handler(tmp_path, capsys):
     assert "wrote 10 images" in capsys.readouterr().out
     with pytest.raises(SystemExit):
         parser.parse_args(["data", "synth", "--out", str(tmp_path), "--size", "big"])
+
+
+# --- the people split: the question decides whom to look at ---------------------------------------------------------
+def _people(n=60, seed=3):
+    return synth.generate_people(n, seed, size=(320, 180))
+
+
+def test_people_split_is_deterministic_from_its_seed():
+    a, b = _people(4), _people(4)
+    assert [s.image.tobytes() for s in a] == [s.image.tobytes() for s in b]
+    assert a[0].image.tobytes() != synth.make_people_sample(0, 4, (320, 180)).image.tobytes()
+
+
+def test_the_question_names_exactly_one_present_person_and_the_answer_is_their_behaviour():
+    for s in _people():
+        people, asked = s.info["people"], s.info["asked"]
+        assert 2 <= len(people) <= 3 and len({p["behaviour"] for p in people}) == len(people)
+        assert len({p["slot"] for p in people}) == len({p["shirt"] for p in people}) == len(people)
+        named = [p for p in people if synth.who_phrase(p, s.referent) == s.who]
+        assert named == [people[asked]] and s.who in s.question
+        assert s.label == people[asked]["behaviour"]
+        assert s.options[s.answer] == s.answer_text and s.answer_text.lower().startswith(s.who)
+
+
+def test_the_other_peoples_behaviours_are_the_distractors():
+    def behaviour_of(option, who):  # the caption's text after its subject names its behaviour
+        rest = option[len(who):]
+        return next(b for b, caps in synth.CAPTIONS.items() if any(c.endswith(rest) for c in caps))
+
+    for s in _people():
+        shown = [behaviour_of(o, s.who) for o in s.options]
+        assert len(s.options) == 4 and len(set(shown)) == 4
+        assert shown[s.answer] == s.label
+        assert {p["behaviour"] for p in s.info["people"]} <= set(shown)  # every person present is an option
+        assert all(o.lower().startswith(s.who) for o in s.options)  # all about the named person
+
+
+def test_people_are_large_and_every_behaviour_slot_and_referent_appears():
+    samples = _people(100)
+    heights = [p["box"][3] - p["box"][1] for s in samples for p in s.info["people"]]
+    assert min(heights) > 0.4  # each person covers a few vision patches top to bottom
+    assert {s.label for s in samples} == set(synth.BEHAVIOURS)
+    assert {s.referent for s in samples} == {"slot", "shirt"}
+    assert {p["slot"] for s in samples for p in s.info["people"]} == set(synth.SLOTS)
+    assert {len(s.info["people"]) for s in samples} == {2, 3}
+
+
+def test_people_rows_are_intentions_rows(tmp_path):
+    from edgevr.datasets import read_intentions
+
+    counts = synth.write_dataset(tmp_path, 10, 0, size=(320, 180), people=True)
+    assert sum(counts.values()) == 10
+    recs = read_intentions(tmp_path / "train.jsonl").records
+    assert recs and all(len(r.options) == 4 and 0 <= r.answer < 4 for r in recs)
+    with pytest.raises(EdgevrError, match="pick one"):
+        synth.write_dataset(tmp_path / "x", 10, 0, hard=True, people=True)
