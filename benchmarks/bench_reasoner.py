@@ -1,0 +1,95 @@
+"""A reasoner against the plain model and its controls on the held-out intention split of bench_mini (synth seed
+900, never used by training or selection), in the paper's pass-2 layout: the plain model, the duplicated image
+(the loop's layout with no hint), the shipped reasoner and the reasoner under test (--reasoner DIR). Per item:
+accuracy, phrase accuracy (the answer's behaviour phrase names the right behaviour: what the hint can change) and
+the letter step (wrong letter given the right phrase: what the layout can break). Paired differences with
+percentile-bootstrap intervals (items resampled). Resumable: every configuration is an `edgevr eval` run with its
+records on disk; --configs runs a subset, so two processes can share the work.
+
+    python benchmarks/bench_reasoner.py --reasoner runs/reasoner-sweep/best/reasoner --n 5000 \\
+        --json benchmarks/results/mini_reasoner_sweep.json [--configs plain,duplicate] [--report-only]
+"""
+
+from __future__ import annotations
+
+import sys
+import time
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from bench_mini import open_split, paired_diff, records, recipe, split_parser, wilson, write_results  # noqa: E402
+
+CONFIGS = ("plain", "duplicate", "shipped", "trained")
+
+
+def phrase_of(raw: str) -> str | None:
+    """The behaviour whose recipe phrase opens the answer (None: no known phrase)."""
+    text = raw.strip().lower()
+    return next((b for b, p in recipe().PHRASES.items() if text.startswith(p.lower())), None)
+
+
+def main(argv=None) -> int:
+    ap = split_parser(__doc__.splitlines()[0], "runs/mini-reasoner")
+    ap.add_argument("--reasoner", required=True, help="the reasoner under test (a directory)")
+    ap.add_argument("--configs", default=",".join(CONFIGS), help="the configurations this process runs")
+    ap.add_argument("--report-only", action="store_true", help="no new answers: report what the records hold")
+    args = ap.parse_args(argv)
+    from edgevr.benchlib.env import machine_info
+    from edgevr.eval import EvalConfig, run_eval
+
+    t0 = time.time()
+    out, test, _ = open_split(args)
+    base = EvalConfig(task="intentions", model=args.model, data=str(test), max_new_tokens=args.max_new_tokens)
+    cfgs = {"plain": replace(base, mode="baseline", reasoner=None),
+            "duplicate": replace(base, mode="loop", ablation="duplicate_image"),
+            "shipped": replace(base, mode="loop", reasoner="auto"),
+            "trained": replace(base, mode="loop", reasoner=args.reasoner)}
+    want = [c for c in args.configs.split(",") if c]
+    bad = [c for c in want if c not in cfgs]
+    if bad:
+        raise SystemExit(f"unknown --configs {', '.join(bad)}; use {', '.join(CONFIGS)}")
+    if not args.report_only:
+        for name in want:
+            run_eval(replace(cfgs[name], out=str(out / name)), resume=(out / name / "records.jsonl").is_file(),
+                     progress=sys.stderr.isatty())
+    have = {n: records(out / n) for n in CONFIGS if (out / n / "records.jsonl").is_file()}
+    ids = sorted(set.intersection(*(set(r) for r in have.values())), key=lambda i: int(i.split()[-1]))
+    rows, per = [], {}
+    for name, recs in have.items():
+        c = np.array([recs[i]["correct"] for i in ids])
+        phrase = np.array([phrase_of(recs[i]["raw"]) == recs[i]["label"] for i in ids])
+        letter_err = np.array([(phrase_of(recs[i]["raw"]) == recs[i]["label"]) and not recs[i]["correct"]
+                               for i in ids])
+        per[name] = dict(correct=c, phrase=phrase)
+        rows.append(dict(config=name, n=int(c.size), accuracy=round(float(c.mean()), 4),
+                         ci=wilson(int(c.sum()), int(c.size)), phrase_accuracy=round(float(phrase.mean()), 4),
+                         letter_error_given_phrase=round(float(letter_err.sum() / max(phrase.sum(), 1)), 4)))
+    diffs = {}
+    for a, b in (("plain", "trained"), ("duplicate", "trained"), ("shipped", "trained"), ("plain", "duplicate"),
+                 ("plain", "shipped")):
+        if a in per and b in per:
+            diffs[f"{b}_minus_{a}"] = dict(accuracy=paired_diff(per[a]["correct"], per[b]["correct"]),
+                                           phrase=paired_diff(per[a]["phrase"], per[b]["phrase"]),
+                                           disagree=round(float(np.mean(per[a]["correct"] != per[b]["correct"])), 4))
+    report = dict(model=args.model, reasoner=args.reasoner, split=dict(synth_seed=900, n=len(ids), size=args.size,
+                                                                       hard=args.hard, file=str(test)),
+                  pass2_layout="user_turn", max_new_tokens=args.max_new_tokens, rows=rows, paired=diffs,
+                  machine=machine_info("cpu"), command="python " + " ".join(sys.argv), wall_s=round(time.time() - t0, 1))
+    md = ["| config | n | accuracy | 95% CI | phrase accuracy | wrong letter given the right phrase |",
+          "|---|---|---|---|---|---|"]
+    md += [f"| {r['config']} | {r['n']} | {r['accuracy']:.3f} | [{r['ci'][0]:.3f}, {r['ci'][1]:.3f}] | "
+           f"{r['phrase_accuracy']:.3f} | {r['letter_error_given_phrase']:.3f} |" for r in rows]
+    md += ["", "| paired (items resampled) | accuracy diff [95% CI] | phrase diff [95% CI] | items that differ |",
+           "|---|---|---|---|"]
+    md += [f"| {k} | {v['accuracy']['diff']:+.3f} [{v['accuracy']['ci'][0]:+.3f}, {v['accuracy']['ci'][1]:+.3f}] | "
+           f"{v['phrase']['diff']:+.3f} [{v['phrase']['ci'][0]:+.3f}, {v['phrase']['ci'][1]:+.3f}] | {v['disagree']:.3f} |"
+           for k, v in diffs.items()]
+    write_results(args.json, report, "\n".join(md) + "\n")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
