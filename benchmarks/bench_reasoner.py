@@ -35,6 +35,8 @@ def main(argv=None) -> int:
     ap = split_parser(__doc__.splitlines()[0], "runs/mini-reasoner")
     ap.add_argument("--reasoner", required=True, help="the reasoner under test (a directory)")
     ap.add_argument("--configs", default=",".join(CONFIGS), help="the configurations this process runs")
+    ap.add_argument("--control-n", type=int, default=2000, help="items of the duplicate and shipped controls (the "
+                    "first N of the split; plain and the reasoner under test take all --n)")
     ap.add_argument("--report-only", action="store_true", help="no new answers: report what the records hold")
     args = ap.parse_args(argv)
     from edgevr.benchlib.env import machine_info
@@ -44,8 +46,8 @@ def main(argv=None) -> int:
     out, test, _ = open_split(args)
     base = EvalConfig(task="intentions", model=args.model, data=str(test), max_new_tokens=args.max_new_tokens)
     cfgs = {"plain": replace(base, mode="baseline", reasoner=None),
-            "duplicate": replace(base, mode="loop", ablation="duplicate_image"),
-            "shipped": replace(base, mode="loop", reasoner="auto"),
+            "duplicate": replace(base, mode="loop", ablation="duplicate_image", limit=args.control_n),
+            "shipped": replace(base, mode="loop", reasoner="auto", limit=args.control_n),
             "trained": replace(base, mode="loop", reasoner=args.reasoner)}
     want = [c for c in args.configs.split(",") if c]
     bad = [c for c in want if c not in cfgs]
@@ -56,25 +58,26 @@ def main(argv=None) -> int:
             run_eval(replace(cfgs[name], out=str(out / name)), resume=(out / name / "records.jsonl").is_file(),
                      progress=sys.stderr.isatty())
     have = {n: records(out / n) for n in CONFIGS if (out / n / "records.jsonl").is_file()}
-    ids = sorted(set.intersection(*(set(r) for r in have.values())), key=lambda i: int(i.split()[-1]))
     rows, per = [], {}
     for name, recs in have.items():
+        ids = sorted(recs, key=lambda i: int(i.split()[-1]))
         c = np.array([recs[i]["correct"] for i in ids])
         phrase = np.array([phrase_of(recs[i]["raw"]) == recs[i]["label"] for i in ids])
         letter_err = np.array([(phrase_of(recs[i]["raw"]) == recs[i]["label"]) and not recs[i]["correct"]
                                for i in ids])
-        per[name] = dict(correct=c, phrase=phrase)
+        per[name] = {i: (bool(x), bool(y)) for i, x, y in zip(ids, c, phrase)}
         rows.append(dict(config=name, n=int(c.size), accuracy=round(float(c.mean()), 4),
                          ci=wilson(int(c.sum()), int(c.size)), phrase_accuracy=round(float(phrase.mean()), 4),
                          letter_error_given_phrase=round(float(letter_err.sum() / max(phrase.sum(), 1)), 4)))
     diffs = {}
     for a, b in (("plain", "trained"), ("duplicate", "trained"), ("shipped", "trained"), ("plain", "duplicate"),
                  ("plain", "shipped")):
-        if a in per and b in per:
-            diffs[f"{b}_minus_{a}"] = dict(accuracy=paired_diff(per[a]["correct"], per[b]["correct"]),
-                                           phrase=paired_diff(per[a]["phrase"], per[b]["phrase"]),
-                                           disagree=round(float(np.mean(per[a]["correct"] != per[b]["correct"])), 4))
-    report = dict(model=args.model, reasoner=args.reasoner, split=dict(synth_seed=900, n=len(ids), size=args.size,
+        if a in per and b in per:  # over the items both ran
+            both = sorted(set(per[a]) & set(per[b]), key=lambda i: int(i.split()[-1]))
+            (ca, pa), (cb, pb) = (np.array([per[x][i] for i in both]).T for x in (a, b))
+            diffs[f"{b}_minus_{a}"] = dict(n=len(both), accuracy=paired_diff(ca, cb), phrase=paired_diff(pa, pb),
+                                           disagree=round(float(np.mean(ca != cb)), 4))
+    report = dict(model=args.model, reasoner=args.reasoner, split=dict(synth_seed=900, n=args.n, size=args.size,
                                                                        hard=args.hard, file=str(test)),
                   pass2_layout="user_turn", max_new_tokens=args.max_new_tokens, rows=rows, paired=diffs,
                   machine=machine_info("cpu"), command="python " + " ".join(sys.argv), wall_s=round(time.time() - t0, 1))
@@ -82,9 +85,9 @@ def main(argv=None) -> int:
           "|---|---|---|---|---|---|"]
     md += [f"| {r['config']} | {r['n']} | {r['accuracy']:.3f} | [{r['ci'][0]:.3f}, {r['ci'][1]:.3f}] | "
            f"{r['phrase_accuracy']:.3f} | {r['letter_error_given_phrase']:.3f} |" for r in rows]
-    md += ["", "| paired (items resampled) | accuracy diff [95% CI] | phrase diff [95% CI] | items that differ |",
-           "|---|---|---|---|"]
-    md += [f"| {k} | {v['accuracy']['diff']:+.3f} [{v['accuracy']['ci'][0]:+.3f}, {v['accuracy']['ci'][1]:+.3f}] | "
+    md += ["", "| paired (items resampled) | n | accuracy diff [95% CI] | phrase diff [95% CI] | items that differ |",
+           "|---|---|---|---|---|"]
+    md += [f"| {k} | {v['n']} | {v['accuracy']['diff']:+.3f} [{v['accuracy']['ci'][0]:+.3f}, {v['accuracy']['ci'][1]:+.3f}] | "
            f"{v['phrase']['diff']:+.3f} [{v['phrase']['ci'][0]:+.3f}, {v['phrase']['ci'][1]:+.3f}] | {v['disagree']:.3f} |"
            for k, v in diffs.items()]
     write_results(args.json, report, "\n".join(md) + "\n")
