@@ -144,3 +144,35 @@ def test_dora_run_the_example_dataflow(tmp_path):
         i = int(row["image_id"][6:9])
         assert row["answer"] == eng.answer(imgs[i], QUESTION, "loop", max_new_tokens=4).answer
         assert row["mode"] == "loop" and row["question"] == QUESTION and row["latency_ms"] > 0
+
+
+def test_with_a_schema_every_answer_is_valid_json(tmp_path):
+    from edgevr.constraint import action_schema, schema_file
+    from edgevr.session import Session
+
+    (tmp_path / "s.json").write_text(json.dumps(action_schema(["stay", "forward", "left", "right"])))
+    c = schema_file(tmp_path / "s.json")
+    sent = []
+    with Session.load("tiny-qwen2.5-vl", warmup=False) as s:
+        node = FrameNode(s, lambda o, v, m: sent.append((v.to_pylist()[0], m)), max_new_tokens=32, question=QUESTION,
+                         constraint=c)
+        for i in range(3):
+            f = random_image(10 + i, (48, 32))
+            node.on_input("image", pa.array(np.asarray(f).ravel()), {"width": 48, "height": 32, "encoding": "rgb8"})
+            node.step()
+        free = s.answer(f, QUESTION, max_new_tokens=32).answer
+    assert len(sent) == 3
+    for text, meta in sent:
+        assert json.loads(text)["action"] in ("stay", "forward", "left", "right") and meta["finish_reason"] == "stop"
+    with pytest.raises(ValueError):
+        json.loads(free)  # the random model's own reply is no JSON: the schema made them valid
+
+
+def test_a_bad_schema_is_one_line_before_the_model_loads(tmp_path, capsys):
+    from edgevr.cli import main
+
+    (tmp_path / "bad.json").write_text('{"type": "objekt"}')
+    for path, needle in [(tmp_path / "bad.json", "invalid json_schema"), (tmp_path / "none.json", "no such schema")]:
+        assert main(["dora-node", "--model", "tiny-qwen2.5-vl", "--schema", str(path)]) == 2
+        err = capsys.readouterr().err.strip().splitlines()
+        assert len(err) == 1 and needle in err[0]

@@ -5,6 +5,7 @@ import io
 import json
 import logging
 import os
+import re
 import signal
 import socket
 import subprocess
@@ -366,3 +367,67 @@ def test_a_huge_prompt_is_refused_before_the_queue_and_never_reaches_the_engine(
         session.close()
     assert {k: server.session.stats[k] for k in ("requests", "batches")} == {k: before[k] for k in ("requests", "batches")}
     assert ask(client, img, max_tokens=2).choices  # and the server answers the next one
+
+
+# --- structured outputs -------------------------------------------------------------------------------------------
+ACTION = {"type": "object", "properties": {"action": {"enum": ["stay", "forward", "left", "right"]}},
+          "required": ["action"], "additionalProperties": False}
+
+
+def test_response_format_json_schema_is_schema_valid_and_equals_run(client, tmp_path, capsys):
+    import jsonschema
+
+    img = random_image(4, (96, 64))
+    (tmp_path / "f.png").write_bytes(png(img))
+    (tmp_path / "s.json").write_text(json.dumps(ACTION))
+    for mode in ("loop", "baseline", "adaptive"):
+        assert main(["run", "--model", MODEL, "--image", str(tmp_path / "f.png"), "--prompt", PROMPT, "--mode", mode,
+                     "--max-new-tokens", "32", "--json-schema", str(tmp_path / "s.json"), "--json"]) == 0
+        ref = json.loads(capsys.readouterr().out)
+        r = ask(client, img, max_tokens=32, extra_body={"edgevr": {"mode": mode}},
+                response_format={"type": "json_schema", "json_schema": {"name": "step", "schema": ACTION,
+                                                                        "strict": True}})
+        text = r.choices[0].message.content
+        jsonschema.validate(json.loads(text), ACTION)
+        assert r.choices[0].finish_reason == "stop" == ref["finish_reason"]
+        assert text == ref["answer"] and r.model_extra["edgevr"]["tokens"] == ref["tokens"]
+
+
+def test_structured_outputs_like_vllm_and_json_object(client, tmp_path, capsys):
+    img = random_image(5, (96, 64))
+    (tmp_path / "f.png").write_bytes(png(img))
+    for body, flags, ok in [({"choice": ["yes", "no"]}, ["--choice", "yes,no"], lambda t: t in ("yes", "no")),
+                            ({"regex": "[0-9]{2}"}, ["--regex", "[0-9]{2}"], lambda t: re.fullmatch("[0-9]{2}", t)),
+                            ({"json": ACTION}, None, lambda t: json.loads(t)["action"] in ACTION["properties"]
+                             ["action"]["enum"])]:
+        r = ask(client, img, max_tokens=32, extra_body={"structured_outputs": body})
+        assert ok(r.choices[0].message.content) and r.choices[0].finish_reason == "stop"
+        if flags:
+            assert main(["run", "--model", MODEL, "--image", str(tmp_path / "f.png"), "--prompt", PROMPT,
+                         "--max-new-tokens", "32", *flags, "--json"]) == 0
+            assert json.loads(capsys.readouterr().out)["tokens"] == r.model_extra["edgevr"]["tokens"]
+    r = ask(client, img, max_tokens=64, response_format={"type": "json_object"})
+    assert r.choices[0].message.content.startswith("{")
+    if r.choices[0].finish_reason == "stop":
+        assert isinstance(json.loads(r.choices[0].message.content), dict)
+    chunks = list(ask(client, img, max_tokens=32, stream=True, extra_body={"structured_outputs": {"json": ACTION}}))
+    streamed = "".join(c.choices[0].delta.content or "" for c in chunks if c.choices)
+    assert json.loads(streamed)["action"] in ACTION["properties"]["action"]["enum"]
+
+
+def test_bad_constraints_are_400(client):
+    msgs = user(data_url(random_image(0)))
+    for kw, needle in [
+        (dict(response_format={"type": "json_schema", "json_schema": {"name": "x", "schema": {"type": "objekt"}}}),
+         "invalid json_schema"),
+        (dict(response_format={"type": "json_schema", "json_schema": {"schema": ACTION}}), "needs 'json_schema'"),
+        (dict(response_format={"type": "yaml"}), "'response_format' must be"),
+        (dict(extra_body={"structured_outputs": {"regex": "a("}}), "invalid regex"),
+        (dict(extra_body={"structured_outputs": {"regex": "a", "choice": ["a"]}}), "exactly one of"),
+        (dict(extra_body={"structured_outputs": {"choice": []}}), "non-empty list"),
+        (dict(extra_body={"structured_outputs": {"ebnf": "x"}}), "unknown: ebnf"),
+        (dict(response_format={"type": "json_object"}, extra_body={"structured_outputs": {"regex": "a"}}),
+         "not both"),
+    ]:
+        message = _bad(client, messages=msgs, **kw)
+        assert needle in message and "\n" not in message
