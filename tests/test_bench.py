@@ -353,3 +353,28 @@ def test_bench_on_the_onnx_backend(tmp_path, capsys):
     assert {"vision", "pass1", "pass2", "decode"} <= stages["loop"]
     _decode_steps(json.loads(tr.read_text()), "loop", 3 - 1)
     assert main(["bench", "--backend", "onnx", "--artifact", str(tmp_path / "missing")]) == 2
+
+
+def test_json_schema_reports_the_constraint_cost_per_token(tmp_path, capsys):
+    schema = tmp_path / "s.json"
+    schema.write_text(json.dumps({"type": "object", "properties": {"action": {"enum": ["stay", "forward"]}},
+                                  "required": ["action"]}))
+    out = tmp_path / "c.json"
+    assert main(["bench", "--model", "tiny-qwen2.5-vl", "--modes", "baseline,loop", "--reps", "2", "--warmup", "1",
+                 "--memory", "subprocess", "--no-hf-generate", "--json", str(out), "--json-schema", str(schema)]
+                + QUICK + ["--max-new-tokens", "24"]) == 0
+    table = capsys.readouterr().out
+    r = json.loads(out.read_text())
+    assert list(r["modes"]) == ["baseline", "loop", "baseline+schema", "loop+schema"]
+    for m in ("baseline+schema", "loop+schema"):
+        c, free = r["constraint"][m], r["modes"][m.split("+")[0]]
+        assert r["modes"][m]["stages_ms"]["constraint"] > 0 and "constraint" not in free["stages_ms"]
+        assert c["constraint_ms_per_token"] > 0 and c["cost_vs_decode_step"] == pytest.approx(
+            c["constraint_ms_per_token"] / r["modes"][m]["decode_ms_per_token"])
+        assert c["latency_vs_free"] == r["ratios"][f"{m}/{m.split('+')[0]}"]["median"]
+        assert r["modes"][m]["peak_mem_mb"] > 0 and "tflops_per_sample" not in r["modes"][m]
+        assert f"constraint ({m}):" in table
+    assert r["modes"]["loop+schema"]["tokens"] < 24  # the schema's JSON ended: its tokens, not max_new_tokens
+    (tmp_path / "bad.json").write_text("{")
+    assert main(["bench", "--json-schema", str(tmp_path / "bad.json")]) == 2
+    assert "not valid JSON" in capsys.readouterr().err

@@ -38,6 +38,13 @@ def table(report: dict) -> str:
         for k, r in (report.get("ratios") or {}).items():
             rows.append(f"  {k}: {r['median']:.3f} [{r['ci'][0]:.3f}, {r['ci'][1]:.3f}] "
                         f"(+-{100 * r['rel_halfwidth']:.1f} %)")
+    for m, c in (report.get("constraint") or {}).items():
+        lat = c["latency_vs_free"]
+        rows.append(f"constraint ({m}): {c['constraint_ms_per_token']:.3f} ms per token = "
+                    + (f"{100 * c['cost_vs_decode_step']:.1f} % of a decode step ({c['decode_ms_per_step']:.2f} ms)"
+                       if c["cost_vs_decode_step"] is not None else "(no decode step to compare with)")
+                    + f"; answer latency vs free {lat:.3f}" * (lat is not None)
+                    + f" ({c['tokens']:.0f} vs {c['free_tokens']:.0f} tokens)")
     hf = report.get("hf_generate")
     if hf:
         rows.append(f"transformers generate (plain prompt, same model, interleaved): p50 "
@@ -156,6 +163,9 @@ def add_parser(sub) -> None:
     p.add_argument("--reference", default=None,
                    help="the mode every ratio is taken against (default: baseline when run, else the first mode)")
     p.add_argument("--max-new-tokens", type=TOKENS, default=8)
+    p.add_argument("--json-schema", default=None, metavar="FILE",
+                   help="also run every mode constrained to this JSON schema (mode+schema, interleaved) and report "
+                        "the constraint's cost per token against a decode step")
     p.add_argument("--tau", type=UNIT, default=0.5)
     p.add_argument("--backend", default="torch", choices=BACKENDS)
     p.add_argument("--artifact", default=None)
@@ -210,6 +220,12 @@ def cmd_bench(args) -> int:
         raise EdgevrError("--warmup >= 0, 1 <= --min-rounds <= --max-rounds and --max-seconds > 0, please")
     if args.images < 1 or args.batch_size < 1:
         raise EdgevrError("--images and --batch-size must be >= 1")
+    if args.json_schema:
+        from edgevr.constraint import schema_file
+
+        schema_file(args.json_schema)  # a bad schema is one line before anything loads
+        if args.flops_only:
+            raise EdgevrError("--json-schema times constrained decoding: it does not go with --flops-only")
     cfg = BenchConfig(model=args.model, modes=modes, reasoner=args.reasoner, image_size=_size(args.image_size),
                       images=args.images,
                       batch_size=args.batch_size, dtype=args.dtype, device=args.device, warmup=args.warmup,
@@ -218,7 +234,7 @@ def cmd_bench(args) -> int:
                       max_new_tokens=args.max_new_tokens, tau=args.tau, backend=args.backend, artifact=args.artifact,
                       memory=args.memory, noise_window_s=args.noise_window, threads=args.threads,
                       flops=not args.no_flops, pass2_layout=args.pass2_layout,
-                      hf_generate=not args.no_hf_generate)
+                      hf_generate=not args.no_hf_generate, json_schema=args.json_schema)
     command = getattr(args, "command_line", "edgevr bench")
     if args.flops_only:
         from edgevr.benchlib import flops

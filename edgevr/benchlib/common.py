@@ -8,7 +8,8 @@ from edgevr.constants import MODES  # noqa: F401  (re-exported: the modes belong
 
 SCHEMA_VERSION = 2
 STAGES = ["preprocess", "layout", "vision", "pass1", "pass1_no_lora", "reasoner+reencode", "pass2", "decode",
-          "generate"]
+          "constraint", "generate"]
+SCHEMA = "+schema"  # --json-schema: "loop+schema" is loop constrained to the schema, interleaved with loop
 PROMPT = "Which person wants the robot's attention, and how are they asking for it?"
 
 # The paper's Table 3 (Qwen2.5-VL-7B on an RTX 3090): plain model vs the loop.
@@ -44,6 +45,12 @@ class BenchConfig:
     hf_generate: bool = True
     images: int = 1  # images per prompt
     pass2_layout: str | None = None  # None: user_turn (torch), the artifact's own (onnx)
+    json_schema: str | None = None  # a JSON schema file: each mode is also run constrained to it (mode+schema)
+
+
+def engine_mode(mode: str) -> str:
+    """The engine mode a bench row runs: "loop+schema" runs loop (constrained)."""
+    return mode.removesuffix(SCHEMA)
 
 
 def frames(n: int, size: tuple, seed: int = 0):

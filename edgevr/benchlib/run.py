@@ -8,7 +8,7 @@ from dataclasses import asdict
 
 from edgevr.benchlib import measure, memory, noise
 from edgevr.benchlib import trace as tracing
-from edgevr.benchlib.common import PAPER_TABLE3, PROMPT, SCHEMA_VERSION, samples
+from edgevr.benchlib.common import PAPER_TABLE3, PROMPT, SCHEMA, SCHEMA_VERSION, engine_mode, samples
 from edgevr.benchlib.env import fingerprint, machine_info, software
 from edgevr.errors import EdgevrError
 
@@ -37,7 +37,14 @@ def make_runners(cfg, modes: list[str]):
     if eng.batch_rows is not None and cfg.batch_size > eng.batch_rows:
         raise EdgevrError(f"--backend {cfg.backend} benchmarks {eng.batch_rows} sample(s) at a time: use "
                           f"--batch-size {eng.batch_rows}")
-    runners = {m: (lambda m=m: eng.answer_batch(images, prompts, mode=m, **kw)) for m in modes if m in eng.modes}
+    schema = None
+    if cfg.json_schema:
+        from edgevr.constraint import schema_file
+
+        schema = schema_file(cfg.json_schema)
+    runners = {m: (lambda m=m: eng.answer_batch(images, prompts, mode=engine_mode(m), **kw,
+                                                constraint=None if m == engine_mode(m) else schema))
+               for m in modes if engine_mode(m) in eng.modes}
     if "hf_generate" in modes:
         runners["hf_generate"] = lambda: hf_generate(eng, images, prompts, max_new_tokens=cfg.max_new_tokens)
     params = eng.describe()["params"]
@@ -69,6 +76,8 @@ def _run_bench(cfg, command: str, trace_path: str | None, progress: bool) -> dic
     modes = list(cfg.modes)
     if cfg.backend == "torch" and cfg.hf_generate and "baseline" in modes:
         modes.append("hf_generate")  # transformers' generate on the same plain prompt, interleaved too
+    if cfg.json_schema:
+        modes += [m + SCHEMA for m in cfg.modes]
     runners, info = make_runners(cfg, modes)
     modes = list(runners)
     before = noise.sample(cfg.noise_window_s)  # after loading: our own start-up is not the machine's load
@@ -93,7 +102,8 @@ def _run_bench(cfg, command: str, trace_path: str | None, progress: bool) -> dic
                              after_rep=after_rep)
     during = window.stop()
     after = noise.sample(cfg.noise_window_s)
-    ratios = measure.ratios(run["reps"], measure.ratio_pairs(modes, cfg.reference))
+    pairs = measure.ratio_pairs(modes, cfg.reference) + [(m, engine_mode(m)) for m in modes if m != engine_mode(m)]
+    ratios = measure.ratios(run["reps"], pairs)
     verdict = noise.assess(before, during, after, ratios, target=cfg.target)
     report = dict(schema_version=SCHEMA_VERSION, kind="latency", model=cfg.model, backend=cfg.backend,
                   config=asdict(cfg), command=command, machine=machine_info(cfg.device),
@@ -126,6 +136,8 @@ def _run_bench(cfg, command: str, trace_path: str | None, progress: bool) -> dic
 
         eng = info["engine"]
         for m, r in report["modes"].items():
+            if m != engine_mode(m):
+                continue  # a mask, not FLOPs: the model runs as in its free mode
             r["tflops_per_sample"] = count_flops(eng, info["images"], info["prompts"], m, cfg.tau,
                                                  cfg.max_new_tokens) / 1e12 / cfg.batch_size
         base = report["modes"].get("baseline")
@@ -160,12 +172,31 @@ def _run_bench(cfg, command: str, trace_path: str | None, progress: bool) -> dic
         report["noise"]["notes"].append(f"the frame cache served repetitions of {', '.join(hit)}: those are "
                                         f"cache-hit timings")
     report["paper_table3"] = paper_comparison(report)
+    if cfg.json_schema:
+        report["constraint"] = constraint_cost(report)
     report["seconds"] = time.perf_counter() - t_start
     if trace_path:
         tracing.write(trace_path, tracing.events(run["reps"], run["t0_ms"], run["warmup"], meta=dict(
             model=cfg.model, backend=cfg.backend, device=cfg.device, command=command)))
         report["trace"] = trace_path
     return report
+
+
+def constraint_cost(report: dict) -> dict:
+    """Per constrained mode: the mask's milliseconds per token (computing the mask, applying it, advancing the
+    matcher) against one decode step, and the whole answer's latency against the same mode free."""
+    out = {}
+    for m, r in report["modes"].items():
+        free = report["modes"].get(engine_mode(m))
+        if m == engine_mode(m) or free is None or not r.get("tokens"):
+            continue
+        per_token = r["stages_ms"].get("constraint", 0.0) / r["tokens"]
+        step = r.get("decode_ms_per_token")
+        lat = report["ratios"].get(f"{m}/{engine_mode(m)}") or {}
+        out[m] = dict(constraint_ms_per_token=per_token, decode_ms_per_step=step,
+                      cost_vs_decode_step=per_token / step if step else None, tokens=r["tokens"],
+                      free_tokens=free.get("tokens"), latency_vs_free=lat.get("median"), latency_vs_free_ci=lat.get("ci"))
+    return out
 
 
 def paper_comparison(report: dict) -> dict:
