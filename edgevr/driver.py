@@ -257,11 +257,13 @@ class Driver:
         key, k = self._prefix_key(plans, digests, seq)
         entry = held.get(key)[0] if key is not None else None
         hit = hit or entry is not None
-        need_z = pass2_possible and plans[0].needs_reasoner
+        need_z = pass2_possible and plans[0].needs_reasoner and not plans[0].self_hint
         # pass 2 continues pass 1's cache at its shared prefix: pass 1 stops there, and computes its own question /
         # answer cue after it only where its logits are needed (adaptive's decision)
         shared = seq2.L1 if pass2_possible and plans[0].prefix_reuse else seq.L1
         logits, cache, z, entry = self._pass1(seq, h_v, need_z, key, k, entry, held, sw, shared)
+        if pass2_possible and plans[0].self_hint:  # the control: the hint from each image's own encoding
+            z = [list(row) for row in h_v]
         run_pass2 = pass2_possible and call.mode in ("loop", "adaptive")
         guide = None if call.constraints is None else self.guide(call.constraints)
         if call.mode == "adaptive":

@@ -107,9 +107,11 @@ def run_naive(bb, reasoner, images, plan: Plan, max_new_tokens: int = 16, guide=
             tokens, logits = _generate(bb, ids1, images, max_new_tokens, guide)
         return Result(tokens, _text(bb, tokens, guide), "baseline", sw.ms, logits=logits)
     z = None
-    if plan.needs_reasoner:
-        if reasoner is None:
-            raise EdgevrError("this mode needs a reasoner: pass --reasoner DIR or random:SEED")
+    if plan.needs_reasoner and reasoner is None:
+        raise EdgevrError("this mode needs a reasoner: pass --reasoner DIR or random:SEED")
+    if plan.self_hint:  # the control: each image's own encoding, no pass 1
+        z = list(torch.split(bb.encode(images), [im.n_tokens for im in images]))
+    elif plan.needs_reasoner:
         with sw("pass1"), bb.lora(True):
             out = bb.model(**bb.hf_inputs(ids1, images), output_hidden_states=True, return_dict=True)
             z = [image_states(bb, out.hidden_states[-1][0], ids1[0], i) for i in range(len(images))]
@@ -159,13 +161,15 @@ def two_pass_loss(bb, reasoner, images, plans: list[Plan], answers: list[list[in
     second = [list(p) for p in per_image]
     if plans[0].needs_reasoner:
         ids1, m1 = _pad_right([p.pass1_ids for p in plans], pad)
-        with bb.lora(True):
-            hidden1 = forward_full(bb, ids1, m1, flat, h_v)
+        hidden1 = None
+        if not plans[0].self_hint:  # the self_hint control's z is the encoding: no pass 1
+            with bb.lora(True):
+                hidden1 = forward_full(bb, ids1, m1, flat, h_v)
         with bb.lora(False):
             for b, row in enumerate(rows):
                 for i, im in enumerate(row):
                     if plans[b].pass2_images[-1] == REENCODED:
-                        z = image_states(bb, hidden1[b], ids1[b], i)
+                        z = per_image[b][i] if plans[b].self_hint else image_states(bb, hidden1[b], ids1[b], i)
                         second[b][i] = reencode(bb, reasoner, im, z, stats=stats if b == i == 0 else None)
     seqs = [p.pass2_ids + a for p, a in zip(plans, answers)]
     ids2, m2 = _pad_right(seqs, pad)

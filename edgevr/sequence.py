@@ -18,7 +18,8 @@ prefilled on top of that cache; in a batch, a row whose prefix ends before the w
 past its own (edgevr.driver.layout). The k new spans hold the re-encoded images, in order (or, for
 `duplicate_image`, the k originals again). `no_original` is the one layout that shares nothing: pass 2 is pass
 1's tokens with the k re-encoded images in its k image spans (in both layouts).
-Each image i is re-encoded with the hint from z_i, the LLM's last-layer states at pass 1's span i.
+Each image i is re-encoded with the hint from z_i, the LLM's last-layer states at pass 1's span i (for the
+`self_hint` control, z_i is image i's own encoding: the same layout and reasoner with no language feedback).
 
 A Video (Qwen2.5-VL only) is one entry of the k: T frames of one size in one span, merged in temporal patches
 of 2 frames (an odd T repeats the last frame), so the span's grid is (ceil(T/2), h, w) and each of its tokens
@@ -38,7 +39,7 @@ from edgevr.errors import EdgevrError
 
 MODES = ("baseline", "naive", "loop", "adaptive")
 ORDERS = ("image_first", "prompt_first")
-ABLATIONS = ("duplicate_image", "no_original", "no_mlp")
+ABLATIONS = ("duplicate_image", "no_original", "no_mlp", "self_hint")
 PASS2_LAYOUTS = ("user_turn", "suffix")
 ANSWER_CUE = "\n"  # what ends the suffix layout's pass 2
 ORIGINAL, REENCODED = "original", "reencoded"
@@ -68,6 +69,7 @@ class Plan:
     pass2_images: list[str]  # what fills each image span of pass 2, in order (k or 2k entries)
     needs_reasoner: bool
     reuse: int  # pass2_ids[:reuse] == pass1_ids[:reuse] with the same images: pass 1's cache there serves pass 2
+    self_hint: bool = False  # the self_hint control: z is the image's own encoding, not the LLM's states (no language)
 
     @property
     def prefix_reuse(self) -> bool:
@@ -185,4 +187,4 @@ def build_plan(bb, prompt: str, images, order: str = "image_first", ablation: st
         return Plan(pass1, list(pass1), [REENCODED] * k, needs_reasoner=True, reuse=0)
     second = ORIGINAL if ablation == "duplicate_image" else REENCODED
     return Plan(pass1, pass2, [ORIGINAL] * k + [second] * k, needs_reasoner=second == REENCODED,
-                reuse=common_prefix(pass1, pass2))
+                reuse=common_prefix(pass1, pass2), self_hint=ablation == "self_hint")

@@ -32,7 +32,7 @@ def test_loop_equals_naive(name, order, pass2_layout):
 
 
 @pytest.mark.parametrize("name", TINY)
-@pytest.mark.parametrize("ablation", ["duplicate_image", "no_original", "no_mlp"])
+@pytest.mark.parametrize("ablation", ["duplicate_image", "no_original", "no_mlp", "self_hint"])
 @pytest.mark.parametrize("pass2_layout", PASS2_LAYOUTS)
 def test_ablations_equal_naive(name, ablation, pass2_layout):
     bb = tiny_backbone(name)
@@ -41,6 +41,28 @@ def test_ablations_equal_naive(name, ablation, pass2_layout):
                  pass2_layout=pass2_layout)
     img = random_image(11)
     _close(eng.answer(img, PROMPTS[0], "loop", max_new_tokens=5), eng.answer(img, PROMPTS[0], "naive", max_new_tokens=5))
+
+
+@pytest.mark.parametrize("name", TINY)
+@pytest.mark.parametrize("order", ["image_first", "prompt_first"])
+def test_the_self_hint_control_hints_from_the_image_alone(name, order):
+    """self_hint feeds the reasoner each image's own encoding: its hint is the same whatever the question (the
+    loop's, from the LLM's states, changes with it in prompt_first), and pass 2 sees it in the loop's layout."""
+    bb = tiny_backbone(name)
+    r = resolve_reasoner("random:3", bb)
+    img = random_image(4)
+    seen = {}
+    for ablation in (None, "self_hint"):
+        eng = Engine(bb, r, order=order, ablation=ablation)
+        zs, reencode = [], eng.backend.reencode
+        eng.backend.reencode = lambda im, z, zs=zs, f=reencode: zs.append(z.clone()) or f(im, z)
+        for q in PROMPTS[:2]:
+            eng.answer(img, q, "loop", max_new_tokens=2)
+        seen[ablation] = zs
+    a, b = seen["self_hint"]
+    assert torch.equal(a, b) and torch.equal(a, bb.encode([bb.preprocess(img)]))
+    if order == "prompt_first":
+        assert not torch.allclose(*seen[None])
 
 
 @pytest.mark.parametrize("name", TINY)

@@ -217,16 +217,18 @@ def test_image_states_are_the_last_layer_states_at_image_tokens():
 
 @pytest.mark.parametrize("name", TINY)
 @pytest.mark.parametrize("pass2_layout", PASS2_LAYOUTS)
-def test_the_trainers_pass2_is_the_loops(name, pass2_layout):
+@pytest.mark.parametrize("ablation", [None, "self_hint"])
+def test_the_trainers_pass2_is_the_loops(name, pass2_layout, ablation):
     """two_pass_loss on the loop's own greedy answer is the loop's negative log-likelihood of it: the trainer reads
-    the same sequence contract as the runtime, in either layout."""
+    the same sequence contract as the runtime, in either layout (and trains the self-hint control's reasoner on the
+    control's own z)."""
     from edgevr.runtime import Engine
 
     bb = tiny_backbone(name)
     r = resolve_reasoner("random:4", bb).eval()
-    eng = Engine(bb, r, keep_logits=True, pass2_layout=pass2_layout)
+    eng = Engine(bb, r, keep_logits=True, pass2_layout=pass2_layout, ablation=ablation)
     got = eng.answer(random_image(6), "Who is waiting?", "loop", max_new_tokens=5)
-    img, plan = prepare(bb, random_image(6), "Who is waiting?", "image_first", None, False, pass2_layout)
+    img, plan = prepare(bb, random_image(6), "Who is waiting?", "image_first", ablation, False, pass2_layout)
     with torch.no_grad():
         loss, stats = two_pass_loss(bb, r, [img], [plan], [got.tokens], reduction="sum")
     nll = -sum(float(torch.log_softmax(x.double(), -1)[t]) for x, t in zip(got.logits, got.tokens))

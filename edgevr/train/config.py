@@ -38,6 +38,8 @@ class TrainConfig:
     amp: str = _f("auto", "auto (bf16 autocast on GPUs that support it), bf16 or off", choices=("auto", "bf16", "off"))
     reasoner_dropout: float = _f(0.1, type=DROPOUT)
     no_mlp: bool = _f(False, "the no-MLP ablation's reasoner: the unmerger alone (eval/ablate --ablation no_mlp)")
+    self_hint: bool = _f(False, "the self-hint control's reasoner: fed each image's own encoding instead of the "
+                         "LLM's states (eval/ablate --ablation self_hint)")
     lora_rank: int = _f(8, type=Range(int, 1, 4096))
     lora_alpha: int = _f(32, type=Range(int, 1, 1 << 16))
     lora_dropout: float = _f(0.05, type=DROPOUT)

@@ -72,7 +72,8 @@ class Examples:
                 x.tensors = {k: v.to(self.device) for k, v in x.tensors.items()}
                 xs.append(x)
             x = xs[0] if len(xs) == 1 else xs
-            plan = build_plan(self.bb, r.prompt, xs, order=self.cfg.order, pass2_layout=self.cfg.pass2_layout)
+            plan = build_plan(self.bb, r.prompt, xs, order=self.cfg.order, pass2_layout=self.cfg.pass2_layout,
+                              ablation="self_hint" if self.cfg.self_hint else None)
             if len(self._cache) >= self.cache_size:
                 self._cache.pop(next(iter(self._cache)))
             self._cache[i] = (x, plan)
