@@ -7,6 +7,9 @@ import re
 
 import jsonschema
 import pytest
+
+pytest.importorskip("llguidance")  # the structured extra (Python >= 3.11)
+
 from conftest import TINY, random_image, tiny_backbone
 from export_fixtures import artifact
 from hypothesis import HealthCheck, given, settings
