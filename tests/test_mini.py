@@ -64,13 +64,20 @@ def test_recipe_tiny_budget_runs_resumes_and_learns(tmp_path, monkeypatch):
     assert [x["step"] for x in steps if "letter_loss" in x] == [9, 10, 11, 12]
     assert [x["step"] for x in steps if "loss" in x] == [1, 2, 3, 4, 5, 6, 7, 8, 11, 12, 13, 14]
     assert sum(losses[-2:]) < sum(losses[:2])
-    # the last phase teaches half its image rows in the loop's pass-2 layout (the image twice); no other phase does
-    assert all(x["pass2_rows"] == 0 for x in steps if x["step"] <= 12)
-    assert sum(x["pass2_rows"] for x in steps) > 0
+    # the image rows in the loop's pass-2 layout (the image twice): pass2_share0 of the main phase's and L2's,
+    # pass2_share of L3's; never the first image-only steps (and L1 has no image rows)
+    assert all(x["pass2_rows"] == 0 for x in steps if x["step"] <= 2 or 9 <= x["step"] <= 10)
+    assert sum(x["pass2_rows"] for x in steps if 3 <= x["step"] <= 8) > 0
+    assert sum(x["pass2_rows"] for x in steps if x["step"] > 12) > 0
+    data = out / "data"  # the people split is in the data: MCQ rows about one of several people, per-person text
+    people = [json.loads(x) for x in (data / "mcq_train.jsonl").read_text().splitlines() if '"who"' in x]
+    assert len(people) == 3 and all(len(r["people"]) >= 2 for r in people)
+    assert sum(r["image"].startswith("images/p") for r in map(json.loads, (data / "text_train.jsonl").read_text()
+                                                                  .splitlines())) >= 3 * 2 * 4
     assert [x["step"] for x in rows if "val_mcq_acc_baseline" in x] == [8, 10, 12]  # after the main phase, L1, L2
     shipped = out / "mini-social"
     training = json.loads((shipped / "TRAINING.json").read_text())
-    assert training["seed"] == 0 and training["stage0"]["steps"] == 14 and training["data"]["train"]["scenes"] == 12
+    assert training["seed"] == 0 and training["stage0"]["steps"] == 14 and training["data"]["train"]["scenes"] == 12 + 3
     assert {k: v["steps"] for k, v in training["stage1"].items()} == {"image_first": 3, "prompt_first": 2, "no_mlp": 2}
     walls = training["wall_s"]  # every stage's wall, the stopped and the resumed invocation of stage 0 summed
     stages = {"data_tokenizer_s", "stageV_s", "stage0_s", "stage1_image_first_s", "stage1_prompt_first_s",
@@ -275,3 +282,18 @@ def test_bench_mini_heldout_loss_is_paired_per_row(tmp_path):
     assert d["ci"][0] <= d["diff"] <= d["ci"][1] and d["ci"][0] < d["ci"][1]
     assert 0 <= lo["rows_lower_with_trained"] <= 1
     assert len((tmp_path / "data" / "test_as_trained.jsonl").read_text().splitlines()) == 5
+
+
+def test_stage_v_targets_each_person_of_a_people_scene_at_their_own_tokens():
+    from edgevr.synth import make_people_sample
+
+    r = recipe()
+    s = make_people_sample(7, 1, (320, 180))
+    t = r.token_targets(s.info, 9, 16)
+    assert bool((t["scene_pose"] == -100).all()) and bool((t["scene_side"] == -100).all())  # never "the asked one"
+    for p in s.info["people"]:
+        x0, y0, x1, y1 = p["box"]
+        r0, c0 = int((y0 + y1) / 2 * 9), int((x0 + x1) / 2 * 16)  # the token at the box's centre
+        k = r0 * 16 + c0
+        assert t["who"][k] == r.WHO.index("person")
+        assert r.POSES[int(t["pose"][k])] == p["behaviour"]

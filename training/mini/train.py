@@ -7,13 +7,15 @@ initialisation on the synthetic social scenes (edgevr.synth), then its visual re
     python training/mini/train.py --out /tmp/m --budget tiny            # a few steps of a tinier model (the test)
 
 Steps, each resumable (a finished step is skipped, an interrupted one continues from its last checkpoint):
-  data       OUT/data: train scenes (synth seed 100+SEED, default and --hard splits) and validation scenes
-             (200+SEED); the benchmarks' test split uses seed 900 (training never sees it); rows are the
-             intention MCQ (mcq_*.jsonl) and free-text questions about the scene's own attributes (text_*.jsonl)
+  data       OUT/data: train scenes (synth seed 100+SEED, default and --hard splits, and with Budget.people the
+             people split) and validation scenes (200+SEED); the benchmarks' test split uses seed 900 (training
+             never sees it); rows are the intention MCQ (mcq_*.jsonl) and free-text questions about the scene's own
+             attributes (text_*.jsonl; per person in the people split)
   tokenizer  OUT/tokenizer: byte-level BPE trained on the training text, the Qwen special tokens and chat template
   stage V    OUT/stageV: the vision tower and merger alone, supervised per image token from what render_scene
              drew (V1: who is there, their pose, shirt, the robot's lights; V2: + the asked-about person's
-             behaviour and side at every token), on scenes rendered on the fly (see stage_vision)
+             behaviour and side at every token; people-split scenes: each person at their own tokens only), on
+             scenes rendered on the fly (see stage_vision)
   stage 0    OUT/stage0: the LLM and the merger on stage V's tower (frozen blocks), on the plain model's sequences
              (edgevr.loop.two_pass_loss on baseline plans), both orders; free-text rows first, then MCQ, then the
              letter phases, the last with half its image rows in the loop's pass-2 layout (the image twice);
@@ -87,6 +89,8 @@ class Budget:
     stepsL3: int = 0  # L3: image MCQ and free-text rows, half and half (after L2 every answer ended in a letter)
     lrL3: float = 2e-4  # 10 steps of warmup, constant, then linear to 0 over the last fifth
     pass2_share: float = 0.0  # L3's image rows taught in the loop's pass-2 layout (the image twice)
+    pass2_share0: float = 0.0  # the same in the main phase and L2 (issue 27: a backbone that knows the two-image layout)
+    people: int = 0  # people-split scenes per split (edgevr.synth.make_people_sample) in the data and stage V
     steps1_ablations: int = 0  # the prompt-first and no-MLP reasoners (0: steps1); the wall bound leaves them fewer
 
     @property
@@ -117,10 +121,16 @@ BUDGETS = {
                    steps1=500, batch1=8, lr1=3e-4, stage1_rows=4000, save_every=100, val_rows=300, image_only0=500,
                    stepsL=900, stepsL2=300, stepsL3=150, pass2_share=0.5, steps1_ablations=200,
                    stepsV=1000, batchV=32, lrV=1e-3, stepsV2=400),
+    # issue 27's backbone, not yet run: the people split beside the old scenes (stage V per person, stage 0's rows)
+    # and 40% of the main phase's and L2's image rows in the paper's pass-2 layout (the image twice)
+    "v2": Budget(scenes=2000, val_scenes=150, size=(320, 180), vocab=1024, steps0=1400, batch0=16, lr0=8e-4,
+                 steps1=500, batch1=8, lr1=3e-4, stage1_rows=4000, save_every=100, val_rows=300, image_only0=500,
+                 stepsL=900, stepsL2=300, stepsL3=150, pass2_share=0.5, pass2_share0=0.4, people=2000,
+                 steps1_ablations=200, stepsV=1000, batchV=32, lrV=1e-3, stepsV2=400),
     "tiny": Budget(scenes=6, val_scenes=2, size=(96, 54), vocab=320, steps0=8, batch0=4, lr0=3e-3, steps1=3,
                    steps1_ablations=2,
                    batch1=2, lr1=1e-3, stage1_rows=8, save_every=4, val_rows=4, tiny_model=True, image_only0=2, stepsL=2, stepsL2=2, stepsL3=2, lettersL=2,
-                   imagesL2=2, pass2_share=0.5,
+                   imagesL2=2, pass2_share=0.5, pass2_share0=0.4, people=3,
                    stepsV=4, batchV=2, stepsV2=2),
 }
 
@@ -167,6 +177,26 @@ def text_rows(s, rel: str) -> list[dict]:
              "answer": s.info["robot_accent"].capitalize() + "."},
             {"image": rel, "question": "What is on the wall?",
              "answer": f"A {s.info['wall'][0]} and a {s.info['wall'][1]}."}]
+
+
+def people_text_rows(s, rel: str) -> list[dict]:
+    """Free-text questions about each person of a people-split scene: what they do, named by slot and by shirt,
+    their shirt, where they stand, and a description naming everyone."""
+    from edgevr.synth import who_phrase
+
+    rows, parts = [], []
+    for p in s.info["people"]:
+        by_slot, by_shirt = who_phrase(p, "slot"), who_phrase(p, "shirt")
+        phrase = PHRASES[p["behaviour"]]
+        where = "In the middle." if p["slot"] == "middle" else f"On the {p['slot']}."
+        rows += [{"image": rel, "question": f"What is {who} doing?", "answer": phrase[0].upper() + phrase[1:] + "."}
+                 for who in (by_slot, by_shirt)]
+        rows += [{"image": rel, "question": f"What colour is the shirt of {by_slot}?",
+                  "answer": p["shirt"].capitalize() + "."},
+                 {"image": rel, "question": f"Where is {by_shirt} standing?", "answer": where}]
+        parts.append(f"{by_slot[0].upper()}{by_slot[1:]} wears a {p['shirt']} shirt and {phrase}.")
+    return rows + [{"image": rel, "question": DESCRIBE[int(s.id.rsplit("_", 1)[1]) % len(DESCRIBE)],
+                    "answer": "A robot stands behind the information desk. " + " ".join(parts)}]
 
 
 def mcq_answer(label: str, answer: int) -> str:
@@ -227,12 +257,13 @@ def write_rows(path: Path, rows: list[dict]) -> None:
     path.write_text("".join(json.dumps(r, ensure_ascii=False) + "\n" for r in rows), encoding="utf-8")
 
 
-def write_split(out: Path, name: str, seed: int, n: int, size, variants: int = 0) -> dict:
+def write_split(out: Path, name: str, seed: int, n: int, size, variants: int = 0, people: int = 0) -> dict:
     """mcq_NAME.jsonl + text_NAME.jsonl and images/: n default and n hard scenes, interleaved; `variants` more
-    MCQ rows per scene with other questions and options."""
+    MCQ rows per scene with other questions and options; then `people` scenes of the people split (the question
+    names one of two or three people)."""
     import random
 
-    from edgevr.synth import QUESTIONS, build_mcq, make_sample
+    from edgevr.synth import QUESTIONS, build_mcq, make_people_sample, make_sample
 
     (out / "images").mkdir(parents=True, exist_ok=True)
     mcq, text = [], []
@@ -249,20 +280,29 @@ def write_split(out: Path, name: str, seed: int, n: int, size, variants: int = 0
                 mcq.append(s.row(rel) | {"question": rng.choice(QUESTIONS), "options": options, "answer": answer,
                                          "answer_text": options[answer], "hard": hard})
             text += text_rows(s, rel)
+    for i in range(people):
+        s = make_people_sample(i, seed, size)
+        rel = f"images/{s.id}.png"
+        if not (out / rel).is_file():
+            s.image.save(out / rel, format="PNG")
+        mcq.append(s.row(rel) | {"hard": False})
+        text += people_text_rows(s, rel)
     write_rows(out / f"mcq_{name}.jsonl", mcq)
     write_rows(out / f"mcqtext_{name}.jsonl", [mcq_text(r) for r in mcq])
     write_rows(out / f"text_{name}.jsonl", text)
-    return {"scenes": 2 * n, "mcq_rows": len(mcq), "text_rows": len(text), "synth_seed": seed}
+    return {"scenes": 2 * n + people, "mcq_rows": len(mcq), "text_rows": len(text), "synth_seed": seed}
 
 
 def make_data(out: Path, b: Budget, seed: int) -> dict:
     done = out / "done.json"
-    want = {"scenes": b.scenes, "val_scenes": b.val_scenes, "size": list(b.size), "seed": seed, "rows": 7}
+    want = {"scenes": b.scenes, "val_scenes": b.val_scenes, "size": list(b.size), "seed": seed, "rows": 7,
+            **({"people": b.people} if b.people else {})}
     if done.is_file() and json.loads(done.read_text()).get("want") == want:
         return json.loads(done.read_text())["sizes"]
     log(f"data: rendering {2 * (b.scenes + b.val_scenes)} scenes into {out}")
-    sizes = {"train": write_split(out, "train", TRAIN_SEED + seed, b.scenes, b.size, variants=1),
-             "val": write_split(out, "val", VAL_SEED + seed, b.val_scenes, b.size)}
+    sizes = {"train": write_split(out, "train", TRAIN_SEED + seed, b.scenes, b.size, variants=1, people=b.people),
+             "val": write_split(out, "val", VAL_SEED + seed, b.val_scenes, b.size,
+                                people=b.people * b.val_scenes // max(b.scenes, 1))}
     done.write_text(json.dumps({"want": want, "sizes": sizes}, indent=1) + "\n")
     return sizes
 
@@ -325,21 +365,20 @@ def token_targets(info: dict, gh: int, gw: int) -> dict:
     n = gh * gw
     t = {k: torch.full((n,), -100, dtype=torch.long) for k in ("pose", "shirt", "accent")}
     t["who"] = torch.zeros(n, dtype=torch.long)
+    if "people" in info:  # the people split: each person's own tokens, never "the asked-about person"
+        t["scene_pose"], t["scene_side"] = (torch.full((n,), -100, dtype=torch.long) for _ in range(2))
+        boxes = {f"p{j}": p["box"] for j, p in enumerate(info["people"])}
+        for k, j in _covering(boxes, gh, gw):
+            p = info["people"][int(j[1:])]
+            t["who"][k], t["pose"][k] = WHO.index("person"), POSES.index(p["behaviour"])
+            t["shirt"][k] = SHIRT_NAMES.index(p["shirt"])
+        return t
     t["scene_pose"] = torch.full((n,), POSES.index(info["label"]), dtype=torch.long)
     t["scene_side"] = torch.full((n,), 0 if info["side"] == "left" else 1, dtype=torch.long)
     pose = {"visitor": "talking", "person": info["label"], "bystander": info.get("bystander")}
     shirt = {"visitor": info["visitor_shirt"], "person": info["person_shirt"], "bystander": info.get("bystander_shirt")}
-    for k in range(n):
-        r, c = divmod(k, gw)
-        best, who = 0.2, None
-        for name in ("person", "bystander", "visitor", "robot"):
-            if name in info["boxes"]:
-                x0, y0, x1, y1 = info["boxes"][name]
-                cover = max(0.0, min(x1, (c + 1) / gw) - max(x0, c / gw)) * max(0.0, min(y1, (r + 1) / gh) - max(y0, r / gh))
-                if cover * gw * gh > best:
-                    best, who = cover * gw * gh, name
-        if who is None:
-            continue
+    for k, who in _covering({name: info["boxes"][name] for name in ("person", "bystander", "visitor", "robot")
+                             if name in info["boxes"]}, gh, gw):
         t["who"][k] = WHO.index(who)
         if who == "robot":
             t["accent"][k] = ACCENT_NAMES.index(info["robot_accent"])
@@ -348,15 +387,30 @@ def token_targets(info: dict, gh: int, gw: int) -> dict:
     return t
 
 
-def vision_batch(bb, seed: int, indices, size) -> tuple:
-    """Scenes rendered on the fly (default and hard alternate), preprocessed, with their token targets."""
+def _covering(boxes: dict, gh: int, gw: int):
+    """(token k, box name) for each token of the gh x gw grid that one box covers the largest share of (at least
+    20% of the cell; the first box wins a tie)."""
+    for k in range(gh * gw):
+        r, c = divmod(k, gw)
+        best, who = 0.2, None
+        for name, (x0, y0, x1, y1) in boxes.items():
+            cover = max(0.0, min(x1, (c + 1) / gw) - max(x0, c / gw)) * max(0.0, min(y1, (r + 1) / gh) - max(y0, r / gh))
+            if cover * gw * gh > best:
+                best, who = cover * gw * gh, name
+        if who is not None:
+            yield k, who
+
+
+def vision_batch(bb, seed: int, indices, size, people: bool = False) -> tuple:
+    """Scenes rendered on the fly (default and hard alternate; with `people`, every third is a people-split
+    scene), preprocessed, with their token targets."""
     import torch
 
-    from edgevr.synth import make_sample
+    from edgevr.synth import make_people_sample, make_sample
 
     images, targets = [], []
     for i in indices:
-        s = make_sample(i, seed, size, hard=i % 2 == 1)
+        s = make_people_sample(i, seed, size) if people and i % 3 == 2 else make_sample(i, seed, size, hard=i % 2 == 1)
         im = bb.preprocess(s.image)
         images.append(im)
         targets.append(token_targets(s.info, im.grid[1] // 2, im.grid[2] // 2))
@@ -401,7 +455,7 @@ def stage_vision(out: Path, tok, b: Budget, seed: int, resume: bool, progress: b
     width = int(bb.config.get_text_config().hidden_size)
     heads = torch.nn.ModuleDict({k: torch.nn.Linear(width, n) for k, n in HEADS.items()})
     val = vision_batch(bb, VAL_SEED + seed, range(b.val_scenes, b.val_scenes + min(200, 4 * b.val_scenes + 4)),
-                       b.size)
+                       b.size, people=b.people > 0)
     summary = {}
     for phase, steps, lr, first in (("V1", b.stepsV, b.lrV, b.scenes + 1000),
                                     ("V2", b.stepsV2, b.lrV2, b.scenes + 1000 + b.stepsV * b.batchV)):
@@ -468,7 +522,8 @@ def vision_phase(out: Path, phase: str, bb, heads, val, b: Budget, seed: int, st
     row = {}
     for step in range(start, steps):
         images, targets = vision_batch(bb, TRAIN_SEED + seed, range(first + step * b.batchV,
-                                                                   first + (step + 1) * b.batchV), b.size)
+                                                                   first + (step + 1) * b.batchV), b.size,
+                                       people=b.people > 0)
         loss, acc = vision_loss(bb, heads, images, targets)
         loss.backward()
         grad_norm = float(torch.nn.utils.clip_grad_norm_(params, 1.0))
@@ -648,7 +703,8 @@ def stage0(out: Path, data: Path, tok, b: Budget, seed: int, resume: bool, stop_
         else:
             pools = [(range(n_mcq), b.batch0 // 2), (range(n_mcq, n), b.batch0 - b.batch0 // 2)]
         parts = {(ex, dup): [] for ex in (first, second) for dup in (False, True)}
-        share = b.pass2_share if step >= b.steps0 + b.stepsL + b.stepsL2 else 0.0
+        share = b.pass2_share if step >= b.steps0 + b.stepsL + b.stepsL2 else (
+            b.pass2_share0 if step >= b.image_only0 else 0.0)
         for p, (rows, size) in enumerate(pools):
             m = len(rows)
             for j, k in enumerate(global_batch(step, 4 * m, size, seed + p)):  # 3 of 4 image first
