@@ -1,5 +1,6 @@
 """The trainer (edgevr train / sweep / merge) on the tiny Qwen preset and 112x84 frames."""
 
+import dataclasses
 import json
 import math
 import os
@@ -257,6 +258,23 @@ def test_sweep_and_merge_give_a_loadable_reasoner(data, tmp_path):
                           "--image", str(data / "images" / "0.png"), "--prompt", "who waits?",
                           "--max-new-tokens", "4"], env=env(), capture_output=True, text=True)
     assert run.returncode == 0, run.stderr
+
+
+def test_a_continued_sweep_retrains_only_what_did_not_finish(data, tmp_path):
+    from edgevr.train.config import SweepConfig
+    from edgevr.train.sweep import sweep
+
+    base = cfg(data, tmp_path / "s", val_data=str(data / "two.jsonl"))
+    s = SweepConfig(n_lrs=2, lr_min=1e-4, lr_max=1e-3, top=1)
+    first = sweep(base, s)
+    done = Path(first["runs"][0]["dir"])
+    stamp = (done / "metrics.jsonl").stat().st_mtime_ns
+    (Path(first["runs"][1]["dir"]) / "summary.json").unlink()  # the second run was interrupted
+    again = sweep(base, s)
+    assert (done / "metrics.jsonl").stat().st_mtime_ns == stamp  # the finished run was reused, not retrained
+    assert [r["val_loss"] for r in again["runs"]] == pytest.approx([r["val_loss"] for r in first["runs"]])
+    other = sweep(dataclasses.replace(base, steps=4), s)  # another configuration is never taken for a finished one
+    assert (done / "metrics.jsonl").stat().st_mtime_ns != stamp and len(losses(done)) == 4 and other
 
 
 def test_bad_rows_name_file_and_line_or_are_skipped(data, tmp_path):

@@ -85,7 +85,7 @@ def _sweep(cfg: TrainConfig, s: SweepConfig, d, out: Path) -> dict:
     for i, lr in enumerate(sweep_lrs(s)):
         run_cfg = dataclasses.replace(cfg, lr=lr, out=str(out / "runs" / f"lr{i}_{lr:.2e}"), data=",".join(data),
                                       val_data=val, mcq_eval=mcq)
-        summary = train(run_cfg)
+        summary = _finished(run_cfg) or train(run_cfg)
         runs.append(dict(lr=lr, dir=run_cfg.out, val_loss=summary.get("val_loss"),
                          val_mcq_acc=summary.get("val_mcq_acc"), train_loss=summary["final"].get("loss")))
     result = dict(runs=runs)
@@ -105,6 +105,20 @@ def _sweep(cfg: TrainConfig, s: SweepConfig, d, out: Path) -> dict:
         plot_loss_curves(runs, out / "loss_curves.png")
     d.barrier()
     return result
+
+
+def _finished(run_cfg: TrainConfig) -> dict | None:
+    """The summary of a run of exactly this configuration that already finished (a sweep continued after an
+    interruption re-trains only what did not finish), or None."""
+    d = Path(run_cfg.out)
+    try:
+        summary = json.loads((d / "summary.json").read_text())
+        done = json.loads((d / "reasoner" / "train.json").read_text())["config"]
+    except (OSError, ValueError, KeyError, TypeError):
+        return None
+    want = json.loads(json.dumps({k: v for k, v in asdict(run_cfg).items() if k not in ("out", "resume", "progress")}))
+    default = json.loads(json.dumps(asdict(TrainConfig())))  # a field newer than the run: its default then
+    return summary if all(done.get(k, default[k]) == v for k, v in want.items()) else None
 
 
 def score_dir(cfg: TrainConfig, reasoner_dir: str, val: str, mcq: int) -> dict:
