@@ -17,7 +17,7 @@ from typing import Any, Callable, Protocol
 import numpy as np
 
 from edgevr import index
-from edgevr.constraint import Guide
+from edgevr.constraint import Guide, tokenizer
 from edgevr.errors import EdgevrError
 from edgevr.framecache import FrameCache, FrameEntry, PrefixEntry, image_digest
 from edgevr.result import Result, Stopwatch
@@ -160,8 +160,6 @@ class Driver:
     def guide(self, constraints: list) -> Guide:
         """One call's matchers over this backend's tokenizer (llguidance's, built once)."""
         if self._tok is None:
-            from edgevr.constraint import tokenizer
-
             self._tok = tokenizer(self.be.text.tokenizer_json, self.be.eos_ids)
         return Guide(constraints, self._tok)
 
