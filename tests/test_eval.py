@@ -77,6 +77,17 @@ def test_intentions_end_to_end(cli, tiny_name, tmp_path):
     assert json.loads((out / "summary.json").read_text()) == s
 
 
+def test_letter_choice_answers_every_item_with_one_option_letter(cli, tmp_path):
+    """--letter-choice: a random model's answers are each exactly one of A-D, all of them parsed."""
+    pytest.importorskip("llguidance")
+    out, js = tmp_path / "run", tmp_path / "summary.json"
+    assert cli(INTENTIONS + SMALL + ["--model", "tiny-qwen2.5-vl", "--limit", "4", "--letter-choice", "--out",
+                                     str(out), "--json", str(js)]) == 0
+    s, recs = json.loads(js.read_text()), records(out)
+    assert s["letter_choice"] and s["unparsed"] == 0 and len(recs) == 4
+    assert all(r["raw"] in ("A", "B", "C", "D") and r["parsed_letter"] == r["raw"] for r in recs)
+
+
 def test_synthetic_intentions_are_the_generators_test_split(tmp_path):
     write_dataset(tmp_path / "full", 30, seed=3, size=(64, 36))
     path = synthetic_intentions(tmp_path / "eval", 30, 3, (64, 36))

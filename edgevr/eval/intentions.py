@@ -1,5 +1,6 @@
 """intentions: 4-option multiple choice over a social scene. Accuracy; unparsed replies are counted apart;
-per-behaviour accuracy when rows carry a `label`."""
+per-behaviour accuracy when rows carry a `label`. --letter-choice constrains each answer to one of its options'
+letters (edgevr.constraint's choice): the letter the model picks without writing its own words first."""
 
 from __future__ import annotations
 
@@ -31,7 +32,11 @@ class Intentions:
         return [Item(line_id(r.source_line), r) for r in loaded], loaded.skipped
 
     def setup(self, ctx: Context, judge=None) -> None:
-        pass
+        ctx.constraint = None
+        if ctx.cfg.letter_choice:
+            from edgevr.constraint import Constraint
+
+            ctx.constraint = Constraint.choice(["A", "B", "C", "D"])  # read_intentions takes 4-option rows
 
     def run(self, ctx: Context, item: Item) -> dict:
         from edgevr.synth import format_mcq
@@ -39,7 +44,7 @@ class Intentions:
         r = item.data
         image = sample_image(r.image_path, r.source_line)
         prompt = format_mcq(r.question, r.options)
-        res, ms = timed_answer(ctx, image, prompt)
+        res, ms = timed_answer(ctx, image, prompt, ctx.constraint)
         parsed = parse_choice(res.answer, r.options)
         return {"id": item.id, "source": r.source_line, "image": str(r.image_path), "prompt": prompt,
                 "raw": res.answer, "parsed": parsed, "parsed_letter": None if parsed is None else chr(65 + parsed),
@@ -49,6 +54,7 @@ class Intentions:
         s = {"correct": sum(r["correct"] for r in good)}
         s["accuracy"] = s["correct"] / len(good) if good else None
         s["unparsed"] = sum(r["parsed"] is None for r in good)
+        s["letter_choice"] = cfg.letter_choice
         labels = sorted({r["label"] for r in good if r.get("label")})
         if labels:
             s["per_label"] = {}
