@@ -431,3 +431,30 @@ def test_bad_constraints_are_400(client):
     ]:
         message = _bad(client, messages=msgs, **kw)
         assert needle in message and "\n" not in message
+
+
+def test_the_shipped_model_served_with_a_json_schema_answers_schema_valid_json(tmp_path):
+    """response_format json_schema through the official openai client on the shipped mini-social model (its own
+    trained weights, the loop), for the navigation action and a schema of its own."""
+    pytest.importorskip("llguidance")
+    import jsonschema
+
+    from edgevr.engine import EngineSpec, open_engine
+
+    eng = open_engine(EngineSpec(model="mini-social"))
+    session = Session(eng, model_id="mini-social", warmup=False)
+    scene = {"type": "object", "properties": {"people": {"type": "integer", "minimum": 0, "maximum": 9},
+                                              "robot_lights": {"enum": ["blue", "orange", "green", "pink"]}},
+             "required": ["people", "robot_lights"], "additionalProperties": False}
+    from PIL import Image
+
+    img = Image.open(ROOT / "examples" / "scene.png")
+    with ServerThread(build_app(ServeConfig(Limits()), session=session)) as srv:
+        c = openai.OpenAI(base_url=srv.url + "/v1", api_key="x", max_retries=0, timeout=120)
+        for schema in (ACTION, scene):
+            r = c.chat.completions.create(model="mini-social", max_tokens=48, messages=user(
+                data_url(img), "Describe the scene as JSON."), response_format={
+                "type": "json_schema", "json_schema": {"name": "answer", "schema": schema, "strict": True}})
+            assert r.choices[0].finish_reason == "stop"
+            jsonschema.validate(json.loads(r.choices[0].message.content), schema)
+    session.close()
