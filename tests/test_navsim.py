@@ -216,8 +216,12 @@ def test_history_one_is_the_single_view_path(tmp_path, monkeypatch):
     sim = NavSim(size=(32, 24))
     sim.reset(make_episodes(1, 0)[0])
     prompt = PROMPT.format(goal=sim.episode.goal_text)
+    from edgevr.constants import ACTIONS
+    from edgevr.constraint import Constraint, action_schema
+
+    action = Constraint.json_schema(action_schema(ACTIONS))  # navigation is constrained to it by default
     for st in rec["steps"]:  # replaying the actions with one image and the old prompt gives the same replies
-        assert eng.answer(sim.render(), prompt, max_new_tokens=4).answer == st["raw"]
+        assert eng.answer(sim.render(), prompt, max_new_tokens=4, constraint=action).answer == st["raw"]
         if st["action"]:
             sim.step(st["action"])
 

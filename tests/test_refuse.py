@@ -573,7 +573,8 @@ def test_exif_orientation_is_applied_like_transformers(tmp_path, orientation):
 def test_plain_text_answers_escape_control_bytes(capsys, monkeypatch, frame):
     from edgevr import runtime
 
-    fake = SimpleNamespace(answer=lambda *a, **k: SimpleNamespace(answer="ok\x1b[31mred\x07\r\u202eevil\nline 2\tx"))
+    said = SimpleNamespace(answer="ok\x1b[31mred\x07\r\u202eevil\nline 2\tx")
+    fake = SimpleNamespace(answer=lambda *a, **k: said, answer_request=lambda *a, **k: said)
     monkeypatch.setattr(runtime.Engine, "load", classmethod(lambda cls, *a, **k: fake))
     code, out, err = cli(capsys, "run", "--image", str(frame), "--prompt", "Q?")
     assert code == 0, err
