@@ -86,20 +86,29 @@ BYSTANDER_POSES = ("wait", "calm_signal", "urgent_signal", "interact_while_waiti
 
 
 @dataclass
-class Sample:
+class MCQSample:
+    """A rendered scene and its 4-option question (an intentions row once its image is saved)."""
+
     id: str
     image: Image.Image
     question: str
     options: list[str]
     answer: int
     answer_text: str
-    label: str
-    side: str
-    info: dict = field(default_factory=dict)  # what render_scene drew (colours, wall items, hard-mode extras)
+    label: str  # the behaviour asked about
 
     def row(self, image_path: str) -> dict:
         return {"image": image_path, "question": self.question, "options": self.options, "answer": self.answer,
-                "label": self.label, "answer_text": self.answer_text, "side": self.side}
+                "label": self.label, "answer_text": self.answer_text}
+
+
+@dataclass
+class Sample(MCQSample):
+    side: str = "left"
+    info: dict = field(default_factory=dict)  # what render_scene drew (colours, wall items, hard-mode extras)
+
+    def row(self, image_path: str) -> dict:
+        return super().row(image_path) | {"side": self.side}
 
 
 def format_mcq(question: str, options: list[str]) -> str:
@@ -400,22 +409,14 @@ PEOPLE_QUESTIONS = (
 
 
 @dataclass
-class PeopleSample:
-    id: str
-    image: Image.Image
-    question: str
-    options: list[str]
-    answer: int
-    answer_text: str
-    label: str  # the named person's behaviour
-    who: str  # how the question names them: "the person on the left", "the person in the red shirt"
-    referent: str  # slot or shirt
+class PeopleSample(MCQSample):
+    who: str = ""  # how the question names them: "the person on the left", "the person in the red shirt"
+    referent: str = "slot"  # slot or shirt
     info: dict = field(default_factory=dict)
 
     def row(self, image_path: str) -> dict:
-        return {"image": image_path, "question": self.question, "options": self.options, "answer": self.answer,
-                "label": self.label, "answer_text": self.answer_text, "who": self.who, "referent": self.referent,
-                "people": self.info["people"], "asked": self.info["asked"]}
+        return super().row(image_path) | {"who": self.who, "referent": self.referent, "people": self.info["people"],
+                                          "asked": self.info["asked"]}
 
 
 def who_phrase(person: dict, referent: str) -> str:
