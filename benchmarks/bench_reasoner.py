@@ -85,7 +85,7 @@ def main(argv=None) -> int:
           "|---|---|---|---|---|---|"]
     md += [f"| {r['config']} | {r['n']} | {r['accuracy']:.3f} | [{r['ci'][0]:.3f}, {r['ci'][1]:.3f}] | "
            f"{r['phrase_accuracy']:.3f} | {r['letter_error_given_phrase']:.3f} |" for r in rows]
-    md += ["", "| paired (items resampled) | n | accuracy diff [95% CI] | phrase diff [95% CI] | items that differ |",
+    md += ["", "| paired (items resampled) | n | accuracy diff [95% CI] | phrase diff [95% CI] | items right under one only |",
            "|---|---|---|---|---|"]
     md += [f"| {k} | {v['n']} | {v['accuracy']['diff']:+.3f} [{v['accuracy']['ci'][0]:+.3f}, {v['accuracy']['ci'][1]:+.3f}] | "
            f"{v['phrase']['diff']:+.3f} [{v['phrase']['ci'][0]:+.3f}, {v['phrase']['ci'][1]:+.3f}] | {v['disagree']:.3f} |"
