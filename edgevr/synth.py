@@ -104,7 +104,7 @@ class MCQSample:
 
 @dataclass
 class Sample(MCQSample):
-    side: str = "left"
+    side: str
     info: dict = field(default_factory=dict)  # what render_scene drew (colours, wall items, hard-mode extras)
 
     def row(self, image_path: str) -> dict:
@@ -410,8 +410,8 @@ PEOPLE_QUESTIONS = (
 
 @dataclass
 class PeopleSample(MCQSample):
-    who: str = ""  # how the question names them: "the person on the left", "the person in the red shirt"
-    referent: str = "slot"  # slot or shirt
+    who: str  # how the question names them: "the person on the left", "the person in the red shirt"
+    referent: str  # slot or shirt
     info: dict = field(default_factory=dict)
 
     def row(self, image_path: str) -> dict:
