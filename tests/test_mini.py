@@ -69,6 +69,8 @@ def test_recipe_tiny_budget_runs_resumes_and_learns(tmp_path, monkeypatch):
     assert all(x["pass2_rows"] == 0 for x in steps if x["step"] <= 2 or 9 <= x["step"] <= 10)
     assert sum(x["pass2_rows"] for x in steps if 3 <= x["step"] <= 8) > 0
     assert sum(x["pass2_rows"] for x in steps if x["step"] > 12) > 0
+    # random_hint: some of those rows re-encode the second span with a random hint, the others are the image twice
+    assert 0 < sum(x["hint_rows"] for x in steps) < sum(x["pass2_rows"] for x in steps)
     data = out / "data"  # the people split is in the data: MCQ rows about one of several people, per-person text
     people = [json.loads(x) for x in (data / "mcq_train.jsonl").read_text().splitlines() if '"who"' in x]
     assert len(people) == 3 and all(len(r["people"]) >= 2 for r in people)
@@ -297,3 +299,18 @@ def test_stage_v_targets_each_person_of_a_people_scene_at_their_own_tokens():
         k = r0 * 16 + c0
         assert t["who"][k] == r.WHO.index("person")
         assert r.POSES[int(t["pose"][k])] == p["behaviour"]
+
+
+def test_the_random_hint_has_a_random_direction_and_at_most_the_patch_norm():
+    import torch
+
+    r = recipe()
+    pt = torch.arange(40)
+    norms = [r.RandomHint(3.0, 16, seed).hint(None, pt, pt).norm(dim=-1) for seed in range(20)]
+    assert all(n.shape == (40,) and torch.allclose(n, n[0].expand(40)) for n in norms)  # one scale per image
+    scales = torch.stack([n[0] for n in norms])
+    assert float(scales.min()) >= 0.0 and float(scales.max()) <= 3.0 and float(scales.std()) > 0.3
+    a, b = r.RandomHint(3.0, 16, 1).hint(None, pt, pt), r.RandomHint(3.0, 16, 1).hint(None, pt, pt)
+    assert torch.equal(a, b) and not torch.equal(a, r.RandomHint(3.0, 16, 2).hint(None, pt, pt))
+    pe = torch.zeros(40, 16, dtype=torch.float16)
+    assert r.RandomHint(3.0, 16, 1).add_hint(None, pe, pt, pt).dtype == torch.float16

@@ -29,6 +29,7 @@ Steps, each resumable (a finished step is skipped, an interrupted one continues 
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import math
 import os
@@ -91,6 +92,7 @@ class Budget:
     pass2_share: float = 0.0  # L3's image rows taught in the loop's pass-2 layout (the image twice)
     pass2_share0: float = 0.0  # the same in the main phase and L2 (issue 27: a backbone that knows the two-image layout)
     people: int = 0  # people-split scenes per split (edgevr.synth.make_people_sample) in the data and stage V
+    random_hint: bool = False  # half the pass-2 rows re-encode the second span with a RandomHint (issue 27)
     steps1_ablations: int = 0  # the prompt-first and no-MLP reasoners (0: steps1); the wall bound leaves them fewer
 
     @property
@@ -125,12 +127,12 @@ BUDGETS = {
     # and 40% of the main phase's and L2's image rows in the paper's pass-2 layout (the image twice)
     "v2": Budget(scenes=2000, val_scenes=150, size=(320, 180), vocab=1024, steps0=1400, batch0=16, lr0=8e-4,
                  steps1=500, batch1=8, lr1=3e-4, stage1_rows=4000, save_every=100, val_rows=300, image_only0=500,
-                 stepsL=900, stepsL2=300, stepsL3=150, pass2_share=0.5, pass2_share0=0.4, people=2000,
+                 stepsL=900, stepsL2=300, stepsL3=150, pass2_share=0.5, pass2_share0=0.4, people=2000, random_hint=True,
                  steps1_ablations=200, stepsV=1000, batchV=32, lrV=1e-3, stepsV2=400),
     "tiny": Budget(scenes=6, val_scenes=2, size=(96, 54), vocab=320, steps0=8, batch0=4, lr0=3e-3, steps1=3,
                    steps1_ablations=2,
                    batch1=2, lr1=1e-3, stage1_rows=8, save_every=4, val_rows=4, tiny_model=True, image_only0=2, stepsL=2, stepsL2=2, stepsL3=2, lettersL=2,
-                   imagesL2=2, pass2_share=0.5, pass2_share0=0.4, people=3,
+                   imagesL2=2, pass2_share=0.5, pass2_share0=0.4, people=3, random_hint=True,
                    stepsV=4, batchV=2, stepsV2=2),
 }
 
@@ -578,6 +580,36 @@ def new_backbone(b: Budget, tok, seed: int):
     return bb
 
 
+class RandomHint:
+    """Stage 0's stand-in for a trained reasoner (issue 27): a random direction per patch at s x `norm` (the mean
+    patch-embedding norm), s ~ U(0, 1) per image, so the backbone has seen a second image span whose encoding a
+    hint moved, not only the image twice. Duck-types the reasoner's hint/add_hint (z is not read)."""
+
+    def __init__(self, norm: float, width: int, seed: int):
+        import torch
+
+        self.norm, self.width, self.gen = norm, width, torch.Generator().manual_seed(seed)
+
+    def hint(self, z, patch_token, patch_slot):
+        import torch
+
+        h = torch.randn(len(patch_token), self.width, generator=self.gen)
+        return h / h.norm(dim=-1, keepdim=True) * (float(torch.rand((), generator=self.gen)) * self.norm)
+
+    def add_hint(self, z, patch_embeds, patch_token, patch_slot):
+        return (patch_embeds.float() + self.hint(z, patch_token, patch_slot)).to(patch_embeds.dtype)
+
+
+def patch_norm(bb, image) -> tuple[float, int]:
+    """(mean patch-embedding norm, vision width) of one preprocessed image."""
+    import torch
+
+    seen = []
+    with torch.no_grad(), bb.hinted(lambda pe: seen.append(pe.detach().float()) or pe):
+        bb.encode([image])
+    return float(seen[0].norm(dim=-1).mean()), seen[0].shape[-1]
+
+
 def train_config(**kw):
     from edgevr.train import TrainConfig
 
@@ -687,7 +719,7 @@ def stage0(out: Path, data: Path, tok, b: Budget, seed: int, resume: bool, stop_
     hook = bb.model.model.visual.merger.register_forward_hook(lambda mod, args, o: feats.append(o))
     val_letters = letter_batch(bb, random.Random(f"edgevr-mini-letter-val:{seed}"), 64)
     bar = tqdm(total=total, initial=start, desc="stage 0 (backbone)", disable=not progress, dynamic_ncols=True)
-    t0, every, row = time.time(), max(1, total // 20), {}
+    t0, every, row, norm_width = time.time(), max(1, total // 20), {}, None
     phase_ends = {b.steps0, b.steps0 + b.stepsL, b.steps0 + b.stepsL + b.stepsL2} - {total}  # validation after each
     for step in range(start, total):
         # (rows, share of the batch): the short image questions alone, then 3/4 MCQ and 1/4 free text, then the
@@ -702,22 +734,32 @@ def stage0(out: Path, data: Path, tok, b: Budget, seed: int, resume: bool, stop_
             pools = [(range(n_mcq), b.imagesL2)]
         else:
             pools = [(range(n_mcq), b.batch0 // 2), (range(n_mcq, n), b.batch0 - b.batch0 // 2)]
-        parts = {(ex, dup): [] for ex in (first, second) for dup in (False, True)}
+        # a pass-2 row is the image twice ("dup") or, with b.random_hint, half of them a second span re-encoded
+        # with a random hint ("hint": RandomHint, no pass 1)
+        parts = {(ex, kind): [] for ex in (first, second) for kind in ("plain", "dup", "hint")}
         share = b.pass2_share if step >= b.steps0 + b.stepsL + b.stepsL2 else (
             b.pass2_share0 if step >= b.image_only0 else 0.0)
         for p, (rows, size) in enumerate(pools):
             m = len(rows)
             for j, k in enumerate(global_batch(step, 4 * m, size, seed + p)):  # 3 of 4 image first
-                dup = random.Random(f"edgevr-mini-pass2:{seed}:{step}:{p}:{j}").random() < share
-                parts[(second if k >= 3 * m else first, dup)].append(rows[k % m])
+                draw = random.Random(f"edgevr-mini-pass2:{seed}:{step}:{p}:{j}")
+                kind = "plain" if draw.random() >= share else (
+                    "hint" if b.random_hint and draw.random() < 0.5 else "dup")
+                parts[(second if k >= 3 * m else first, kind)].append(rows[k % m])
         tokens = sum(ex.n_tokens(i) for (ex, _), idx in parts.items() for i in idx)
         loss_sum, square = 0.0, torch.zeros(())
-        for (ex, dup), idx in parts.items():
+        for (ex, kind), idx in parts.items():
             if idx:
-                images, plans, answers = ex.batch(idx, plain=not dup)
-                plans = [duplicate_plan(q) for q in plans] if dup else plans
+                images, plans, answers = ex.batch(idx, plain=kind == "plain")
+                hint = None
+                if kind == "dup":
+                    plans = [duplicate_plan(q) for q in plans]
+                elif kind == "hint":
+                    plans = [dataclasses.replace(q, self_hint=True) for q in plans]
+                    norm_width = norm_width or patch_norm(bb, ex.get(idx[0])[0])  # the patch embedding is frozen
+                    hint = RandomHint(*norm_width, seed=seed * 100003 + step)  # per step: the same on --resume
                 feats.clear()
-                loss, _ = two_pass_loss(bb, None, images, plans, answers, reduction="sum", train_encoder=True)
+                loss, _ = two_pass_loss(bb, hint, images, plans, answers, reduction="sum", train_encoder=True)
                 square = torch.cat(feats).float().pow(2).mean()
                 (loss / tokens).backward()
                 loss_sum += float(loss.detach())
@@ -735,7 +777,9 @@ def stage0(out: Path, data: Path, tok, b: Budget, seed: int, resume: bool, stop_
         opt.zero_grad(set_to_none=True)
         image = dict(loss=loss_sum / tokens, feature_rms=round(float(square.detach()) ** 0.5, 4)) if tokens else {}
         row = dict(step=step + 1, **image, **letter, lr=lr, grad_norm=grad_norm, tokens=tokens,
-                   pass2_rows=sum(len(idx) for (_, dup), idx in parts.items() if dup),
+                   pass2_rows=sum(len(idx) for (_, kind), idx in parts.items() if kind != "plain"),
+                   **({"hint_rows": sum(len(idx) for (_, kind), idx in parts.items() if kind == "hint")}
+                      if b.random_hint else {}),
                    time_s=round(time.time() - t0, 2))
         append_metrics(metrics, row)
         shown = row.get("loss", row.get("letter_loss"))
