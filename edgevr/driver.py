@@ -108,7 +108,7 @@ class Call:
     keep_logits: bool = False
     force_tokens: list | None = None  # teacher forcing (export gate): feed these instead of the argmax
     on_token: Callable[[int, int], None] | None = None  # (sample, token) as each token is decoded
-    should_stop: Callable[[], bool] | None = None  # checked before each decode step
+    should_stop: Callable[[], bool] | None = None  # checked after pass 1, after the re-encode, before each decode step
     constraints: list | None = None  # per row: an edgevr.constraint.Constraint or None (free); None: all free
 
 
@@ -145,6 +145,17 @@ def layout(be: Backend, imgs: list[list], plans: list[Plan], pass2: bool) -> tup
 def as_frames(images) -> list[list]:
     """Each sample's images as a list: one image, or a sequence of k."""
     return [frames(x) for x in images]
+
+
+def _stop(call: Call) -> bool:
+    return call.should_stop is not None and bool(call.should_stop())
+
+
+def _stopped(B: int, call: Call, sw: Stopwatch, skipped_pass2: bool, hit: bool) -> list[Result]:
+    """What a call stopped at a boundary before its first token answers: no tokens (the frame cache keeps the
+    work that was done)."""
+    return [Result([], "", call.mode, dict(sw.ms), skipped_pass2=skipped_pass2, spans=list(sw.spans), cache_hit=hit)
+            for _ in range(B)]
 
 
 class Driver:
@@ -273,11 +284,15 @@ class Driver:
                 run_pass2 = False
             elif shared < seq.L1:
                 cache = be.crop(cache, shared)
+        if _stop(call):
+            return _stopped(B, call, sw, not run_pass2, hit)
         with be.lora(False):  # pass 2 and decoding are the plain model's
             if run_pass2:
                 with sw("reasoner+reencode"):
                     second = be.cat([e for b in range(B) for e in
                                      self._second(imgs[b], h_v[b], z[b] if z else None, plans[b], entry)])
+                if _stop(call):
+                    return _stopped(B, call, sw, False, hit)
                 with sw("pass2"):
                     seq = seq2
                     if plans[0].prefix_reuse:
@@ -369,7 +384,7 @@ class Driver:
                         call.on_token(b, top[b])
                     if forced is None and top[b] in be.eos_ids:
                         alive[b] = False
-            if not any(alive) or step == n - 1 or (call.should_stop is not None and call.should_stop()):
+            if not any(alive) or step == n - 1 or _stop(call):
                 break
             feed = [forced[step]] * B if forced is not None else top
             with sw("decode"):

@@ -58,7 +58,8 @@ class LoopEngine:
                      constraint=None) -> list[Result]:
         """images[b]: sample b's image, or its k images. force_tokens (validation): decode by feeding these tokens
         instead of the argmax (teacher forcing); `tokens` is still each step's argmax. on_token(b, token) as each
-        token is decoded; should_stop() is checked before each decode step. constraint: an
+        token is decoded; should_stop() is checked after pass 1, after the re-encode and before each decode step
+        (stopped before the first token: no tokens). constraint: an
         edgevr.constraint.Constraint for every sample, or a list with one per sample (None: free text)."""
         if mode not in self.modes:
             raise EdgevrError(f"unknown mode {mode!r} for the {self.describe()['backend']} backend; use one of "

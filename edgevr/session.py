@@ -115,7 +115,7 @@ class Answer:
 
 class Job:
     """A queued request. `cancel()` from any thread: a waiting job is dropped, a running one stops at its
-    next decode step (when the engine supports should_stop)."""
+    next boundary: after pass 1, after the re-encode, or before its next decode step."""
 
     _ids = itertools.count(1)
 

@@ -146,3 +146,54 @@ def test_driver_records_one_decode_span_per_step():
     names = [s[0] for s in res.spans]
     assert names.index("vision") < names.index("pass1") < names.index("reasoner+reencode") < names.index("pass2")
     assert all(a[2] <= b[1] + 1e-6 for a, b in zip(res.spans, res.spans[1:]))  # in order, not overlapping
+
+
+def _spy(be) -> list:
+    """Records the name of every model call the backend makes (pass 1 / pass 2 prefills, re-encodes, decode steps)."""
+    calls = []
+    for name in ("prefill", "reencode", "step"):
+        real = getattr(be, name)
+        setattr(be, name, lambda *a, real=real, name=name, **k: (calls.append(name), real(*a, **k))[1])
+    return calls
+
+
+def _torch_engine():
+    return _engine("tiny-qwen2.5-vl")
+
+
+def _onnx_engine():
+    from export_fixtures import artifact
+
+    from edgevr.engine import EngineSpec, open_engine
+
+    return open_engine(EngineSpec(backend="onnx", artifact=str(artifact("tiny-qwen2.5-vl")), device="cpu"))
+
+
+@pytest.mark.parametrize("make", [_torch_engine, _onnx_engine], ids=["torch", "onnx"])
+def test_a_stop_is_seen_at_the_next_boundary_and_no_model_call_follows_it(make):
+    """should_stop is asked after pass 1, after the re-encode and before every decode step; once it says stop, the
+    engine makes no further model call (it is free within one step), and the tokens so far are the full answer's."""
+    eng = make()
+    img = random_image(5, (96, 64))
+    calls = _spy(eng.driver.be)
+    full = eng.answer(img, QUESTIONS[1], max_new_tokens=6, should_stop=lambda: False).tokens
+    whole = list(calls)
+    assert whole.count("reencode") == 1 and whole.count("step") == len(full) - 1 and len(full) >= 3
+    for k in range(1, 3 + len(full) - 1):
+        calls.clear()
+        asked, at_stop = [], []
+
+        def stop():
+            asked.append(len(calls))
+            if len(asked) == k:
+                at_stop.append(len(calls))
+            return len(asked) >= k
+
+        r = eng.answer(img, QUESTIONS[1], max_new_tokens=6, should_stop=stop)
+        assert len(asked) == k and calls == whole[:at_stop[0]]  # nothing ran after the stop was seen
+        if k == 1:  # after pass 1: no re-encode, no pass 2, no token
+            assert "reencode" not in calls and r.tokens == []
+        elif k == 2:  # after the re-encode: no pass 2 prefill
+            assert calls[-1] == "reencode" and r.tokens == []
+        else:  # before decode step k - 2: the tokens of the steps that ran
+            assert calls.count("step") == k - 3 and r.tokens == full[:k - 2]
