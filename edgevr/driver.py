@@ -19,7 +19,7 @@ import numpy as np
 from edgevr import index
 from edgevr.constraint import Guide, tokenizer
 from edgevr.errors import EdgevrError
-from edgevr.framecache import FrameCache, FrameEntry, PrefixEntry, image_digest
+from edgevr.framecache import FrameCache, FrameEntry, PrefixEntry, Scope, image_digest
 from edgevr.result import Result, Stopwatch
 from edgevr.sequence import (MODES, ORIGINAL, REENCODED, Plan, build_plan, check_context, check_layout,  # noqa: F401
                              frames)
@@ -163,9 +163,12 @@ class Driver:
     frame cache (edgevr.framecache.FrameCache)."""
 
     def __init__(self, backend: Backend, order: str = "image_first", ablation: str | None = None,
-                 frame_cache: FrameCache | None = None, pass2_layout: str = "user_turn"):
+                 frame_cache: FrameCache | None = None, pass2_layout: str = "user_turn", scope: Scope = Scope()):
+        """scope: whose work this driver's cache entries are (engines sharing one frame cache never share an
+        entry unless their scopes and settings are equal)."""
         self.be, self.order, self.ablation, self.frame_cache = backend, order, ablation, frame_cache
         self.pass2_layout = check_layout(pass2_layout)
+        self.scope = scope
         self._tok = None
 
     def guide(self, constraints: list) -> Guide:
@@ -225,7 +228,7 @@ class Driver:
     def _preprocess(self, image, held: Held | None, digest):
         if held is None:
             return self.be.preprocess(image)
-        entry, _ = held.get(("frame", digest), FrameEntry)
+        entry, _ = held.get(self._frame_key(digest), FrameEntry)
         if entry.pixels is None:
             entry.pixels = self.be.preprocess(image)
         return entry.pixels
@@ -233,7 +236,7 @@ class Driver:
     def _encode(self, imgs: list[list], digests, held: Held | None) -> tuple[list[list], bool]:
         """The originals, encoded once, in one encoder call (per frame, with the frame cache)."""
         flat = [im for row in imgs for im in row]
-        entries = None if held is None else [held.get(("frame", d))[0] for row in digests for d in row]
+        entries = None if held is None else [held.get(self._frame_key(d))[0] for row in digests for d in row]
         got = [None] * len(flat) if entries is None else [e.vision for e in entries]
         todo = [j for j, g in enumerate(got) if g is None]
         if todo:
@@ -254,7 +257,12 @@ class Driver:
         if digests is None or len(plans) != 1 or self.be.has_lora or self.order != "image_first":
             return None, 0
         k = index.span_end(seq.ids[0, :seq.L1], self.be.image_token_id, len(digests[0]) - 1)
-        return ("prefix", tuple(digests[0]), tuple(int(t) for t in seq.ids[0, :k])), k
+        settings = (self.scope, self.order, self.ablation, self.pass2_layout)
+        return ("prefix", settings, tuple(digests[0]), tuple(int(t) for t in seq.ids[0, :k])), k
+
+    def _frame_key(self, digest: str):
+        """A frame's pixels and original encoding depend only on the weights that encoded it."""
+        return ("frame", self.scope.vision, digest)
 
     def _run(self, imgs, plans, digests, held: Held | None, call: Call, sw: Stopwatch) -> list[Result]:
         be, B = self.be, len(plans)

@@ -54,12 +54,14 @@ class EngineSpec:
             raise EdgevrError("--backend onnx needs --artifact DIR (make one with `edgevr export`)")
 
 
-def open_engine(spec: EngineSpec, bb=None, reasoner=None):
+def open_engine(spec: EngineSpec, bb=None, reasoner=None, frame_cache=None):
     """The engine `spec` describes. bb / reasoner (torch only): an already loaded backbone and reasoner object to
-    share (ablation rows, the export gate), instead of loading spec.model and resolving spec.reasoner."""
+    share (ablation rows, the export gate, several reasoners in one server), instead of loading spec.model and
+    resolving spec.reasoner. frame_cache: an existing one to share (its keys keep each engine's work apart), instead
+    of a new one of spec.cache_mb."""
     from edgevr.framecache import FrameCache
 
-    cache = FrameCache.from_mb(spec.cache_mb)
+    cache = frame_cache if frame_cache is not None else FrameCache.from_mb(spec.cache_mb)
     if spec.backend == "onnx":
         from edgevr.deploy import DeployEngine, load_manifest
         from edgevr.deploy.artifact import refuse_torch_flags

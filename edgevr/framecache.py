@@ -1,14 +1,17 @@
 """An exact frame cache: what a frame costs that does not depend on the question, kept for the next question
 about the same frame. Two kinds of entries: a FrameEntry per image (its preprocessed pixels and vision
 embeddings, keyed by the decoded image's content hash) and a PrefixEntry per pass-1 prefix (keyed by the images'
-hashes and the prefix's token ids). A bounded LRU in bytes (each entry sized by the backend that made it);
+hashes and the prefix's token ids), both within the Scope of the engine that made them (the weights that encoded the
+frame; for pass 1's prefix also the reasoner's weights, order, ablation and layout). A bounded LRU in bytes (each entry sized by the backend that made it);
 max_bytes 0 disables it. A request checks an entry out (pinned: never evicted while in use), fills what it lacks,
 and commits it once with its size. Thread-safe. Torch-free."""
 
 from __future__ import annotations
 
 import hashlib
+import itertools
 import threading
+import weakref
 from collections import Counter, OrderedDict
 from dataclasses import dataclass
 from typing import Any
@@ -25,6 +28,38 @@ def image_digest(image) -> str:
     h.update(f"{image.mode}:{image.size[0]}x{image.size[1]}:".encode())
     h.update(image.tobytes())
     return h.hexdigest()
+
+
+_tokens: "weakref.WeakKeyDictionary" = weakref.WeakKeyDictionary()
+_token_ids = itertools.count(1)
+_token_lock = threading.Lock()
+
+
+def instance_token(obj) -> str:
+    """A name for one loaded object (a backbone, an artifact's backend) that no other object of this process ever
+    gets (id() is reused once an object is freed; a cache may outlive the engine)."""
+    with _token_lock:
+        if obj not in _tokens:
+            _tokens[obj] = f"{type(obj).__name__}#{next(_token_ids)}"
+        return _tokens[obj]
+
+
+def bytes_digest(chunks) -> str:
+    """Content hash of a sequence of (name, bytes) pairs: a reasoner's weights, whatever holds them."""
+    h = hashlib.blake2b(digest_size=16)
+    for name, data in chunks:
+        h.update(f"{name}:{len(data)}:".encode())
+        h.update(data)
+    return h.hexdigest()
+
+
+@dataclass(frozen=True)
+class Scope:
+    """Whose work a cache entry is: `vision` names the weights that preprocess and encode a frame, `reasoner`
+    the hint's weights (None: no reasoner). The driver adds its order, ablation and pass-2 layout."""
+
+    vision: str | None = None
+    reasoner: str | None = None
 
 
 def total_bytes(x, leaf) -> int:
@@ -96,18 +131,45 @@ class FrameCache:
         """Stores entry under key at its current size and unpins it; an entry larger than the cache is dropped."""
         with self._lock:
             self._unpin(key)
-            if key in self._items:
-                self.bytes -= self._items.pop(key)[1]
-            if nbytes <= self.max_bytes:
-                self._items[key] = [entry, int(nbytes)]
-                self.bytes += int(nbytes)
-            self._evict()
+            self._store(key, entry, nbytes)
 
     def release(self, key) -> None:
         """Unpins without storing (the request failed: what it made is not kept)."""
         with self._lock:
             self._unpin(key)
             self._evict()
+
+    def get(self, key):
+        """The value stored under key (now the most recently used), or None; counted as a hit or a miss."""
+        with self._lock:
+            item = self._items.get(key)
+            if item is None:
+                self.misses += 1
+                return None
+            self._items.move_to_end(key)
+            self.hits += 1
+            return item[0]
+
+    def put(self, key, value, nbytes: int) -> bool:
+        """Stores a whole value (replacing key's); False when it is larger than the cache (nothing stored)."""
+        with self._lock:
+            self._store(key, value, nbytes)
+            return key in self._items
+
+    def discard(self, key) -> bool:
+        with self._lock:
+            item = self._items.pop(key, None)
+            if item is not None:
+                self.bytes -= item[1]
+            return item is not None
+
+    def _store(self, key, entry, nbytes: int) -> None:
+        if key in self._items:
+            self.bytes -= self._items.pop(key)[1]
+        if nbytes <= self.max_bytes:
+            self._items[key] = [entry, int(nbytes)]
+            self.bytes += int(nbytes)
+        self._evict()
 
     def _unpin(self, key) -> None:
         self._pins[key] -= 1

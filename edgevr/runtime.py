@@ -13,7 +13,7 @@ from transformers.cache_utils import Cache, DynamicLayer
 from edgevr.backbones.base import ImageInput
 from edgevr.driver import Call, Driver
 from edgevr.errors import EdgevrError
-from edgevr.framecache import FrameCache, total_bytes
+from edgevr.framecache import FrameCache, Scope, bytes_digest, instance_token, total_bytes
 from edgevr.loop import prepare, reencode, run_naive
 from edgevr.loopengine import LoopEngine
 from edgevr.result import Result
@@ -178,6 +178,12 @@ class TorchBackend:
         raise TypeError(f"TorchBackend.nbytes: not one of this backend's values: {type(x).__name__}")
 
 
+def weights_digest(module) -> str:
+    """Content hash of a module's parameters and buffers (the reasoner's identity in frame-cache keys)."""
+    return bytes_digest((name, t.detach().cpu().contiguous().reshape(-1).view(torch.uint8).numpy().tobytes())
+                        for name, t in module.state_dict().items())
+
+
 class Engine(LoopEngine):
     """The loop on a torch backbone; mode "naive" runs the independent oracle (edgevr.loop) instead."""
 
@@ -188,7 +194,8 @@ class Engine(LoopEngine):
         self.bb, self.reasoner, self.order, self.ablation = bb, reasoner, order, ablation
         self.keep_logits, self.pass2_layout = keep_logits, pass2_layout
         self.backend = TorchBackend(bb, reasoner)
-        self.driver = Driver(self.backend, order, ablation, frame_cache, pass2_layout)
+        scope = Scope(instance_token(bb), None if reasoner is None else weights_digest(reasoner))
+        self.driver = Driver(self.backend, order, ablation, frame_cache, pass2_layout, scope)
 
     def describe(self) -> dict:
         """What this engine resolved to (edgevr.engine's describe contract)."""

@@ -197,3 +197,36 @@ def test_a_stop_is_seen_at_the_next_boundary_and_no_model_call_follows_it(make):
             assert calls[-1] == "reencode" and r.tokens == []
         else:  # before decode step k - 2: the tokens of the steps that ran
             assert calls.count("step") == k - 3 and r.tokens == full[:k - 2]
+
+
+def _shared(bb, cache, **kw):
+    from edgevr.engine import EngineSpec, open_engine
+
+    return open_engine(EngineSpec(model="tiny-qwen2.5-vl", **kw), bb=bb, frame_cache=cache)
+
+
+def test_two_reasoners_on_one_frame_never_share_pass1_work():
+    """Two engines on one backbone and one frame cache, as in a server with two --reasoner NAME=DIR: each answer
+    equals that reasoner's answer without a cache; the frame's encoding is shared, pass 1's prefix is not."""
+    bb, cache = tiny_backbone("tiny-qwen2.5-vl"), FrameCache.from_mb(64)
+    img, q = random_image(7, (96, 64)), QUESTIONS[0]
+    engines = {r: _shared(bb, cache, reasoner=r) for r in ("random:1", "random:2")}
+    alone = {r: _shared(bb, None, reasoner=r).answer(img, q, max_new_tokens=8).tokens for r in engines}
+    assert alone["random:1"] != alone["random:2"]  # sharing the re-encoded image would make them equal
+    for r, eng in engines.items():
+        assert eng.answer(img, q, max_new_tokens=8).tokens == alone[r]
+    assert cache.stats()["entries"] == 3  # one frame entry, one pass-1 prefix per reasoner
+    for r, eng in engines.items():  # and each reuses its own
+        again = eng.answer(img, QUESTIONS[1], max_new_tokens=8)
+        assert again.cache_hit and again.tokens == _shared(bb, None, reasoner=r).answer(
+            img, QUESTIONS[1], max_new_tokens=8).tokens
+
+
+@pytest.mark.parametrize("settings", [dict(ablation="no_mlp"), dict(pass2_layout="suffix")], ids=["ablation", "layout"])
+def test_settings_that_change_the_encoding_keep_their_own_cache_entries(settings):
+    bb, cache = tiny_backbone("tiny-qwen2.5-vl"), FrameCache.from_mb(64)
+    img, q = random_image(8, (96, 64)), QUESTIONS[2]
+    plain, other = _shared(bb, cache, reasoner="random:1"), _shared(bb, cache, reasoner="random:1", **settings)
+    want = _shared(bb, None, reasoner="random:1", **settings).answer(img, q, max_new_tokens=8).tokens
+    plain.answer(img, q, max_new_tokens=8)
+    assert other.answer(img, q, max_new_tokens=8).tokens == want

@@ -15,7 +15,7 @@ from edgevr.deploy.preprocess import Pixels, build_processor
 from edgevr.deploy.text import Text
 from edgevr.driver import Driver
 from edgevr.errors import EdgevrError
-from edgevr.framecache import FrameCache, total_bytes
+from edgevr.framecache import FrameCache, Scope, bytes_digest, instance_token, total_bytes
 from edgevr.loopengine import LoopEngine
 from edgevr.sequence import Video
 
@@ -279,7 +279,10 @@ class DeployEngine(LoopEngine):
         self.manifest, self.proc, self.keep_logits = be.manifest, be.proc, keep_logits
         self.order, self.ablation = self.manifest.get("order", "image_first"), self.manifest.get("ablation")
         self.pass2_layout = artifact_layout(self.manifest, pass2_layout)
-        self.driver = Driver(be, self.order, self.ablation, frame_cache, self.pass2_layout)
+        r = be.reasoner
+        scope = Scope(instance_token(be), None if r is None else bytes_digest(
+            (k, np.ascontiguousarray(v).tobytes()) for k, v in sorted(r.items())))
+        self.driver = Driver(be, self.order, self.ablation, frame_cache, self.pass2_layout, scope)
         self.encode, self.hint = be.encode_one, be.hint
 
     @property
