@@ -30,6 +30,7 @@ from PIL import Image
 from edgevr.cliargs import NONNEG, SEED, TOKENS, UNIT, Range, add_max_pixels
 from edgevr.constants import ABLATIONS, BACKENDS, DEFAULT_CACHE_MB, DEFAULT_MODEL, DTYPES, MODES, ORDERS, PASS2_LAYOUTS, TORCH_QUANTS
 from edgevr.errors import EdgevrError
+from edgevr.latest import LatestFrame
 
 RAW = ("bgr8", "rgb8")
 ENCODED = ("jpeg", "jpg", "png")
@@ -133,17 +134,17 @@ class FrameNode:
                  log=lambda msg: print(msg, file=sys.stderr, flush=True), constraint=None):
         self.session, self.send, self.log, self.constraint = session, send, log, constraint
         self.mode, self.tau, self.max_new_tokens, self.question, self.output = mode, tau, max_new_tokens, question, output
-        self.frame = None  # (value, metadata, received_at) of the newest frame
-        self.answered = True  # whether the newest frame has been answered
+        self.latest = LatestFrame()
         self.questions: list[str] = []
-        self.stats = dict(frames=0, dropped=0, answers=0, bad_frames=0, errors=0)
+        self.counts = dict(answers=0, bad_frames=0, errors=0)
+
+    @property
+    def stats(self) -> dict:
+        return dict(frames=self.latest.received, dropped=self.latest.dropped, **self.counts)
 
     def on_input(self, input_id: str, value, metadata: dict) -> None:
         if "image" in input_id:
-            self.stats["frames"] += 1
-            if self.frame is not None and not self.answered:
-                self.stats["dropped"] += 1
-            self.frame, self.answered = (value, dict(metadata or {}), time.perf_counter()), False
+            self.latest.put(value, metadata)
         elif "text" in input_id:
             q = _question(value)
             if q is not None:
@@ -151,17 +152,17 @@ class FrameNode:
 
     def step(self) -> None:
         """Answer what is due: pending questions about the newest frame, else the default question."""
-        if self.frame is None:
+        if self.latest.newest is None:
             return
-        if not self.questions and (self.answered or self.question is None):
+        if not self.questions and (not self.latest.fresh or self.question is None):
             return
         todo, self.questions = (self.questions, []) if self.questions else ([self.question], [])
-        value, meta, t_in = self.frame
-        self.answered = True
+        frame = self.latest.take()
+        meta, t_in = frame.meta, frame.received
         try:
-            image = decode_frame(value, meta)
+            image = decode_frame(frame.value, meta)
         except EdgevrError as e:
-            self.stats["bad_frames"] += 1
+            self.counts["bad_frames"] += 1
             self.log(f"edgevr dora-node: dropped a bad frame: {e}")
             return
         for q in todo:
@@ -169,7 +170,7 @@ class FrameNode:
                 ans = self.session.answer(image, q, mode=self.mode, tau=self.tau, max_new_tokens=self.max_new_tokens,
                                           constraint=self.constraint)
             except EdgevrError as e:
-                self.stats["errors"] += 1
+                self.counts["errors"] += 1
                 self.log(f"edgevr dora-node: error: {e}")
                 continue
             import pyarrow as pa
@@ -182,7 +183,7 @@ class FrameNode:
             image_id = meta.get("image_id", meta.get("id"))
             if image_id is not None:
                 out["image_id"] = str(image_id)
-            self.stats["answers"] += 1
+            self.counts["answers"] += 1
             self.send(self.output, pa.array([ans.answer]), out)
 
 
