@@ -378,3 +378,51 @@ def test_json_schema_reports_the_constraint_cost_per_token(tmp_path, capsys):
     (tmp_path / "bad.json").write_text("{")
     assert main(["bench", "--json-schema", str(tmp_path / "bad.json")]) == 2
     assert "not valid JSON" in capsys.readouterr().err
+
+
+# --- the first command: a budget for the whole run, its precision printed -----------------------------------------
+def test_the_budget_covers_loading_flops_and_memory_and_the_rounds_get_the_rest(tmp_path, capsys):
+    out = tmp_path / "b.json"
+    assert main(["bench", "--model", "tiny-qwen2.5-vl", "--modes", "baseline,loop", "--warmup", "0",
+                 "--max-seconds", "0.5", "--no-hf-generate", "--json", str(out)] + QUICK) == 0
+    r = json.loads(out.read_text())
+    # loading, the FLOP count and both memory children ran before the rounds and used the budget up: one round
+    assert r["measurement"]["stopped_by"] == "max_seconds" and r["measurement"]["rounds"] == 1
+    assert r["wall_s"]["rounds_budget"] == 0.0 and r["wall_s"]["budget"] == 0.5
+    assert all(m["peak_mem_mb"] > 50 and m["tflops_per_sample"] > 0 for m in r["modes"].values())
+    assert "precision: 1 round(s), no interval yet; stopped by max_seconds: --max-seconds 2 narrows it" \
+        in capsys.readouterr().out
+
+
+def test_the_precision_line_names_the_widest_interval_and_the_target(tiny_run):
+    line = next(ln for ln in tiny_run["table"].splitlines() if ln.startswith("precision:"))
+    widest = max(tiny_run["report"]["ratios"].items(), key=lambda kv: kv[1]["rel_halfwidth"])
+    assert f"+-{100 * widest[1]['rel_halfwidth']:.1f} % (the widest, {widest[0]})" in line
+    assert "over 3 rounds; target +-10 %" in line and "the run took" in line
+
+
+def test_the_default_run_is_the_first_command_budget():
+    from edgevr.benchlib.common import BenchConfig
+
+    assert BenchConfig().max_seconds == 60.0 and BenchConfig().target == 0.10
+
+
+def test_memory_children_run_side_by_side_and_report_each_mode():
+    from edgevr.benchlib.common import BenchConfig
+
+    cfg = BenchConfig(model="tiny-qwen2.5-vl", modes=["baseline", "loop"], image_size=(112, 84), max_new_tokens=2,
+                      threads=1)
+    collect = memory.start_peaks(cfg, ["baseline", "loop", "nosuchmode"])  # all three started before any is read
+    got = collect()
+    assert got["baseline"]["peak_rss_mb"] > 50 and got["loop"]["peak_rss_mb"] > 50
+    assert "memory subprocess for nosuchmode failed" in got["nosuchmode"]["error"]
+
+
+def test_process_age_counts_from_the_process_start():
+    import time
+
+    from edgevr.benchlib.env import process_age_s
+
+    a = process_age_s()
+    time.sleep(0.05)
+    assert 0.0 < a < process_age_s()

@@ -72,7 +72,27 @@ def table(report: dict) -> str:
                     f"(loop/baseline {thr:.3f} [{ci[0]:.3f}, {ci[1]:.3f}]), peak memory "
                     f"{o['baseline']['memory_gb']:.2f} -> {o['loop']['memory_gb']:.2f} GB"
                     + (f" ({mem:.3f})" if mem else ""))
+    line = precision_line(report)
+    if line:
+        rows.append(line)
     return "\n".join(rows)
+
+
+def precision_line(report: dict) -> str:
+    """How precise the run was, and how to make it more so: the widest ratio interval against the target."""
+    ms, cfg, ratios = report.get("measurement") or {}, report.get("config") or {}, report.get("ratios") or {}
+    if not ms or not ratios:
+        return ""
+    k, r = max(ratios.items(), key=lambda kv: kv[1]["rel_halfwidth"])
+    wall = report.get("wall_s") or {}
+    head = f"precision: every ratio within +-{100 * r['rel_halfwidth']:.1f} % (the widest, {k}), 95 % interval over " \
+           f"{ms['rounds']} rounds; target +-{100 * cfg.get('target', 0):.0f} %"
+    if ms["rounds"] < 3:
+        head = f"precision: {ms['rounds']} round(s), no interval yet"
+    more = "" if ms["stopped_by"] == "precision" else (
+        f"; stopped by {ms['stopped_by']}: --max-seconds {4 * cfg.get('max_seconds', 60):.0f} narrows it")
+    return head + more + (f"; the run took {wall['run']:.0f} s ({wall['process_age']:.0f} s since the process "
+                          f"started)" if wall else "")
 
 
 def plot(report: dict, path: str) -> None:
@@ -153,10 +173,11 @@ def add_parser(sub) -> None:
                         "+-target (95%% interval), between --min-rounds and --max-rounds")
     p.add_argument("--min-rounds", type=POSITIVE_INT, default=8)
     p.add_argument("--max-rounds", type=POSITIVE_INT, default=40)
-    p.add_argument("--target", type=POSITIVE, default=5.0, help="auto rounds: interval half-width goal, percent")
-    p.add_argument("--max-seconds", type=POSITIVE, default=300.0,
-                   help="bound the warm-up and the rounds: no round is started that would end after this "
-                        "(FLOP counting and the per-mode memory processes come after it)")
+    p.add_argument("--target", type=POSITIVE, default=10.0, help="auto rounds: interval half-width goal, percent")
+    p.add_argument("--max-seconds", type=POSITIVE, default=60.0,
+                   help="the run's budget (after Python's imports): loading, the FLOP count and the per-mode "
+                        "memory processes (before the rounds, side by side), then warm-up and rounds: no round "
+                        "is started that would end after it")
     p.add_argument("--threads", type=Range(int, 0, 4096), default=0,
                    help="torch / onnxruntime intra-op threads (0: the library default); on a contended box "
                         "fewer threads than cores avoids spinning against other processes")

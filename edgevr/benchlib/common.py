@@ -31,8 +31,8 @@ class BenchConfig:
     reps: int | None = None  # None: rounds until every ratio's interval is within +-target (min/max rounds)
     min_rounds: int = 8
     max_rounds: int = 40
-    target: float = 0.05
-    max_seconds: float = 300.0
+    target: float = 0.10
+    max_seconds: float = 60.0  # the whole run: load, warm-up, rounds, FLOPs and memory (rounds use what is left)
     reference: str = "baseline"
     max_new_tokens: int = 8
     tau: float = 0.5

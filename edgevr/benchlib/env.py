@@ -101,3 +101,15 @@ def machine_info(device: str) -> dict:
         except ImportError:
             pass
     return info
+
+
+def process_age_s() -> float:
+    """Seconds since this process started (its imports included), from /proc; 0.0 where /proc has no answer."""
+    try:
+        with open("/proc/self/stat") as f:
+            start_ticks = float(f.read().rsplit(")", 1)[1].split()[19])
+        with open("/proc/uptime") as f:
+            uptime = float(f.read().split()[0])
+        return max(0.0, uptime - start_ticks / os.sysconf("SC_CLK_TCK"))
+    except (OSError, ValueError, IndexError):
+        return 0.0

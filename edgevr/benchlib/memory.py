@@ -55,15 +55,31 @@ def cuda_peak(call) -> float:
 
 
 def subprocess_peaks(cfg, modes: list[str], timeout: float = 600) -> dict:
-    out = {}
+    return start_peaks(cfg, modes)(timeout)
+
+
+def start_peaks(cfg, modes: list[str]):
+    """Starts one fresh process per mode (memprobe), all at once, and returns collect(timeout) -> {mode: peaks}.
+    A peak RSS does not depend on how fast its child ran, so the children need not wait for each other, nor for
+    work the caller does meanwhile that is not timed."""
     conf = json.dumps(asdict(cfg))
-    for m in modes:
-        p = subprocess.run([sys.executable, "-m", "edgevr.benchlib.memprobe", conf, m], capture_output=True, text=True,
-                           timeout=timeout)
-        lines = [ln for ln in p.stdout.splitlines() if ln.startswith("{")]
-        if p.returncode != 0 or not lines:
-            tail = (p.stderr.strip().splitlines() or ["no output"])[-1]
-            out[m] = dict(error=f"memory subprocess for {m} failed (exit {p.returncode}): {tail}")
-        else:
-            out[m] = json.loads(lines[-1])
-    return out
+    procs = {m: subprocess.Popen([sys.executable, "-m", "edgevr.benchlib.memprobe", conf, m], stdout=subprocess.PIPE,
+                                 stderr=subprocess.PIPE, text=True) for m in modes}
+
+    def collect(timeout: float = 600) -> dict:
+        out = {}
+        for m, p in procs.items():
+            try:
+                stdout, stderr = p.communicate(timeout=timeout)
+            except subprocess.TimeoutExpired:
+                p.kill()
+                stdout, stderr = p.communicate()
+            lines = [ln for ln in stdout.splitlines() if ln.startswith("{")]
+            if p.returncode != 0 or not lines:
+                tail = (stderr.strip().splitlines() or ["no output"])[-1]
+                out[m] = dict(error=f"memory subprocess for {m} failed (exit {p.returncode}): {tail}")
+            else:
+                out[m] = json.loads(lines[-1])
+        return out
+
+    return collect

@@ -9,7 +9,7 @@ from dataclasses import asdict
 from edgevr.benchlib import measure, memory, noise
 from edgevr.benchlib import trace as tracing
 from edgevr.benchlib.common import PAPER_TABLE3, PROMPT, SCHEMA, SCHEMA_VERSION, engine_mode, samples
-from edgevr.benchlib.env import fingerprint, machine_info, software
+from edgevr.benchlib.env import fingerprint, machine_info, process_age_s, software
 from edgevr.errors import EdgevrError
 
 
@@ -80,8 +80,16 @@ def _run_bench(cfg, command: str, trace_path: str | None, progress: bool) -> dic
         modes += [m + SCHEMA for m in cfg.modes]
     runners, info = make_runners(cfg, modes)
     modes = list(runners)
+    cuda = cfg.device == "cuda" and cfg.backend == "torch"
+    how = cfg.memory if cfg.memory != "auto" else ("cuda" if cuda else "subprocess")
+    measured = [m for m in modes if m != "hf_generate"]
+    # nothing below is timed until the rounds: the memory children run beside the FLOP count, and the rounds get
+    # what the budget leaves
+    collect = memory.start_peaks(cfg, measured) if how == "subprocess" else None
+    flops = count_mode_flops(cfg, info, measured)
+    peaks = collect() if collect else {}
     before = noise.sample(cfg.noise_window_s)  # after loading: our own start-up is not the machine's load
-    sync, cuda = None, cfg.device == "cuda" and cfg.backend == "torch"
+    sync = None
     cuda_peaks: dict = {}
     before_rep = after_rep = None
     if cuda:
@@ -95,9 +103,10 @@ def _run_bench(cfg, command: str, trace_path: str | None, progress: bool) -> dic
         def after_rep(mode, rep):
             cuda_peaks[mode] = max(cuda_peaks.get(mode, 0.0), torch.cuda.max_memory_allocated() / 2**20)
 
+    left = cfg.max_seconds - (time.perf_counter() - t_start) - cfg.noise_window_s  # for warm-up and rounds
     window = noise.CpuWindow().start()
     run = measure.interleave(runners, warmup=cfg.warmup, reps=cfg.reps, min_rounds=cfg.min_rounds,
-                             max_rounds=cfg.max_rounds, target=cfg.target, max_seconds=cfg.max_seconds,
+                             max_rounds=cfg.max_rounds, target=cfg.target, max_seconds=max(left, 0.0),
                              reference=cfg.reference, sync=sync, progress=progress, before_rep=before_rep,
                              after_rep=after_rep)
     during = window.stop()
@@ -131,31 +140,18 @@ def _run_bench(cfg, command: str, trace_path: str | None, progress: bool) -> dic
         report["modes"]["baseline"]["latency_vs_baseline_ci"] = [1.0, 1.0]
     if "naive" in report["modes"]:
         report["modes"]["naive"]["latency_vs_naive"] = 1.0
-    if cfg.flops and cfg.backend == "torch":
-        from edgevr.benchlib.flops import count_flops
-
-        eng = info["engine"]
-        for m, r in report["modes"].items():
-            if m != engine_mode(m):
-                continue  # a mask, not FLOPs: the model runs as in its free mode
-            r["tflops_per_sample"] = count_flops(eng, info["images"], info["prompts"], m, cfg.tau,
-                                                 cfg.max_new_tokens) / 1e12 / cfg.batch_size
-        base = report["modes"].get("baseline")
-        for r in report["modes"].values():
-            if base and r.get("tflops_per_sample") and base.get("tflops_per_sample"):
-                r["flops_vs_baseline"] = r["tflops_per_sample"] / base["tflops_per_sample"]
+    for m, tf in flops.items():
+        report["modes"][m]["tflops_per_sample"] = tf
+    base = report["modes"].get("baseline")
+    for r in report["modes"].values():
+        if base and r.get("tflops_per_sample") and base.get("tflops_per_sample"):
+            r["flops_vs_baseline"] = r["tflops_per_sample"] / base["tflops_per_sample"]
     mem_modes = list(report["modes"])
-    how = cfg.memory if cfg.memory != "auto" else ("cuda" if cuda else "subprocess")
     if how == "cuda" or (cuda and how != "off"):
         for m in mem_modes:
             report["modes"][m].update(peak_mem_mb=cuda_peaks.get(m),
                                       peak_mem_method="torch.cuda.max_memory_allocated, reset per repetition")
     elif how == "subprocess":
-        import gc
-
-        del info, runners  # the parent's engine is not measured; free it before the children load theirs
-        gc.collect()
-        peaks = memory.subprocess_peaks(cfg, mem_modes)
         for m in mem_modes:
             p = peaks[m]
             report["modes"][m].update(peak_mem_mb=p.get("peak_rss_mb"), loaded_rss_mb=p.get("loaded_rss_mb"),
@@ -175,11 +171,25 @@ def _run_bench(cfg, command: str, trace_path: str | None, progress: bool) -> dic
     if cfg.json_schema:
         report["constraint"] = constraint_cost(report)
     report["seconds"] = time.perf_counter() - t_start
+    report["wall_s"] = dict(run=report["seconds"], process_age=process_age_s(), budget=cfg.max_seconds,
+                            rounds_budget=max(left, 0.0))
     if trace_path:
         tracing.write(trace_path, tracing.events(run["reps"], run["t0_ms"], run["warmup"], meta=dict(
             model=cfg.model, backend=cfg.backend, device=cfg.device, command=command)))
         report["trace"] = trace_path
     return report
+
+
+def count_mode_flops(cfg, info: dict, modes: list[str]) -> dict:
+    """{mode: executed TFLOPs per sample} (torch; {} otherwise or without cfg.flops). Counted before the rounds,
+    so the rounds know what the budget leaves."""
+    if not (cfg.flops and cfg.backend == "torch"):
+        return {}
+    from edgevr.benchlib.flops import count_flops
+
+    return {m: count_flops(info["engine"], info["images"], info["prompts"], m, cfg.tau, cfg.max_new_tokens)
+            / 1e12 / cfg.batch_size
+            for m in modes if m == engine_mode(m)}  # a constrained mode: a mask, not FLOPs
 
 
 def constraint_cost(report: dict) -> dict:
