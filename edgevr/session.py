@@ -210,9 +210,10 @@ class Stream:
 class Session:
     def __init__(self, engine, backend: str = "torch", model_id: str = "edgevr", max_batch: int = 1,
                  batch_wait_ms: float = 5.0, max_queue: int = 64, frame_cache=None, warmup: bool = True,
-                 max_prompt_bytes: int = MAX_PROMPT_BYTES, max_prompt_tokens: int | None = None):
+                 max_prompt_bytes: int = MAX_PROMPT_BYTES, max_prompt_tokens: int | None = None, engine_lock=None):
         """max_prompt_bytes / max_prompt_tokens (None: the model's context): a longer question is refused in the
-        caller's thread, before the queue (a request is tokenized and checked there, never on the engine's)."""
+        caller's thread, before the queue (a request is tokenized and checked there, never on the engine's).
+        engine_lock: held around each engine call (sessions whose engines share one backbone take turns)."""
         if max_batch < 1 or max_queue < 0 or batch_wait_ms < 0:
             raise EdgevrError("max_batch must be >= 1, max_queue and batch_wait_ms >= 0")
         if max_prompt_bytes < 1 or (max_prompt_tokens is not None and max_prompt_tokens < 1):
@@ -229,6 +230,7 @@ class Session:
         self._running: list[Job] = []
         self._closing = False
         self._lock = threading.Lock()
+        self._engine_lock = engine_lock if engine_lock is not None else threading.Lock()
         self.stats = dict(requests=0, errors=0, cancelled=0, rejected=0, batches=0, batched_requests=0,
                           cache_hits=0, tokens=0)
         self._latency_ewma: float | None = None
@@ -245,19 +247,28 @@ class Session:
              quant: str = "none", seed: int = 0, device: str = "cpu", cache_mb: float = 0, max_batch: int = 1,
              batch_wait_ms: float = 5.0, max_queue: int = 64, warmup: bool = True, threads: int = 0,
              pass2_layout: str | None = None, max_prompt_bytes: int = MAX_PROMPT_BYTES,
-             max_prompt_tokens: int | None = None) -> "Session":
+             max_prompt_tokens: int | None = None, model_id: str | None = None, engine=None,
+             engine_lock=None) -> "Session":
         """Load a preset / checkpoint (torch) or an export artifact (onnx) once, and warm it up.
-        threads > 0: the engine's intra-op threads (torch: process-wide torch.set_num_threads)."""
+        threads > 0: the engine's intra-op threads (torch: process-wide torch.set_num_threads). engine (torch):
+        an already loaded one whose backbone and frame cache this session's engine shares (another reasoner on the
+        same model); model_id: the name it is served under (default: the model's)."""
         from edgevr.engine import EngineSpec, open_engine
 
-        engine = open_engine(EngineSpec(backend=backend, model=model, artifact=artifact, reasoner=reasoner, order=order,
-                                        ablation=ablation, pass2_layout=pass2_layout, dtype=dtype, quant=quant,
-                                        seed=seed, device=device, threads=threads, cache_mb=cache_mb))
-        model_id = Path(engine.describe()["model"]).name or str(model)
-        fc = engine.frame_cache
+        spec = EngineSpec(backend=backend, model=model, artifact=artifact, reasoner=reasoner, order=order,
+                          ablation=ablation, pass2_layout=pass2_layout, dtype=dtype, quant=quant, seed=seed,
+                          device=device, threads=threads, cache_mb=cache_mb)
+        if engine is None:
+            engine = open_engine(spec)
+        else:
+            if backend != "torch":
+                raise EdgevrError("several reasoners share one backbone on the torch backend only (an artifact "
+                                  "holds its own reasoner)")
+            engine = open_engine(spec, bb=engine.bb, frame_cache=engine.frame_cache)
+        model_id = model_id or Path(engine.describe()["model"]).name or str(model)
         return cls(engine, backend=backend, model_id=model_id, max_batch=max_batch, batch_wait_ms=batch_wait_ms,
-                   max_queue=max_queue, frame_cache=fc, warmup=warmup, max_prompt_bytes=max_prompt_bytes,
-                   max_prompt_tokens=max_prompt_tokens)
+                   max_queue=max_queue, frame_cache=engine.frame_cache, warmup=warmup,
+                   max_prompt_bytes=max_prompt_bytes, max_prompt_tokens=max_prompt_tokens, engine_lock=engine_lock)
 
     # --- public ---------------------------------------------------------------------------------------------
     def warmup(self) -> None:
@@ -466,13 +477,14 @@ class Session:
             kw["on_token"] = lambda i, tok, jobs=jobs: jobs[i]._on_token(tok)
         kw["should_stop"] = lambda jobs=jobs: all(j.stopped() for j in jobs)
         j0 = jobs[0]
-        if len(jobs) == 1:
-            return [self.engine.answer_request(j0.image, j0.request, **kw)]
-        self.stats["batches"] += 1
-        self.stats["batched_requests"] += len(jobs)
-        return self.engine.answer_batch([j.image for j in jobs], [j.prompt for j in jobs], mode=j0.mode, tau=j0.tau,
-                                        max_new_tokens=j0.max_new_tokens,
-                                        constraint=[j.request.constraint for j in jobs], **kw)
+        with self._engine_lock:
+            if len(jobs) == 1:
+                return [self.engine.answer_request(j0.image, j0.request, **kw)]
+            self.stats["batches"] += 1
+            self.stats["batched_requests"] += len(jobs)
+            return self.engine.answer_batch([j.image for j in jobs], [j.prompt for j in jobs], mode=j0.mode, tau=j0.tau,
+                                            max_new_tokens=j0.max_new_tokens,
+                                            constraint=[j.request.constraint for j in jobs], **kw)
 
     def _finish(self, jobs: list[Job], results, engine_s: float) -> None:
         now = time.perf_counter()

@@ -2,6 +2,7 @@
 
     edgevr serve --model small-qwen2.5-vl --port 8000
     edgevr serve --backend onnx --artifact art/ --max-batch 1 --api-key "$KEY" --cache-mb 256
+    edgevr serve --model mini-social --reasoner shipped=auto --reasoner mine=ckpt/reasoner   # "model" picks one
 
 Binds 127.0.0.1 unless --host says otherwise. The port is open while the model loads (GET /health is 503
 until it is loaded and warm). SIGTERM (or Ctrl-C) stops taking connections, answers the requests already in
@@ -13,16 +14,22 @@ import argparse
 import logging
 import os
 import sys
+import threading
 
 
 def add_parser(sub) -> None:
-    from edgevr.cli import add_model_args
-    from edgevr.cliargs import NONNEG, POSITIVE_INT, TOKENS, UNIT, Range, add_max_pixels
+    from edgevr.cliargs import NONNEG, POSITIVE_INT, TOKENS, UNIT, ModelArgs, Range, add_fields, add_max_pixels
     from edgevr.constants import DEFAULT_CACHE_MB
 
     p = sub.add_parser("serve", help="an OpenAI-compatible HTTP server (POST /v1/chat/completions)",
                        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    add_model_args(p)
+    add_fields(p, ModelArgs, exclude=("reasoner",))
+    p.add_argument("--reasoner", action="append", default=None, metavar="[NAME=]DIR",
+                   help="a trained reasoner directory, random:SEED, init, none or auto (default); repeat it as "
+                        "NAME=DIR to serve several reasoners on one backbone, the request's model naming one "
+                        "(the first is the default)")
+    p.add_argument("--frames-mb", type=NONNEG, default=64.0,
+                   help="MiB of decoded frames kept for POST /v1/frames (least recently used out; 0 disables)")
     p.add_argument("--backend", default="torch", choices=["torch", "onnx"])
     p.add_argument("--artifact", default=None, help="artifact directory for --backend onnx")
     p.add_argument("--device", default="cpu", help="cpu or cuda (onnx: auto, cpu or cuda)")
@@ -113,24 +120,41 @@ def cmd_serve(args) -> int:
     limits = Limits(max_image_bytes=args.max_image_bytes, max_tokens=args.max_tokens,
                     default_max_tokens=min(args.default_max_tokens, args.max_tokens), image_dirs=args.image_dir,
                     default_mode=args.default_mode, default_tau=args.tau)
-    cfg = ServeConfig(limits=limits, api_key=args.api_key or None, request_timeout=args.request_timeout or None)
+    cfg = ServeConfig(limits=limits, api_key=args.api_key or None, request_timeout=args.request_timeout or None,
+                      frames_mb=args.frames_mb)
+    reasoners = parse_reasoners(args.reasoner or ["auto"])
+    if len(reasoners) > 1 and args.backend != "torch":
+        raise EdgevrError("several --reasoner NAME=DIR share one backbone on the torch backend only (an artifact "
+                          "holds its own reasoner)")
 
-    def load() -> Session:
-        session = _load()
-        limit = session.engine.text.max_positions
-        if limit is not None and args.max_tokens >= limit:
-            session.close()
-            raise EdgevrError(f"--max-tokens {args.max_tokens} does not fit the model's context of {limit} positions")
-        return session
+    def load() -> dict:
+        sessions: dict = {}
+        try:
+            for name, reasoner in reasoners:
+                first = next(iter(sessions.values()), None)
+                s = _load(reasoner, name, first)
+                sessions[s.model_id] = s
+            limit = s.engine.text.max_positions
+            if limit is not None and args.max_tokens >= limit:
+                raise EdgevrError(f"--max-tokens {args.max_tokens} does not fit the model's context of {limit} "
+                                  "positions")
+        except BaseException:
+            for s in sessions.values():
+                s.close()
+            raise
+        return sessions
 
-    def _load() -> Session:
-        return Session.load(args.model, reasoner=args.reasoner, backend=args.backend, artifact=args.artifact,
+    lock = threading.Lock()
+
+    def _load(reasoner: str, name: str | None, first) -> Session:
+        return Session.load(args.model, reasoner=reasoner, backend=args.backend, artifact=args.artifact,
                             dtype=args.dtype, order=args.order, ablation=args.ablation, quant=args.quant,
                             pass2_layout=args.pass2_layout,
                             seed=args.seed, device=args.device, cache_mb=args.cache_mb, max_batch=args.max_batch,
                             batch_wait_ms=args.batch_wait_ms, max_queue=args.max_queue, warmup=not args.no_warmup,
                             threads=args.threads, max_prompt_bytes=args.max_prompt_bytes,
-                            max_prompt_tokens=args.max_prompt_tokens)
+                            max_prompt_tokens=args.max_prompt_tokens, model_id=name,
+                            engine=None if first is None else first.engine, engine_lock=lock)
 
     failed: list[str] = []
     server_box: list = []
@@ -143,7 +167,7 @@ def cmd_serve(args) -> int:
     _check_port(args.host, args.port)
     app = build_app(cfg, loader=load, on_load_error=on_load_error)
     config = uvicorn.Config(app, host=args.host, port=args.port, log_config=None, access_log=False, lifespan="on",
-                            log_level=args.log_level, timeout_graceful_shutdown=max(30.0, args.request_timeout or 0))
+                            log_level=args.log_level, ws_max_size=args.max_image_bytes * 4 // 3 + 2**20, timeout_graceful_shutdown=max(30.0, args.request_timeout or 0))
     server = _DrainingServer(config)
     server_box.append(server)
     server.run()  # SIGTERM/SIGINT: stop accepting, finish in-flight requests, drain the session, return
@@ -153,6 +177,32 @@ def cmd_serve(args) -> int:
     if not server.started:
         raise EdgevrError(f"could not serve on {args.host}:{args.port} (is the port in use?)")
     return 0
+
+
+def parse_reasoners(values: list[str]) -> list[tuple[str | None, str]]:
+    """--reasoner values -> (served name or None: the model's own, reasoner spec). NAME=DIR names one; a bare DIR
+    (or random:SEED, none, ...) is served under the model's name, at most one of them."""
+    import re
+
+    from edgevr.errors import EdgevrError
+
+    out = []
+    for v in values:
+        name, eq, spec = v.partition("=")
+        if eq and re.fullmatch(r"[A-Za-z0-9][A-Za-z0-9._-]{0,63}", name) and spec:
+            out.append((name, spec))
+        elif eq and not spec:
+            raise EdgevrError(f"--reasoner {v}: give NAME=DIR (the reasoner after the '=')")
+        else:
+            out.append((None, v))
+    names = [n for n, _ in out]
+    if names.count(None) > 1:
+        raise EdgevrError("at most one --reasoner without a NAME= (it is served under the model's name); name the "
+                          "others: --reasoner NAME=DIR")
+    dup = {n for n in names if n is not None and names.count(n) > 1}
+    if dup:
+        raise EdgevrError(f"--reasoner names must differ: {', '.join(sorted(dup))} is given twice")
+    return out
 
 
 def _check_port(host: str, port: int) -> None:

@@ -1,4 +1,6 @@
-"""The FastAPI app over one Session: /v1/chat/completions (plain and SSE), /v1/models, /health, /metrics."""
+"""The FastAPI app over one Session per served model (a reasoner; the request's `model` picks it):
+/v1/chat/completions (plain and SSE), /v1/frames (upload once, refer to it by id), /v1/stream (a WebSocket of
+camera frames and questions, edgevr.serve.stream), /v1/models, /health, /metrics."""
 
 from __future__ import annotations
 
@@ -13,14 +15,17 @@ import uuid
 from dataclasses import dataclass, field
 from typing import Callable
 
-from fastapi import FastAPI, Request
+from fastapi import FastAPI, Request, WebSocket
 from fastapi.responses import JSONResponse, Response, StreamingResponse
 from prometheus_client import CONTENT_TYPE_LATEST, CollectorRegistry, Counter, Gauge, Histogram, generate_latest
+from prometheus_client.core import CounterMetricFamily, GaugeMetricFamily
 from starlette.concurrency import run_in_threadpool
 from starlette.exceptions import HTTPException as StarletteHTTPException
 
 from edgevr.errors import EdgevrError
+from edgevr.serve.frames import FrameStore, parse_upload
 from edgevr.serve.protocol import ApiError, Limits, check_image, parse_chat
+from edgevr.serve.stream import StreamContext, StreamMetrics, serve_stream
 from edgevr.session import Cancelled, QueueFull, RequestTimeout, Session, SessionClosed
 
 log = logging.getLogger("edgevr.serve")
@@ -32,6 +37,7 @@ class ServeConfig:
     limits: Limits = field(default_factory=Limits)
     api_key: str | None = None
     request_timeout: float | None = 120.0
+    frames_mb: float = 64.0  # the uploaded-frame store (POST /v1/frames); 0 disables it
 
 
 class Metrics:
@@ -51,11 +57,14 @@ class Metrics:
         self.disconnects = Counter("edgevr_client_disconnects", "Requests cancelled by a client disconnect",
                                    registry=r)
         Gauge("edgevr_queue_depth", "Requests waiting for the engine", registry=r).set_function(
-            lambda: state.session.queue_depth() if state.session else 0)
+            lambda: sum(s.queue_depth() for s in state.sessions.values()))
         Gauge("edgevr_in_flight", "Requests waiting or running", registry=r).set_function(
-            lambda: state.session.in_flight() if state.session else 0)
+            lambda: sum(s.in_flight() for s in state.sessions.values()))
         Gauge("edgevr_frame_cache_bytes", "Bytes held by the frame cache", registry=r).set_function(
-            lambda: (state.session.cache_bytes() or 0) if state.session else 0)
+            lambda: sum(c.bytes for c in state.caches()))
+        self.stream = StreamMetrics(r)
+        if state.frames is not None:
+            r.register(StoreCollector(state.frames))
         Gauge("edgevr_ready", "1 once the model is loaded and warm", registry=r).set_function(
             lambda: float(state.ready))
 
@@ -68,11 +77,45 @@ class Metrics:
         (self.cache_hits if ans.cache_hit else self.cache_misses).inc()
 
 
+class StoreCollector:
+    """The uploaded-frame store's own counts, read at each scrape."""
+
+    def __init__(self, store: FrameStore):
+        self.store = store
+
+    def collect(self):
+        st = self.store.cache.stats()
+        for name in ("hits", "misses", "evictions"):
+            yield CounterMetricFamily(f"edgevr_frames_{name}", f"Uploaded-frame look-ups and evictions: {name}",
+                                      value=st[name])
+        yield GaugeMetricFamily("edgevr_frames_bytes", "Bytes of decoded frames in the store", value=st["bytes"])
+        yield GaugeMetricFamily("edgevr_frames_stored", "Frames in the store", value=st["entries"])
+
+
 class State:
-    def __init__(self):
-        self.session: Session | None = None
+    def __init__(self, frames: FrameStore | None):
+        self.sessions: dict[str, Session] = {}  # served model id -> its Session; the first is the default
         self.ready = False
         self.error: str | None = None
+        self.frames = frames
+
+    @property
+    def session(self) -> Session | None:
+        return next(iter(self.sessions.values()), None)
+
+    def serve(self, sessions) -> None:
+        self.sessions = named(sessions)
+        self.ready = all(s.ready for s in self.sessions.values())
+
+    def caches(self) -> list:
+        """Each distinct frame cache once (sessions over one backbone share theirs)."""
+        return list({id(s.frame_cache): s.frame_cache for s in self.sessions.values()
+                     if s.frame_cache is not None}.values())
+
+
+def named(sessions) -> dict:
+    """A Session, or a dict of served model id -> Session."""
+    return dict(sessions) if isinstance(sessions, dict) else {sessions.model_id: sessions}
 
 
 def error_response(e: ApiError) -> JSONResponse:
@@ -106,28 +149,37 @@ def _usage(ans) -> dict:
                 total_tokens=ans.prompt_tokens + ans.completion_tokens)
 
 
+def _model_card(name: str, s: Session) -> dict:
+    fc, d = s.frame_cache, s.engine.describe()
+    return {"id": name, "object": "model", "created": int(time.time()), "owned_by": "edgevr", "edgevr": {
+        "backend": s.backend, "decoding": "greedy", "reasoner": d.get("reasoner"),
+        "frame_cache_mb": fc.max_bytes / 2**20 if fc is not None else 0}}
+
+
 def _finish_reason(ans) -> str:
     return ans.finish_reason if ans.finish_reason in ("stop", "length") else "stop"
 
 
-def build_app(cfg: ServeConfig, session: Session | None = None, loader: Callable[[], Session] | None = None,
+def build_app(cfg: ServeConfig, session: "Session | dict | None" = None,
+              loader: "Callable[[], Session | dict] | None" = None,
               on_load_error: Callable[[str], None] | None = None) -> FastAPI:
-    """`session`: an already loaded one (kept open: the caller closes it), or `loader`, called in a thread at
-    startup (the app is reachable while it runs; /health says 503 until the model is loaded and warm)."""
-    state = State()
+    """`session`: an already loaded one, or a dict of served model id -> Session (the first is the default; kept
+    open: the caller closes them), or `loader`, called in a thread at startup and returning either (the app is
+    reachable while it runs; /health says 503 until every model is loaded and warm)."""
+    state = State(FrameStore(int(cfg.frames_mb * 2**20)) if cfg.frames_mb > 0 else None)
     metrics = Metrics(state)
     limits = cfg.limits
 
     async def lifespan(app):
         if session is not None:
-            state.session, state.ready = session, session.ready
+            state.serve(session)
         else:
             def load():
                 try:
-                    s = loader()
-                    limits.modes = s.modes
-                    state.session, state.ready = s, True
-                    log.info("edgevr serve: model %s loaded and warm", s.model_id)
+                    got = named(loader())
+                    limits.modes = next(iter(got.values())).modes
+                    state.serve(got)
+                    log.info("edgevr serve: %s loaded and warm", ", ".join(got))
                 except Exception as e:  # noqa: BLE001 - one line, never a traceback
                     state.error = " ".join(str(e).split()) or type(e).__name__
                     if on_load_error is not None:
@@ -137,8 +189,9 @@ def build_app(cfg: ServeConfig, session: Session | None = None, loader: Callable
 
             threading.Thread(target=load, name="edgevr-load", daemon=True).start()
         yield
-        if session is None and state.session is not None:  # drain what is queued, then stop the worker
-            await run_in_threadpool(state.session.close, True)
+        if session is None:  # drain what is queued, then stop the workers
+            for s in state.sessions.values():
+                await run_in_threadpool(s.close, True)
 
     app = FastAPI(title="edgevr", lifespan=lifespan, docs_url=None, redoc_url=None, openapi_url=None)
 
@@ -151,9 +204,9 @@ def build_app(cfg: ServeConfig, session: Session | None = None, loader: Callable
     app.state.edgevr = state
     app.state.metrics = metrics
     if session is not None:
-        limits.modes = session.modes
+        limits.modes = state.session.modes if state.sessions else next(iter(named(session).values())).modes
 
-    def authorize(request: Request) -> None:
+    def authorize(request) -> None:  # an HTTP request or a WebSocket
         if cfg.api_key is None:
             return
         got = request.headers.get("authorization", "")
@@ -161,12 +214,25 @@ def build_app(cfg: ServeConfig, session: Session | None = None, loader: Callable
             raise ApiError(401, "missing or wrong API key: send 'Authorization: Bearer KEY'", "authentication_error",
                            None, "invalid_api_key", {"WWW-Authenticate": "Bearer"})
 
-    def ready_session() -> Session:
+    def ready_session(model: str | None = None) -> Session:
+        """The session serving `model` (None: the default one)."""
         if state.error is not None:
             raise ApiError(503, f"the model failed to load: {state.error}", "server_error", None, "load_failed")
         if not state.ready or state.session is None:
             raise ApiError(503, "the model is still loading", "server_error", None, "loading", {"Retry-After": "1"})
-        return state.session
+        if model is None:
+            return state.session
+        if model not in state.sessions:
+            raise ApiError(404, f"the model {model!r} does not exist: this server serves "
+                           f"{', '.join(repr(m) for m in state.sessions)}", "invalid_request_error", "model",
+                           "model_not_found")
+        return state.sessions[model]
+
+    def frame_store() -> FrameStore:
+        if state.frames is None:
+            raise ApiError(404, "this server keeps no frames (--frames-mb 0): send the image in the request",
+                           "invalid_request_error", None, "frames_disabled")
+        return state.frames
 
     async def read_body(request: Request) -> bytes:
         cap = limits.max_image_bytes * 4 // 3 + 2**20  # a base64 image of the largest size plus the JSON around it
@@ -197,8 +263,9 @@ def build_app(cfg: ServeConfig, session: Session | None = None, loader: Callable
             e = ApiError(503, "the model is still loading", "server_error", None, "loading")
             return JSONResponse({"status": "loading", **e.body()}, status_code=503)
         fc = state.session.frame_cache
-        return {"status": "ok", "model": state.session.model_id, "backend": state.session.backend,
-                "frame_cache": fc.stats() if fc is not None else None}
+        return {"status": "ok", "model": state.session.model_id, "models": list(state.sessions),
+                "backend": state.session.backend, "frame_cache": fc.stats() if fc is not None else None,
+                "frames": state.frames.cache.stats() if state.frames is not None else None}
 
     @app.get("/metrics")
     async def prom():
@@ -208,27 +275,61 @@ def build_app(cfg: ServeConfig, session: Session | None = None, loader: Callable
     async def models(request: Request):
         try:
             authorize(request)
-            s = ready_session()
+            ready_session()
         except ApiError as e:
             return error_response(e)
-        fc = s.frame_cache
-        return {"object": "list", "data": [{"id": s.model_id, "object": "model", "created": int(time.time()),
-                                            "owned_by": "edgevr", "edgevr": {
-                                                "backend": s.backend, "decoding": "greedy",
-                                                "frame_cache_mb": fc.max_bytes / 2**20 if fc is not None else 0}}]}
+        return {"object": "list", "data": [_model_card(name, s) for name, s in state.sessions.items()]}
+
+    @app.post("/v1/frames")
+    async def upload_frame(request: Request):
+        try:
+            authorize(request)
+            store = frame_store()
+            raw = await read_body(request)
+            data, fid, ts = parse_upload(raw, request.headers.get("content-type", ""), dict(request.query_params),
+                                         limits)
+            frame = await run_in_threadpool(store.add, data, fid, ts)
+        except Exception as e:  # noqa: BLE001
+            return error_response(_api_error(e))
+        return frame.describe()
+
+    @app.get("/v1/frames/{frame_id}")
+    async def get_frame(request: Request, frame_id: str):
+        try:
+            authorize(request)
+            return frame_store().get(frame_id).describe()
+        except ApiError as e:
+            return error_response(e)
+
+    @app.delete("/v1/frames/{frame_id}")
+    async def delete_frame(request: Request, frame_id: str):
+        try:
+            authorize(request)
+            frame_store().delete(frame_id)
+        except ApiError as e:
+            return error_response(e)
+        return {"id": frame_id, "object": "frame", "deleted": True}
+
+    stream_ctx = StreamContext(limits, cfg.request_timeout, metrics.stream, authorize, ready_session,
+                               lambda: list(state.sessions), lambda fid: frame_store().get(fid), _api_error)
+
+    @app.websocket("/v1/stream")
+    async def stream(ws: WebSocket):
+        await serve_stream(ws, stream_ctx)
 
     @app.post("/v1/chat/completions")
     async def chat(request: Request):
         t0 = time.perf_counter()
         try:
             authorize(request)
-            s = ready_session()
+            ready_session()
             raw = await read_body(request)
             req = await run_in_threadpool(parse_chat, raw, limits)
-            if req.model is not None and req.model != s.model_id:
-                raise ApiError(404, f"the model {req.model!r} does not exist: this server serves {s.model_id!r}",
-                               "invalid_request_error", "model", "model_not_found")
-            image = await run_in_threadpool(check_image, req.image_bytes)
+            s = ready_session(req.model)
+            if req.frame_id is not None:
+                image = frame_store().get(req.frame_id).image
+            else:
+                image = await run_in_threadpool(check_image, req.image_bytes)
             loop = asyncio.get_running_loop()
             queue: asyncio.Queue = asyncio.Queue()
 

@@ -2,8 +2,9 @@
 
 One request is one user turn with exactly one image: `messages` is a single user message whose content parts
 are `text` (joined with newlines into the question) and one `image_url`: a `data:image/png|jpeg;base64,...`
-URL, or a local path / file:// URL under an allow-listed --image-dir. Remote URLs are never fetched. The
-`edgevr` object (mode, tau) picks the loop. Decoding is greedy: temperature/top_p are accepted and ignored.
+URL, a local path / file:// URL under an allow-listed --image-dir, or `edgevr_frame://ID`, a frame uploaded
+with POST /v1/frames. Remote URLs are never fetched. The `edgevr` object (mode, tau; frame_id instead of an
+image part) picks the loop. Decoding is greedy: temperature/top_p are accepted and ignored.
 Structured outputs: OpenAI's `response_format` (json_object; json_schema, always enforced whatever `strict` says)
 or vLLM's `structured_outputs` (exactly one of json, regex, choice, grammar, json_object), sent by the openai
 client as extra_body."""
@@ -24,6 +25,8 @@ from edgevr.request import Request
 
 DATA_URL = re.compile(r"^data:(?P<mime>[\w.+-]+/[\w.+-]+)?(?P<params>(;[^;,]*)*?);base64,(?P<data>.*)$", re.S)
 IMAGE_MIMES = ("image/png", "image/jpeg", "image/jpg")
+FRAME_URL = "edgevr_frame://"  # an image_url naming a frame uploaded with POST /v1/frames
+FRAME_ID = re.compile(r"^[A-Za-z0-9][A-Za-z0-9._:-]{0,127}$")
 
 
 class ApiError(Exception):
@@ -57,11 +60,12 @@ class Limits:
 @dataclass
 class ChatRequest:
     model: str | None
-    image_bytes: bytes
-    image_source: str  # "data" or the local path
+    image_bytes: bytes | None  # None: the request names an uploaded frame
+    image_source: str  # "data", the local path, or "frame"
     request: Request
     stream: bool
     include_usage: bool
+    frame_id: str | None = None  # edgevr_frame://ID or "edgevr": {"frame_id": ID}
 
 
 def _int(body: dict, name: str, lo: int, hi: int) -> int | None:
@@ -157,55 +161,65 @@ def _text(s: str, where: str) -> str:
     return s
 
 
-def _image_bytes(url: str, limits: Limits) -> tuple[bytes, str]:
+def too_large(limits: Limits, param: str | None = "messages") -> ApiError:
+    return ApiError(413, f"the image is larger than --max-image-bytes ({limits.max_image_bytes} bytes)",
+                    "invalid_request_error", param, "image_too_large")
+
+
+def check_frame_id(frame_id, param: str = "frame_id") -> str:
+    if not isinstance(frame_id, str) or not FRAME_ID.match(frame_id):
+        raise bad("a frame_id is 1-128 characters of letters, digits and . _ : - (starting with a letter or "
+                  "digit)", param, "invalid_frame_id")
+    return frame_id
+
+
+def image_bytes(url: str, limits: Limits, param: str = "messages") -> tuple[bytes, str]:
+    """(encoded bytes, "data" or the local path) of an image URL; 4xx for anything else."""
     url = url.strip()
     m = DATA_URL.match(url)
     if url.startswith("data:"):
         if m is None:
             raise bad("an image data URL must be data:image/png;base64,... or data:image/jpeg;base64,...",
-                      "messages", "invalid_image_url")
+                      param, "invalid_image_url")
         mime = (m.group("mime") or "").lower()
         if mime not in IMAGE_MIMES:
-            raise bad(f"unsupported image type {mime or '(none)'!r}: send image/png or image/jpeg", "messages",
+            raise bad(f"unsupported image type {mime or '(none)'!r}: send image/png or image/jpeg", param,
                       "invalid_image_format")
         data = re.sub(r"\s+", "", m.group("data"))
         if len(data) * 3 // 4 > limits.max_image_bytes + 3:
-            raise ApiError(413, f"the image is larger than --max-image-bytes ({limits.max_image_bytes} bytes)",
-                           "invalid_request_error", "messages", "image_too_large")
+            raise too_large(limits, param)
         try:
             raw = base64.b64decode(data, validate=True)
         except (binascii.Error, ValueError):
-            raise bad("the image data URL is not valid base64", "messages", "invalid_image_url") from None
+            raise bad("the image data URL is not valid base64", param, "invalid_image_url") from None
         if len(raw) > limits.max_image_bytes:
-            raise ApiError(413, f"the image is larger than --max-image-bytes ({limits.max_image_bytes} bytes)",
-                           "invalid_request_error", "messages", "image_too_large")
+            raise too_large(limits, param)
         return raw, "data"
     scheme = urlparse(url).scheme.lower()
     if scheme in ("http", "https", "ftp", "s3", "gs"):
         raise bad("remote image URLs are never fetched: send the image as a data:image/png;base64 URL (or a "
-                  "local path under the server's --image-dir)", "messages", "remote_image_url")
+                  "local path under the server's --image-dir)", param, "remote_image_url")
     if scheme not in ("", "file") and not re.match(r"^[A-Za-z]:[\\/]", url):
-        raise bad(f"unsupported image URL scheme {scheme!r}", "messages", "invalid_image_url")
-    return _local_image(unquote(urlparse(url).path) if scheme == "file" else url, limits), "path"
+        raise bad(f"unsupported image URL scheme {scheme!r}", param, "invalid_image_url")
+    return _local_image(unquote(urlparse(url).path) if scheme == "file" else url, limits, param), "path"
 
 
-def _local_image(path: str, limits: Limits) -> bytes:
+def _local_image(path: str, limits: Limits, param: str) -> bytes:
     if "\x00" in path:
-        raise bad("the image path contains a NUL character", "messages", "invalid_image_url")
+        raise bad("the image path contains a NUL character", param, "invalid_image_url")
     if not limits.image_dirs:
         raise ApiError(403, "local image paths are disabled: start the server with --image-dir DIR to allow a folder",
-                       "permission_error", "messages", "image_path_not_allowed")
+                       "permission_error", param, "image_path_not_allowed")
     roots = [Path(d).resolve() for d in limits.image_dirs]
     p = Path(path)
     p = (p if p.is_absolute() else roots[0] / p).resolve()
     if not any(p == r or r in p.parents for r in roots):
         raise ApiError(403, "the image path is outside the allowed --image-dir folders", "permission_error",
-                       "messages", "image_path_not_allowed")
+                       param, "image_path_not_allowed")
     if not p.is_file():
-        raise bad("the image file does not exist under --image-dir", "messages", "image_not_found")
+        raise bad("the image file does not exist under --image-dir", param, "image_not_found")
     if p.stat().st_size > limits.max_image_bytes:
-        raise ApiError(413, f"the image is larger than --max-image-bytes ({limits.max_image_bytes} bytes)",
-                       "invalid_request_error", "messages", "image_too_large")
+        raise too_large(limits, param)
     return p.read_bytes()
 
 
@@ -247,11 +261,6 @@ def parse_chat(raw: bytes, limits: Limits) -> ChatRequest:
             images.append(_text(url, "image URL"))
         else:
             raise bad(f"unsupported content part type {kind!r}: use 'text' and 'image_url'", "messages")
-    if not images:
-        raise bad("the message has no image: add an image_url part (data:image/png;base64,...)", "messages",
-                  "missing_image")
-    if len(images) > 1:
-        raise bad(f"one image per request, got {len(images)}", "messages", "too_many_images")
     prompt = "\n".join(t for t in texts if t.strip())
     if not prompt.strip():
         raise bad("the prompt is empty: add a text part with the question", "messages", "empty_prompt")
@@ -269,10 +278,17 @@ def parse_chat(raw: bytes, limits: Limits) -> ChatRequest:
         raise bad("'stream_options' must be an object", "stream_options")
     ext = body.get("edgevr") or {}
     if not isinstance(ext, dict):
-        raise bad("'edgevr' must be an object with optional 'mode' and 'tau'", "edgevr")
-    unknown = set(ext) - {"mode", "tau"}
+        raise bad("'edgevr' must be an object with optional 'mode', 'tau' and 'frame_id'", "edgevr")
+    unknown = set(ext) - {"mode", "tau", "frame_id"}
     if unknown:
-        raise bad(f"unknown edgevr option(s): {', '.join(sorted(unknown))}; use mode and tau", "edgevr")
+        raise bad(f"unknown edgevr option(s): {', '.join(sorted(unknown))}; use mode, tau and frame_id", "edgevr")
+    if ext.get("frame_id") is not None:
+        images.append(FRAME_URL + check_frame_id(ext["frame_id"], "edgevr.frame_id"))
+    if not images:
+        raise bad("the message has no image: add an image_url part (data:image/png;base64,... or "
+                  f"{FRAME_URL}ID)", "messages", "missing_image")
+    if len(images) > 1:
+        raise bad(f"one image per request, got {len(images)}", "messages", "too_many_images")
     mode = ext.get("mode", limits.default_mode)
     if mode not in limits.modes:
         raise bad(f"unknown mode {mode!r}; use one of {', '.join(limits.modes)}", "edgevr.mode", "invalid_mode")
@@ -282,8 +298,12 @@ def parse_chat(raw: bytes, limits: Limits) -> ChatRequest:
                       constraint)
     except EdgevrError as e:  # the text, mode and max_tokens were checked above with their own params: tau is left
         raise (bad(f"edgevr.{e}", "edgevr.tau") if str(e).startswith("tau") else bad(str(e), "messages")) from None
-    data, source = _image_bytes(images[0], limits)
-    return ChatRequest(model, data, source, req, bool(stream), bool(opts.get("include_usage", False)))
+    usage = bool(opts.get("include_usage", False))
+    if images[0].startswith(FRAME_URL):
+        fid = check_frame_id(images[0][len(FRAME_URL):], "messages")
+        return ChatRequest(model, None, "frame", req, bool(stream), usage, fid)
+    data, source = image_bytes(images[0], limits)
+    return ChatRequest(model, data, source, req, bool(stream), usage)
 
 
 def check_image(data: bytes):
