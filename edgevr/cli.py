@@ -1,4 +1,5 @@
-"""`edgevr run | bench | train | sweep | merge | eval | ablate | report | export | data`."""
+"""`edgevr run | bench | train | sweep | merge | eval | ablate | report | export | data | serve | bench-serve |
+dora-node`."""
 
 from __future__ import annotations
 
@@ -20,7 +21,7 @@ from edgevr.errors import EdgevrError
 COMMANDS = {"bench": "edgevr.bench", "train": "edgevr.train.cli", "sweep": "edgevr.train.cli",
             "merge": "edgevr.train.cli", "eval": "edgevr.eval.cli", "ablate": "edgevr.ablate",
             "report": "edgevr.report", "export": "edgevr.export.cli", "data": "edgevr.synth", "serve": "edgevr.serve",
-            "dora-node": "edgevr.dora_node"}
+            "bench-serve": "edgevr.serve.bench", "dora-node": "edgevr.dora_node"}
 
 
 def add_run_parser(sub) -> None:

@@ -283,3 +283,31 @@ def test_reasoner_flags_name_several_reasoners_and_keep_the_bare_form():
     for bad, needle in [(["x", "y"], "at most one"), (["a=1", "a=2"], "given twice"), (["a="], "NAME=DIR")]:
         with pytest.raises(EdgevrError, match=needle):
             parse_reasoners(bad)
+
+
+def test_bench_serve_reports_vllm_metric_names_and_the_machine(server, tmp_path):
+    from edgevr.cli import main
+
+    out = tmp_path / "b.json"
+    assert main(["bench-serve", "--url", server.url, "--api-key", KEY, "--concurrency", "1,2", "--num-prompts", "4",
+                 "--synthetic", "2", "--size", "96x64", "--questions-per-frame", "2", "--max-tokens", "4",
+                 "--slo-e2el-ms", "60000", "--out", str(out), "--plot", str(tmp_path / "b.png")]) == 0
+    rep = json.loads(out.read_text())
+    assert rep["machine"]["cpu_features"] is not None and rep["machine"]["cpus"] >= 1
+    assert [r["max_concurrency"] for r in rep["runs"]] == [1, 2]
+    for r in rep["runs"]:
+        for name in ("completed", "duration", "request_throughput", "output_throughput", "request_goodput",
+                     "mean_ttft_ms", "median_ttft_ms", "p90_ttft_ms", "p99_ttft_ms", "mean_tpot_ms", "median_tpot_ms",
+                     "p99_tpot_ms", "mean_itl_ms", "median_itl_ms", "p99_itl_ms", "mean_e2el_ms", "median_e2el_ms",
+                     "p90_e2el_ms", "p99_e2el_ms", "cache_hit_rate"):
+            assert name in r, name
+        assert r["completed"] == 4 and r["failed"] == 0 and r["median_ttft_ms"] <= r["median_e2el_ms"]
+        assert r["request_goodput"] == r["request_throughput"]  # every request met a 60 s SLO
+        assert r["cache_hit_rate"] >= 0.5  # the second question about each frame reuses its pass-1 work
+    assert (tmp_path / "b.png").stat().st_size > 0
+
+
+def test_percentiles_interpolate_like_numpy():
+    from edgevr.serve.bench import percentile
+
+    assert percentile([1, 2, 3, 4], 50) == 2.5 and percentile([5], 99) == 5 and percentile([0, 10], 90) == 9
