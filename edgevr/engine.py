@@ -69,8 +69,15 @@ def open_engine(spec: EngineSpec, bb=None, reasoner=None, frame_cache=None):
         refuse_torch_flags(load_manifest(spec.artifact, check_hashes=False), model=spec.model,
                            reasoner=spec.reasoner, dtype=spec.dtype, quant=spec.quant, seed=spec.seed,
                            order=spec.order, ablation=spec.ablation)
-        return DeployEngine(spec.artifact, device=spec.device, threads=spec.threads, keep_logits=spec.keep_logits,
-                            check_hashes=spec.check_hashes, frame_cache=cache, pass2_layout=spec.pass2_layout)
+        eng = DeployEngine(spec.artifact, device=spec.device, threads=spec.threads, keep_logits=spec.keep_logits,
+                           check_hashes=spec.check_hashes, frame_cache=cache, pass2_layout=spec.pass2_layout)
+        if spec.device != "cuda":
+            import logging
+
+            for text, changes_answers in eng.notes:  # a speed hint stays in describe(); this, one stderr line
+                if changes_answers:
+                    logging.getLogger("edgevr").warning(text)
+        return eng
     import torch
 
     from edgevr.runtime import Engine

@@ -10,6 +10,7 @@ from __future__ import annotations
 from pathlib import Path
 
 INT8_FLAGS = ("avx512_vnni", "avx_vnni", "amx_int8", "avx512bw", "avx2")
+INT8_DOT_FLAGS = ("avx512_vnni", "avx_vnni", "amx_int8")  # u8 x s8 dot products without int16 saturation
 BF16_FLAGS = ("avx512_bf16", "amx_bf16")
 INTERESTING = ("avx2", "fma", "f16c", "avx512f", "avx512bw", "avx512_vnni", "avx_vnni", "avx512_bf16", "amx_bf16",
                "amx_int8", "amx_tile")
@@ -49,3 +50,32 @@ def bf16_note(device: str, dtype: str, info: dict | None = None) -> str | None:
     have = ", ".join(info["flags"]) or "no SIMD flags read"
     return (f"note: bf16 on this CPU ({info['model']}; {have}) has no avx512_bf16/amx_bf16, so it runs emulated and "
             f"is slower than fp32; use --dtype fp32 (or an int8 export) on this machine")
+
+
+def int8_weight_type(info: dict | None = None) -> tuple[str, str]:
+    """(weight type, why) of the dynamic int8 export that is fast and exact on this CPU. With VNNI / AMX the u8 x s8
+    products are native: s8 weights (one ORT MatMul at the 7B MLP shape, 2 threads, a VNNI box: 0.25x fp32 at M=1,
+    where u8 weights gave 0.51x). Without them (AVX2: vpmaddubsw) u8 x s8 saturates in int16 (token agreement 0.75
+    on the fixtures), and MLAS's u8 x u8 kernel does not: u8 weights."""
+    info = cpu_info() if info is None else info
+    have = [f for f in INT8_DOT_FLAGS if f in info["all_flags"]]
+    if have:
+        return "s8", f"s8 weights: this CPU has {have[0]} (native u8 x s8 dot products)"
+    return "u8", ("u8 weights: this CPU has no " + "/".join(INT8_DOT_FLAGS)
+                  + " (s8 weights would saturate in int16 products)")
+
+
+def int8_artifact_note(weight_type: str | None, info: dict | None = None) -> tuple[str, bool] | None:
+    """(one line, whether it changes answers) when a dynamic-int8 artifact's weight type is the wrong one for this
+    CPU, else None."""
+    if weight_type not in ("s8", "u8"):
+        return None
+    best, why = int8_weight_type(info)
+    if weight_type == best:
+        return None
+    info = cpu_info() if info is None else info
+    if weight_type == "s8":
+        return (f"note: this int8 artifact has s8 weights, which saturate on this CPU ({info['model']}; {why}): "
+                f"answers can differ from its gate's; re-export with --int8-weight-type u8 for this machine"), True
+    return (f"note: this int8 artifact has u8 weights; this CPU ({info['model']}) is faster with s8 ({why}): "
+            f"re-export with --int8-weight-type s8 for this machine"), False

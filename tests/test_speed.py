@@ -110,9 +110,12 @@ def test_default_int8_export_is_the_measured_cpu_choice():
     else the documented fallback)."""
     from edgevr.export.config import CPU_INT8_DEFAULT, ExportConfig
 
+    from edgevr.hw import int8_weight_type
+
     cfg = ExportConfig(quant="int8")
-    assert (cfg.int8_method, cfg.int8_weight_type) == (CPU_INT8_DEFAULT["int8_method"],
-                                                      CPU_INT8_DEFAULT["int8_weight_type"])
+    assert (cfg.int8_method, cfg.int8_weight_type) == (CPU_INT8_DEFAULT["int8_method"], int8_weight_type()[0])
+    assert cfg.int8_weight_reason == int8_weight_type()[1]
+    assert ExportConfig(quant="int8", int8_weight_type="u8").int8_weight_reason == ""  # chosen: no reason to give
     assert cfg.int8_accuracy_level() == CPU_INT8_DEFAULT["accuracy_level"]
     assert ExportConfig(quant="int4").int8_accuracy_level() is None  # int4 keeps ORT's default
     assert ExportConfig(quant="int8", accuracy_level=0).int8_accuracy_level() == 0
@@ -216,3 +219,57 @@ def test_kv_cache_equals_dynamic_cache_through_growth_fork_and_crop(monkeypatch)
         assert layer._k.data_ptr() == buf
         for a, b in zip(got.layers, ref.layers):
             assert torch.equal(a.keys, b.keys) and torch.equal(a.values, b.values)
+
+
+# --- the int8 scheme follows the CPU's features -------------------------------------------------------------------
+def _cpu(*flags):
+    return dict(model="a CPU", flags=list(flags), all_flags=set(flags))
+
+
+@pytest.mark.parametrize("flags,want", [(("avx2", "fma"), "u8"), (("avx2", "avx512f", "avx512bw"), "u8"),
+                                        (("avx2", "avx512f", "avx512_vnni"), "s8"), (("avx2", "avx_vnni"), "s8"),
+                                        (("avx2", "amx_int8", "amx_tile"), "s8")])
+def test_the_dynamic_int8_weight_type_is_s8_only_where_the_cpu_has_int8_dot_products(flags, want):
+    from edgevr.hw import int8_weight_type
+
+    got, why = int8_weight_type(_cpu(*flags))
+    assert got == want and why.startswith(f"{want} weights")
+
+
+def test_an_artifact_of_the_wrong_weight_type_for_this_cpu_gets_one_note():
+    from edgevr.deploy.engine import artifact_notes
+
+    def manifest(wtype, method="dynamic", llm="int8"):
+        return dict(quantization=dict(llm=llm, vision="int8", int8_method=method, int8_weight_type=wtype))
+
+    avx2, vnni = _cpu("avx2", "fma"), _cpu("avx2", "avx512_vnni")
+    [(saturates, changes)] = artifact_notes(manifest("s8"), avx2)
+    assert changes and "saturate" in saturates and "--int8-weight-type u8" in saturates
+    [(slower, changes)] = artifact_notes(manifest("u8"), vnni)  # a speed hint: describe() only, no stderr line
+    assert not changes and "--int8-weight-type s8" in slower and "\n" not in slower
+    assert artifact_notes(manifest("u8"), avx2) == [] and artifact_notes(manifest("s8"), vnni) == []
+    assert artifact_notes(manifest("s8", method="nbits"), avx2) == []  # MatMulNBits: no such products
+    assert artifact_notes(dict(quantization=dict(llm="none", vision="none")), avx2) == []
+
+
+def test_the_width_sweep_reports_each_variant_against_fp32_with_the_cpu_features(tmp_path):
+    import importlib.util
+    import json
+    from pathlib import Path
+
+    from edgevr.hw import int8_weight_type
+
+    path = Path(__file__).resolve().parents[1] / "benchmarks" / "bench_int8_widths.py"
+    spec = importlib.util.spec_from_file_location("bench_int8_widths", path)
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    assert mod.main(["--shapes", "small", "--rows", "1,8", "--reps", "2", "--threads", "1", "--tag", "t",
+                     "--out", str(tmp_path)]) == 0
+    r = json.loads((tmp_path / "int8_widths_t.json").read_text())
+    assert r["cpu_features"] and r["int8_pick"]["weight_type"] == int8_weight_type()[0]
+    assert [(x["K"], x["N"], x["M"]) for x in r["results"]] == [(512, 1408, 1), (512, 1408, 8)]
+    for row in r["results"]:
+        v = row["variants"]
+        assert v["fp32"]["rel_err_vs_fp64"] < 1e-5 < v["int8-u8"]["rel_err_vs_fp64"] < 0.05
+        assert v["int8-s8"]["x_fp32"] > 0 and "x_fp32" not in v["fp32"]
+    assert "| small | 512x1408 | 8 |" in (tmp_path / "int8_widths_t.md").read_text()

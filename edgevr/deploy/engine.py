@@ -284,6 +284,7 @@ class DeployEngine(LoopEngine):
             (k, np.ascontiguousarray(v).tobytes()) for k, v in sorted(r.items())))
         self.driver = Driver(be, self.order, self.ablation, frame_cache, self.pass2_layout, scope)
         self.encode, self.hint = be.encode_one, be.hint
+        self.notes = artifact_notes(self.manifest)
 
     @property
     def reasoner(self):
@@ -295,7 +296,19 @@ class DeployEngine(LoopEngine):
         params = dict(backbone=self.manifest["backbone"].get("params"),
                       reasoner=sum(int(v.size) for v in r.values()) if r is not None else 0)
         return dict(backend="onnx", model=str(self.backend.root), reasoner="artifact" if r is not None else None,
-                    order=self.order, ablation=self.ablation, pass2_layout=self.pass2_layout, params=params)
+                    order=self.order, ablation=self.ablation, pass2_layout=self.pass2_layout, params=params,
+                    notes=[text for text, _ in self.notes])
+
+
+def artifact_notes(manifest: dict, cpu: dict | None = None) -> list[tuple[str, bool]]:
+    """What to tell the user about running this artifact on this CPU (a dynamic-int8 weight type that is slow or
+    saturates here): (one line, whether it changes answers) each."""
+    from edgevr.hw import int8_artifact_note
+
+    q = manifest.get("quantization") or {}
+    dynamic = "int8" in (q.get("llm"), q.get("vision")) and q.get("int8_method") == "dynamic"
+    note = int8_artifact_note(q.get("int8_weight_type"), cpu) if dynamic else None
+    return [note] if note else []
 
 
 def _check_finite(table: np.ndarray, path: Path, rows: int = 4096) -> None:

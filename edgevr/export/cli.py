@@ -57,6 +57,8 @@ def cmd_export(args) -> int:
                        max_dlogits=args.max_dlogits, max_rel_dlogits=args.max_rel_dlogits,
                        min_agreement=args.min_agreement, max_image_rel=args.max_image_rel,
                        fixture_tokens=args.fixture_tokens, force=args.force)
+    if cfg.quant == "int8" and cfg.int8_weight_reason:
+        print(f"edgevr export: int8 {cfg.int8_weight_reason} (--int8-weight-type to choose)", file=sys.stderr)
     from edgevr.export import export_artifact
 
     m = export_artifact(cfg, progress=sys.stderr.isatty())  # the bar on a terminal; a log gets the result lines

@@ -20,9 +20,10 @@ GATES = {
 }
 VISION_INT8_IMAGE_REL = 0.05
 # The default int8 export for CPU targets, from `python benchmarks/bench_int8.py` (benchmarks/results/int8_cpu.md,
-# AMD EPYC, AVX2/FMA, no VNNI): quantize_dynamic with QUInt8 weights on the LLM and the vision tower was the fastest
-# variant whose fixture token agreement stayed 1.0 (QInt8 weights saturate without VNNI: agreement 0.75).
-CPU_INT8_DEFAULT = dict(int8_method="dynamic", int8_weight_type="u8", vision_quant="int8", accuracy_level=4)
+# AMD EPYC, AVX2/FMA, no VNNI): quantize_dynamic on the LLM and the vision tower was the fastest variant whose fixture
+# token agreement stayed 1.0; its weight type follows the exporting CPU's features (edgevr.hw.int8_weight_type: s8
+# with VNNI, u8 without, where s8 saturates: agreement 0.75), said in one line and recorded in the manifest.
+CPU_INT8_DEFAULT = dict(int8_method="dynamic", vision_quant="int8", accuracy_level=4)
 FIXTURES = [((120, 90), "What is in front of the robot?"), ((90, 140), "Is it safe to walk to the left?")]
 # A trained model's own gate (gate.json beside its weights, written by benchmarks/bench_mini_quant.py --write-gate):
 # fixtures drawn from its task (synthetic scenes with their MCQ, default and hard alternating) and token-agreement
@@ -69,8 +70,10 @@ class ExportConfig:
     # None: CPU_INT8_DEFAULT, the fastest measured path at full token agreement (benchmarks/results/int8_cpu.md)
     int8_method: str | None = None
     # dynamic int8: the weights' integer type. s8 (QInt8) runs u8 x s8 products, which saturate in int16 on x86 CPUs
-    # without VNNI (AVX2: vpmaddubsw); u8 (QUInt8) takes MLAS's u8 x u8 kernel, which does not. None: the default.
+    # without VNNI (AVX2: vpmaddubsw); u8 (QUInt8) takes MLAS's u8 x u8 kernel, which does not. None: this CPU's pick
+    # (edgevr.hw.int8_weight_type), its reason in int8_weight_reason.
     int8_weight_type: str | None = None
+    int8_weight_reason: str = ""
     int8_reduce_range: bool = False  # dynamic int8: 7-bit weights (ORT's other remedy for the non-VNNI saturation)
     vision_quant: str = "auto"  # none | int8 | auto (int8 with --quant int8, as measured fastest; else none)
     accuracy_level: int | None = None  # MatMulNBits compute precision (None: ORT default; 8-bit nbits: 4, measured)
@@ -92,7 +95,12 @@ class ExportConfig:
         if self.int8_method is None:
             self.int8_method = d["int8_method"]
         if self.int8_weight_type is None:
-            self.int8_weight_type = d["int8_weight_type"] if self.int8_method == "dynamic" else "s8"
+            if self.int8_method == "dynamic":
+                from edgevr.hw import int8_weight_type
+
+                self.int8_weight_type, self.int8_weight_reason = int8_weight_type()
+            else:
+                self.int8_weight_type = "s8"
         if self.vision_quant == "auto":
             self.vision_quant = d["vision_quant"] if self.quant == "int8" else "none"
 

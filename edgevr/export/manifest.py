@@ -65,4 +65,5 @@ def manifest(bb, reasoner, cfg: ExportConfig, sizes: dict) -> dict:
                 quantization=dict(llm=cfg.quant, vision=cfg.vision_quant, int4_block=cfg.int4_block,
                                   symmetric=cfg.int4_sym, hqq=cfg.hqq, int8_method=cfg.int8_method,
                                   int8_weight_type=cfg.int8_weight_type,
+                                  **({"int8_weight_reason": cfg.int8_weight_reason} if cfg.int8_weight_reason else {}),
                                   accuracy_level=cfg.accuracy_level, bytes=sizes))
