@@ -318,7 +318,7 @@ def cmd_bench_serve(args) -> int:
               f"{row['request_throughput']} req/s, TTFT p50 {row['median_ttft_ms']} ms, "
               f"E2E p50 {row['median_e2el_ms']} / p99 {row['p99_e2el_ms']} ms, goodput {row['request_goodput']}, "
               f"cache hits {row['cache_hit_rate']}", file=sys.stderr)
-    report = dict(command="edgevr " + " ".join(sys.argv[1:]) if sys.argv[0].endswith("edgevr") else " ".join(sys.argv),
+    report = dict(command="edgevr " + " ".join(sys.argv[1:]),
                   backend="edgevr", base_url=base, server=health, model=args.model or health.get("model"),
                   machine=dict(machine_info("cpu"), loadavg=os.getloadavg()),
                   workload=dict(frames=len(frames), source=args.frames or f"synthetic {args.size[0]}x{args.size[1]}",
