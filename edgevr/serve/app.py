@@ -25,7 +25,7 @@ from starlette.exceptions import HTTPException as StarletteHTTPException
 from edgevr.errors import EdgevrError
 from edgevr.serve.frames import FrameStore, parse_upload
 from edgevr.serve.protocol import ApiError, Limits, check_image, parse_chat
-from edgevr.serve.stream import StreamContext, StreamMetrics, serve_stream
+from edgevr.serve.stream import StreamContext, StreamMetrics, serve_stream, threadsafe_queue
 from edgevr.session import Cancelled, QueueFull, RequestTimeout, Session, SessionClosed
 
 log = logging.getLogger("edgevr.serve")
@@ -330,15 +330,7 @@ def build_app(cfg: ServeConfig, session: "Session | dict | None" = None,
                 image = frame_store().get(req.frame_id).image
             else:
                 image = await run_in_threadpool(check_image, req.image_bytes)
-            loop = asyncio.get_running_loop()
-            queue: asyncio.Queue = asyncio.Queue()
-
-            def put(x) -> None:
-                try:
-                    loop.call_soon_threadsafe(queue.put_nowait, x)
-                except RuntimeError:  # the event loop is gone (shutdown)
-                    pass
-
+            queue, put = threadsafe_queue()
             job = await run_in_threadpool(  # tokenized and checked in the request's own thread, never the engine's
                 s.submit, image, req.request,
                 on_text=put if req.stream else None, timeout=cfg.request_timeout)

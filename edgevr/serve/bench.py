@@ -26,7 +26,7 @@ import random
 import sys
 import threading
 import time
-from dataclasses import asdict, dataclass, field
+from dataclasses import dataclass, field
 from pathlib import Path
 
 QUESTIONS = ["Who is waiting for the robot?", "Is it safe to pass between the two people?",

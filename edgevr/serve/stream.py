@@ -42,6 +42,19 @@ from edgevr.serve.protocol import ApiError, bad, check_frame_id, check_image, im
 from edgevr.session import Cancelled
 
 
+def threadsafe_queue() -> tuple[asyncio.Queue, Callable]:
+    """An asyncio queue of this event loop and a put() the engine's thread may call."""
+    loop, queue = asyncio.get_running_loop(), asyncio.Queue()
+
+    def put(x) -> None:
+        try:
+            loop.call_soon_threadsafe(queue.put_nowait, x)
+        except RuntimeError:  # the event loop is gone (shutdown)
+            pass
+
+    return queue, put
+
+
 class StreamMetrics:
     def __init__(self, r):
         self.frames = Counter("edgevr_stream_frames", "Frames received on /v1/stream", registry=r)
@@ -219,15 +232,7 @@ class Conn:
             await self.answer(*q)
 
     async def answer(self, req: Request, qid, model, frame_id) -> None:
-        loop = asyncio.get_running_loop()
-        tokens: asyncio.Queue = asyncio.Queue()
-
-        def put(x) -> None:
-            try:
-                loop.call_soon_threadsafe(tokens.put_nowait, x)
-            except RuntimeError:  # the event loop is gone (shutdown)
-                pass
-
+        tokens, put = threadsafe_queue()
         self.running = [None, qid, None]
         try:
             s = self.ctx.session(model)
