@@ -111,7 +111,7 @@ def cmd_run(args) -> int:
         d = eng.describe()
         print(json.dumps(dict(answer=res.answer, tokens=res.tokens, mode=res.mode, model=d["model"],
                               reasoner=d["reasoner"], order=d["order"], pass2_layout=d["pass2_layout"],
-                              ablation=d["ablation"],
+                              ablation=d["ablation"], notes=d["notes"],
                               images=0 if args.video else len(frames),
                               **({"video_frames": len(frames)} if args.video else {}),
                               skipped_pass2=res.skipped_pass2,

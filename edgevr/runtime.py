@@ -203,7 +203,7 @@ class Engine(LoopEngine):
                       reasoner=sum(p.numel() for p in self.reasoner.parameters()) if self.reasoner else 0)
         return dict(backend="torch", model=getattr(self, "model", None) or self.bb.name,
                     reasoner=getattr(self.reasoner, "source", None), order=self.order, ablation=self.ablation,
-                    pass2_layout=self.pass2_layout, params=params)
+                    pass2_layout=self.pass2_layout, params=params, notes=[])
 
     @classmethod
     def load(cls, model: str, reasoner: str | None = "auto", dtype: str = "fp32", order="image_first",

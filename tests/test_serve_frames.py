@@ -220,6 +220,8 @@ def test_cancel_supersede_and_bad_messages_on_the_stream(server):
                             (json.dumps({"type": "question", "text": Q, "max_tokens": 0}), "max_tokens"),
                             (json.dumps({"type": "question", "text": Q, "mode": "fast"}), "unknown mode"),
                             (json.dumps({"type": "frame", "image": "data:image/gif;base64,R0lGODdh"}), "unsupported"),
+                            (json.dumps({"type": "frame", "image": data_url(img), "timestamp": float("nan")}),
+                             "finite"),
                             (b"not an image", "not a PNG or JPEG")]:
             ws.send(bad)
             m, _ = recv(ws, ("error",))

@@ -47,8 +47,8 @@ def make_runners(cfg, modes: list[str]):
                for m in modes if engine_mode(m) in eng.modes}
     if "hf_generate" in modes:
         runners["hf_generate"] = lambda: hf_generate(eng, images, prompts, max_new_tokens=cfg.max_new_tokens)
-    params = eng.describe()["params"]
-    return runners, dict(engine=eng, params=params, images=images, prompts=prompts)
+    d = eng.describe()
+    return runners, dict(engine=eng, params=d["params"], notes=d["notes"], images=images, prompts=prompts)
 
 
 def run_bench(cfg, command: str = "", trace_path: str | None = None, progress: bool = True) -> dict:
@@ -122,7 +122,7 @@ def _run_bench(cfg, command: str, trace_path: str | None, progress: bool) -> dic
                                    reference=cfg.reference if cfg.reference in modes else modes[0],
                                    interval="95 % percentile bootstrap over rounds of the median per-round ratio"),
                   noise=dict(verdict, before=before, during=during, after=after), ratios=ratios, modes={},
-                  notes=[note] if note else [])
+                  notes=([note] if note else []) + info["notes"])
     for m in modes:
         s = measure.mode_summary(run["reps"][m], cfg.batch_size)
         if m == "hf_generate":

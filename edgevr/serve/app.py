@@ -153,7 +153,7 @@ def _model_card(name: str, s: Session) -> dict:
     fc, d = s.frame_cache, s.engine.describe()
     return {"id": name, "object": "model", "created": int(time.time()), "owned_by": "edgevr", "edgevr": {
         "backend": s.backend, "decoding": "greedy", "reasoner": d.get("reasoner"),
-        "frame_cache_mb": fc.max_bytes / 2**20 if fc is not None else 0}}
+        "frame_cache_mb": fc.max_bytes / 2**20 if fc is not None else 0, "notes": d.get("notes", [])}}
 
 
 def _finish_reason(ans) -> str:

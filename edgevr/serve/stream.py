@@ -38,6 +38,7 @@ from starlette.websockets import WebSocket, WebSocketDisconnect
 from edgevr.errors import EdgevrError
 from edgevr.latest import LatestFrame
 from edgevr.request import Request
+from edgevr.serve.frames import check_timestamp
 from edgevr.serve.protocol import ApiError, bad, check_frame_id, check_image, image_bytes, too_large
 from edgevr.session import Cancelled
 
@@ -127,11 +128,8 @@ def parse_frame(msg: dict, limits) -> tuple[bytes, dict]:
     meta = {}
     if msg.get("frame_id") is not None:
         meta["frame_id"] = check_frame_id(msg["frame_id"])
-    ts = msg.get("timestamp")
-    if ts is not None:
-        if not isinstance(ts, (int, float)) or isinstance(ts, bool):
-            raise bad("'timestamp' must be a number", "timestamp")
-        meta["timestamp"] = ts
+    if msg.get("timestamp") is not None:
+        meta["timestamp"] = check_timestamp(msg["timestamp"])  # finite: it is echoed back in JSON
     return data, meta
 
 
