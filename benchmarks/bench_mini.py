@@ -89,8 +89,8 @@ def heldout_loss(bb, trained, test: Path, n: int, n_boot: int = 4000, seed: int 
             "rows_lower_with_trained": round(float(np.mean(st < su)), 4)}
 
 
-def write_split(out: Path, n: int, hard: bool, size) -> Path:
-    from edgevr.synth import make_sample
+def write_split(out: Path, n: int, hard: bool, size, seed: int = TEST_SEED, people: bool = False) -> Path:
+    from edgevr.synth import make_people_sample, make_sample
 
     test = out / "test.jsonl"
     if test.is_file() and len(test.read_text().splitlines()) == n:
@@ -98,7 +98,7 @@ def write_split(out: Path, n: int, hard: bool, size) -> Path:
     (out / "images").mkdir(parents=True, exist_ok=True)
     rows = []
     for i in range(n):
-        s = make_sample(i, TEST_SEED, size, hard=hard)
+        s = make_people_sample(i, seed, size) if people else make_sample(i, seed, size, hard=hard)
         rel = f"images/{s.id}.png"
         s.image.save(out / rel, format="PNG")
         rows.append(json.dumps(s.row(rel)))
@@ -112,6 +112,10 @@ def split_parser(description: str, out: str) -> argparse.ArgumentParser:
     ap.add_argument("--model", default="mini-social")
     ap.add_argument("--n", type=int, default=1000)
     ap.add_argument("--hard", action="store_true", help="the --hard split (default: the default split)")
+    ap.add_argument("--people", action="store_true", help="the people split (the question names one of 2-3 people)")
+    ap.add_argument("--seed", type=int, default=TEST_SEED,
+                    help=f"the split's synth seed (default {TEST_SEED}, the test split; 300: reasoner_sweep's "
+                         f"selection split, for choices made before the test)")
     ap.add_argument("--size", default="320x180")
     ap.add_argument("--max-new-tokens", type=int, default=16,
                     help="an MCQ answer is a behaviour phrase and its letter (13 tokens at most)")
@@ -127,8 +131,11 @@ def open_split(args) -> tuple[Path, Path, tuple[int, int]]:
 
     torch.set_num_threads(args.threads)
     w, h = (int(x) for x in args.size.split("x"))
-    out = Path(args.out) / ("hard" if args.hard else "default")
-    return out, write_split(out / "data", args.n, args.hard, (w, h)), (w, h)
+    if args.hard and args.people:
+        raise SystemExit("--hard and --people are two different splits: pick one")
+    name = "people" if args.people else "hard" if args.hard else "default"
+    out = Path(args.out) / (name if args.seed == TEST_SEED else f"{name}-seed{args.seed}")
+    return out, write_split(out / "data", args.n, args.hard, (w, h), args.seed, args.people), (w, h)
 
 
 def write_results(path: str, report: dict, md: str) -> None:

@@ -8,6 +8,8 @@ records on disk; --configs runs a subset, so two processes can share the work.
 
     python benchmarks/bench_reasoner.py --reasoner runs/reasoner-sweep/best/reasoner --n 5000 \\
         --json benchmarks/results/mini_reasoner_sweep.json [--configs plain,duplicate] [--report-only]
+    python benchmarks/bench_reasoner.py --model runs/v2/stage0/model --configs plain,duplicate --seed 300 \\
+        --n 1000 --control-n 1000 --gate --json ...        # issue 27's layout gate, on the selection split
 """
 
 from __future__ import annotations
@@ -33,7 +35,10 @@ def phrase_of(raw: str) -> str | None:
 
 def main(argv=None) -> int:
     ap = split_parser(__doc__.splitlines()[0], "runs/mini-reasoner")
-    ap.add_argument("--reasoner", required=True, help="the reasoner under test (a directory)")
+    ap.add_argument("--reasoner", default=None, help="the reasoner under test (a directory; the trained config)")
+    ap.add_argument("--gate", action="store_true",
+                    help="issue 27's layout gate on the records: duplicate within 1 point of plain and its letter "
+                         "error within plain's + 1 point (exit 1 when it fails)")
     ap.add_argument("--configs", default=",".join(CONFIGS), help="the configurations this process runs")
     ap.add_argument("--control-n", type=int, default=2000, help="items of the duplicate and shipped controls (the "
                     "first N of the split; plain and the reasoner under test take all --n)")
@@ -53,6 +58,8 @@ def main(argv=None) -> int:
     bad = [c for c in want if c not in cfgs]
     if bad:
         raise SystemExit(f"unknown --configs {', '.join(bad)}; use {', '.join(CONFIGS)}")
+    if "trained" in want and not args.reasoner:
+        raise SystemExit("the trained config needs --reasoner DIR")
     if not args.report_only:
         for name in want:
             run_eval(replace(cfgs[name], out=str(out / name)), resume=(out / name / "records.jsonl").is_file(),
@@ -77,8 +84,9 @@ def main(argv=None) -> int:
             (ca, pa), (cb, pb) = (np.array([per[x][i] for i in both]).T for x in (a, b))
             diffs[f"{b}_minus_{a}"] = dict(n=len(both), accuracy=paired_diff(ca, cb), phrase=paired_diff(pa, pb),
                                            disagree=round(float(np.mean(ca != cb)), 4))
-    report = dict(model=args.model, reasoner=args.reasoner, split=dict(synth_seed=900, n=args.n, size=args.size,
-                                                                       hard=args.hard, file=str(test)),
+    report = dict(model=args.model, reasoner=args.reasoner, split=dict(synth_seed=args.seed, n=args.n, size=args.size,
+                                                                       hard=args.hard, people=args.people,
+                                                                       file=str(test)),
                   pass2_layout="user_turn", max_new_tokens=args.max_new_tokens, rows=rows, paired=diffs,
                   machine=machine_info("cpu"), command="python " + " ".join(sys.argv), wall_s=round(time.time() - t0, 1))
     md = ["| config | n | accuracy | 95% CI | phrase accuracy | wrong letter given the right phrase |",
@@ -90,8 +98,27 @@ def main(argv=None) -> int:
     md += [f"| {k} | {v['n']} | {v['accuracy']['diff']:+.3f} [{v['accuracy']['ci'][0]:+.3f}, {v['accuracy']['ci'][1]:+.3f}] | "
            f"{v['phrase']['diff']:+.3f} [{v['phrase']['ci'][0]:+.3f}, {v['phrase']['ci'][1]:+.3f}] | {v['disagree']:.3f} |"
            for k, v in diffs.items()]
+    verdict = layout_gate(rows, diffs) if args.gate else None
+    if verdict:
+        report["gate"] = verdict
+        md += ["", f"gate (duplicate within 1 point of plain, letter error within plain's + 1 point): "
+                   f"{'PASS' if verdict['pass'] else 'FAIL'} ({verdict['why']})"]
     write_results(args.json, report, "\n".join(md) + "\n")
-    return 0
+    return 1 if verdict and not verdict["pass"] else 0
+
+
+def layout_gate(rows: list[dict], diffs: dict) -> dict | None:
+    """Issue 27's gate before stage 1: the backbone reads the two-image layout as well as one image."""
+    by = {r["config"]: r for r in rows}
+    if "plain" not in by or "duplicate" not in by:
+        return None
+    acc = diffs["duplicate_minus_plain"]["accuracy"]["diff"]
+    letter = by["duplicate"]["letter_error_given_phrase"] - by["plain"]["letter_error_given_phrase"]
+    ok = acc >= -0.01 and letter <= 0.01
+    return {"pass": ok, "duplicate_minus_plain": acc, "letter_error_minus_plain": round(letter, 4),
+            "n": diffs["duplicate_minus_plain"]["n"],
+            "why": f"duplicate - plain {acc:+.3f}, letter error {letter:+.3f} on "
+                   f"{diffs['duplicate_minus_plain']['n']} paired items"}
 
 
 if __name__ == "__main__":

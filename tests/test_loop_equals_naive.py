@@ -109,7 +109,8 @@ def test_adaptive_mixed_batch_takes_each_branch():
     eng = Engine(bb, resolve_reasoner("random:1", bb))
     imgs = [random_image(s) for s in range(3)]
     probs = [eng.answer(i, p, "baseline", max_new_tokens=1).first_token_prob for i, p in zip(imgs, PROMPTS)]
-    tau = sorted(probs)[1]
+    lo, mid, _ = sorted(probs)
+    tau = (lo + mid) / 2  # between two rows, not at one: a batched row's probability may differ in its last bits
     out = eng.answer_batch(imgs, PROMPTS, "adaptive", tau=tau, max_new_tokens=4)
     assert [r.skipped_pass2 for r in out] == [p > tau for p in probs]
     for img, prompt, r in zip(imgs, PROMPTS, out):
