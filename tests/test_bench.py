@@ -138,6 +138,7 @@ def tiny_run(tmp_path_factory):
     buf = io.StringIO()
     with contextlib.redirect_stdout(buf):
         code = main(["bench", "--model", "tiny-qwen2.5-vl", "--reps", "3", "--warmup", "1", "--memory", "inprocess",
+                     "--modes", "baseline,naive,loop,adaptive", "--hf-generate",
                      "--json", str(out), "--plot", str(png), "--trace", str(tr)] + QUICK)
     assert code == 0
     return dict(table=buf.getvalue(), report=json.loads(out.read_text()), trace=json.loads(tr.read_text()), png=png,
@@ -343,7 +344,8 @@ def test_bench_on_the_onnx_backend(tmp_path, capsys):
 
     out, tr = tmp_path / "onnx.json", tmp_path / "trace.json"
     code = main(["bench", "--backend", "onnx", "--artifact", str(artifact("tiny-qwen2.5-vl")), "--reps", "2",
-                 "--warmup", "0", "--memory", "off", "--json", str(out), "--trace", str(tr)] + QUICK)
+                 "--modes", "baseline,loop,adaptive", "--warmup", "0", "--memory", "off", "--json", str(out),
+                 "--trace", str(tr)] + QUICK)
     assert code == 0
     r = json.loads(out.read_text())
     assert r["backend"] == "onnx" and set(r["modes"]) == {"baseline", "loop", "adaptive"}  # naive is torch-only
@@ -405,6 +407,7 @@ def test_the_default_run_is_the_first_command_budget():
     from edgevr.benchlib.common import BenchConfig
 
     assert BenchConfig().max_seconds == 60.0 and BenchConfig().target == 0.10
+    assert BenchConfig().modes == ["baseline", "loop"] and not BenchConfig().hf_generate  # loop against plain
 
 
 def test_memory_children_run_side_by_side_and_report_each_mode():

@@ -158,7 +158,9 @@ def add_parser(sub) -> None:
                                    "ratios as median and 95% bootstrap interval; noise readings and a contention "
                                    "warning; per-mode peak memory; traces; comparisons of two runs.")
     p.add_argument("--model", default="small-qwen2.5-vl")
-    p.add_argument("--modes", default="baseline,naive,loop,adaptive")
+    p.add_argument("--modes", default="baseline,loop",
+                   help="the modes timed (default: the loop against the plain model, the first command's question); "
+                        "baseline,naive,loop,adaptive for the whole comparison")
     p.add_argument("--reasoner", default="random:0")
     p.add_argument("--image-size", default="640x360", type=size_text)
     p.add_argument("--batch-size", type=Range(int, 1, 1024), default=1)
@@ -194,7 +196,9 @@ def add_parser(sub) -> None:
                    help="peak memory per mode: auto = a fresh process per mode on CPU, allocator peak reset per "
                         "mode on CUDA; inprocess is cheap but biased by earlier modes")
     p.add_argument("--no-flops", action="store_true", help="skip the executed FLOP count")
-    p.add_argument("--no-hf-generate", action="store_true", help="skip the transformers-generate reference row")
+    p.add_argument("--hf-generate", action="store_true",
+                   help="also time transformers' own generate on the plain prompt (the baseline's reference row)")
+    p.add_argument("--no-hf-generate", action="store_true", help="(the default) no transformers-generate row")
     p.add_argument("--noise-window", type=NONNEG, default=1.0,
                    help="seconds of other processes' CPU share sampled before and after the run")
     p.add_argument("--json", default=None, type=out_file, help="write the report (with raw repetitions) here")
@@ -255,7 +259,7 @@ def cmd_bench(args) -> int:
                       max_new_tokens=args.max_new_tokens, tau=args.tau, backend=args.backend, artifact=args.artifact,
                       memory=args.memory, noise_window_s=args.noise_window, threads=args.threads,
                       flops=not args.no_flops, pass2_layout=args.pass2_layout,
-                      hf_generate=not args.no_hf_generate, json_schema=args.json_schema)
+                      hf_generate=args.hf_generate and not args.no_hf_generate, json_schema=args.json_schema)
     command = getattr(args, "command_line", "edgevr bench")
     if args.flops_only:
         from edgevr.benchlib import flops

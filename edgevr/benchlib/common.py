@@ -21,7 +21,7 @@ PAPER_TABLE3 = dict(source="Lightweight Visual Reasoning for Socially-Aware Robo
 @dataclass
 class BenchConfig:
     model: str = "small-qwen2.5-vl"
-    modes: list = field(default_factory=lambda: ["baseline", "naive", "loop", "adaptive"])
+    modes: list = field(default_factory=lambda: ["baseline", "loop"])
     reasoner: str = "random:0"
     image_size: tuple = (640, 360)
     batch_size: int = 1
@@ -42,7 +42,7 @@ class BenchConfig:
     noise_window_s: float = 1.0
     threads: int = 0  # torch / onnxruntime intra-op threads (0: the library's default)
     flops: bool = True
-    hf_generate: bool = True
+    hf_generate: bool = False  # also time transformers' generate on the plain prompt
     images: int = 1  # images per prompt
     pass2_layout: str | None = None  # None: user_turn (torch), the artifact's own (onnx)
     json_schema: str | None = None  # a JSON schema file: each mode is also run constrained to it (mode+schema)

@@ -1,7 +1,7 @@
 """Peak memory per mode, measured so one mode's allocations do not hide another's.
 
 CPU: a fresh subprocess per mode (`python -m edgevr.benchlib.memprobe CONFIG_JSON MODE`) loads the engine, resets
-its peak RSS (VmHWM, via /proc/self/clear_refs) after loading, runs one warm-up and one measured call, and
+its peak RSS (VmHWM, via /proc/self/clear_refs) after loading, runs one call, and
 reports the peak during the calls and the RSS after loading. CUDA: in-process, the allocator's peak is reset
 before each mode's call and torch.cuda.max_memory_allocated read after it."""
 

@@ -10,14 +10,14 @@ from edgevr.benchlib import memory
 
 
 def measure_mode(cfg, mode: str) -> dict:
-    """In this (fresh) process: load, reset the peak, warm up once, call once; MB."""
+    """In this (fresh) process: load, reset the peak, call once (a first call allocates at least what later ones
+    do); MB."""
     from edgevr.benchlib.run import make_runners
 
     runners, _ = make_runners(cfg, [mode])
     loaded = memory.proc_status("VmRSS")
     load_peak = memory.peak_rss_mb()
     reset = memory.reset_hwm()
-    runners[mode]()
     runners[mode]()
     return dict(peak_rss_mb=memory.peak_rss_mb(), loaded_rss_mb=loaded, load_peak_rss_mb=load_peak, hwm_reset=reset,
                 method="subprocess")
