@@ -99,7 +99,7 @@ def step_bench(tmp: Path) -> dict:
     js = tmp / "bench.json"
     cmd = [sys.executable, "-m", "edgevr", "bench", "--model", s["model"], "--device", s["device"], "--dtype",
            s["dtype"], "--modes", "baseline,naive,loop", "--image-size", s["size"], "--reps", str(s["reps"]),
-           "--warmup", str(s["warmup"]), "--max-new-tokens", str(s["tokens"]), "--max-seconds", "360",
+           "--warmup", str(s["warmup"]), "--max-new-tokens", str(s["tokens"]), "--max-seconds", "360", "--flops",
            "--json", str(js)]
     t = time.perf_counter()
     r = subprocess.run(cmd, capture_output=True, text=True, timeout=420, cwd=ROOT)

@@ -138,7 +138,7 @@ def tiny_run(tmp_path_factory):
     buf = io.StringIO()
     with contextlib.redirect_stdout(buf):
         code = main(["bench", "--model", "tiny-qwen2.5-vl", "--reps", "3", "--warmup", "1", "--memory", "inprocess",
-                     "--modes", "baseline,naive,loop,adaptive", "--hf-generate",
+                     "--modes", "baseline,naive,loop,adaptive", "--hf-generate", "--flops",
                      "--json", str(out), "--plot", str(png), "--trace", str(tr)] + QUICK)
     assert code == 0
     return dict(table=buf.getvalue(), report=json.loads(out.read_text()), trace=json.loads(tr.read_text()), png=png,
@@ -386,7 +386,7 @@ def test_json_schema_reports_the_constraint_cost_per_token(tmp_path, capsys):
 def test_the_budget_covers_loading_flops_and_memory_and_the_rounds_get_the_rest(tmp_path, capsys):
     out = tmp_path / "b.json"
     assert main(["bench", "--model", "tiny-qwen2.5-vl", "--modes", "baseline,loop", "--warmup", "0",
-                 "--max-seconds", "0.5", "--no-hf-generate", "--json", str(out)] + QUICK) == 0
+                 "--max-seconds", "0.5", "--flops", "--json", str(out)] + QUICK) == 0
     r = json.loads(out.read_text())
     # loading, the FLOP count and both memory children ran before the rounds and used the budget up: one round
     assert r["measurement"]["stopped_by"] == "max_seconds" and r["measurement"]["rounds"] == 1
@@ -408,6 +408,7 @@ def test_the_default_run_is_the_first_command_budget():
 
     assert BenchConfig().max_seconds == 60.0 and BenchConfig().target == 0.10
     assert BenchConfig().modes == ["baseline", "loop"] and not BenchConfig().hf_generate  # loop against plain
+    assert not BenchConfig().flops  # opt-in: the counter costs several calls' time
 
 
 def test_memory_children_run_side_by_side_and_report_each_mode():

@@ -195,7 +195,10 @@ def add_parser(sub) -> None:
     p.add_argument("--memory", default="auto", choices=["auto", "subprocess", "inprocess", "off"],
                    help="peak memory per mode: auto = a fresh process per mode on CPU, allocator peak reset per "
                         "mode on CUDA; inprocess is cheap but biased by earlier modes")
-    p.add_argument("--no-flops", action="store_true", help="skip the executed FLOP count")
+    p.add_argument("--flops", action="store_true",
+                   help="also count each mode's executed FLOPs (one call per mode under torch's FLOP counter: "
+                        "slower than the call itself; --flops-only counts them alone, on any preset's shapes)")
+    p.add_argument("--no-flops", action="store_true", help="(the default) no FLOP count")
     p.add_argument("--hf-generate", action="store_true",
                    help="also time transformers' own generate on the plain prompt (the baseline's reference row)")
     p.add_argument("--no-hf-generate", action="store_true", help="(the default) no transformers-generate row")
@@ -258,7 +261,7 @@ def cmd_bench(args) -> int:
                       target=args.target / 100, max_seconds=args.max_seconds, reference=reference,
                       max_new_tokens=args.max_new_tokens, tau=args.tau, backend=args.backend, artifact=args.artifact,
                       memory=args.memory, noise_window_s=args.noise_window, threads=args.threads,
-                      flops=not args.no_flops, pass2_layout=args.pass2_layout,
+                      flops=args.flops and not args.no_flops, pass2_layout=args.pass2_layout,
                       hf_generate=args.hf_generate and not args.no_hf_generate, json_schema=args.json_schema)
     command = getattr(args, "command_line", "edgevr bench")
     if args.flops_only:

@@ -41,7 +41,7 @@ class BenchConfig:
     memory: str = "auto"  # auto: a subprocess per mode on CPU, reset peak stats per mode on CUDA; inprocess; off
     noise_window_s: float = 1.0
     threads: int = 0  # torch / onnxruntime intra-op threads (0: the library's default)
-    flops: bool = True
+    flops: bool = False  # count each mode's executed FLOPs (torch; a call per mode under a counter)
     hf_generate: bool = False  # also time transformers' generate on the plain prompt
     images: int = 1  # images per prompt
     pass2_layout: str | None = None  # None: user_turn (torch), the artifact's own (onnx)

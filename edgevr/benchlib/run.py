@@ -78,16 +78,19 @@ def _run_bench(cfg, command: str, trace_path: str | None, progress: bool) -> dic
         modes.append("hf_generate")  # transformers' generate on the same plain prompt, interleaved too
     if cfg.json_schema:
         modes += [m + SCHEMA for m in cfg.modes]
-    runners, info = make_runners(cfg, modes)
-    modes = list(runners)
     cuda = cfg.device == "cuda" and cfg.backend == "torch"
     how = cfg.memory if cfg.memory != "auto" else ("cuda" if cuda else "subprocess")
+    # nothing is timed until the rounds: the memory children load and run beside this process's loading (and the
+    # FLOP count), and the rounds get what the budget leaves
+    collect = memory.start_peaks(cfg, [m for m in modes if m != "hf_generate"]) if how == "subprocess" else None
+    runners, info = make_runners(cfg, modes)
+    modes = list(runners)  # those the backend has
     measured = [m for m in modes if m != "hf_generate"]
-    # nothing below is timed until the rounds: the memory children run beside the FLOP count, and the rounds get
-    # what the budget leaves
-    collect = memory.start_peaks(cfg, measured) if how == "subprocess" else None
+    t_loaded = time.perf_counter()
     flops = count_mode_flops(cfg, info, measured)
+    t_flops = time.perf_counter()
     peaks = collect() if collect else {}
+    t_memory = time.perf_counter()
     before = noise.sample(cfg.noise_window_s)  # after loading: our own start-up is not the machine's load
     sync = None
     cuda_peaks: dict = {}
@@ -172,6 +175,7 @@ def _run_bench(cfg, command: str, trace_path: str | None, progress: bool) -> dic
         report["constraint"] = constraint_cost(report)
     report["seconds"] = time.perf_counter() - t_start
     report["wall_s"] = dict(run=report["seconds"], process_age=process_age_s(), budget=cfg.max_seconds,
+                            load=t_loaded - t_start, flops=t_flops - t_loaded, memory_wait=t_memory - t_flops,
                             rounds_budget=max(left, 0.0))
     if trace_path:
         tracing.write(trace_path, tracing.events(run["reps"], run["t0_ms"], run["warmup"], meta=dict(
