@@ -103,6 +103,9 @@ def test_contention_verdict():
     v = noise.assess(busy, None, _reading(), narrow)
     assert v["contended"] and "load average 3.7 on 2 cores" in v["warning"]
     assert any("--threads 1" in n for n in v["notes"])
+    ours = noise.assess(busy, None, _reading(), narrow, own_load=True)  # the load was the run's memory children
+    assert not ours["contended"] and any("load average not judged" in n for n in ours["notes"])
+    assert noise.assess(busy, dict(other_cores=1.2, other_share=0.6), _reading(), narrow, own_load=True)["contended"]
     assert noise.assess(_reading(), dict(other_cores=1.2, other_share=0.6), _reading(), narrow)["contended"]
     wide = noise.assess(_reading(), None, _reading(), {"loop/baseline": dict(rel_halfwidth=0.14, n=10)})
     assert wide["contended"] and "+-14 %" in wide["warning"]

@@ -127,14 +127,16 @@ def sample(window_s: float = 1.0) -> dict:
 
 
 def assess(before: dict, during: dict | None, after: dict, ratios: dict, target: float = 0.05,
-           share_limit: float = 0.25) -> dict:
+           share_limit: float = 0.25, own_load: bool = False) -> dict:
     """contended: the load average before the run exceeded the usable cores, other processes took more than
     share_limit of the machine before/during/after it, or a ratio's 95 % interval is wider than 2x target.
-    `reasons` lists which; `warning` is the one line printed above the table (None when quiet)."""
+    own_load: this run's own processes (the memory children) ran in the minute before, so the load average is
+    theirs and is not judged (the CPU-share windows still see everyone else). `reasons` lists which; `warning` is
+    the one line printed above the table (None when quiet)."""
     cpus = before.get("usable_cpus") or 1
     reasons = []
     load = (before.get("loadavg") or [None])[0]
-    if load is not None and load > cpus:
+    if load is not None and load > cpus and not own_load:
         reasons.append(f"load average {load:.1f} on {cpus} cores before the run")
     for name, w in (("before", before.get("cpu") or {}), ("during", during or {}), ("after", after.get("cpu") or {})):
         share = w.get("other_share")
@@ -145,7 +147,8 @@ def assess(before: dict, during: dict | None, after: dict, ratios: dict, target:
         reasons.append(f"{k} 95 % interval is +-{100 * hw:.0f} % (target +-{100 * target:.0f} %)")
     few = [k for k, r in ratios.items() if r.get("n", 0) < 3]
     short = [f"fewer than 3 rounds for {', '.join(few)}: no interval"] if few else []
-    notes = []
+    notes = ["load average not judged: this run's own memory processes ran just before the rounds"] if (
+        own_load and load is not None and load > cpus) else []
     fb, fa = before.get("cpu_mhz"), after.get("cpu_mhz")
     if fb and fa and min(fb + fa) < 0.9 * max(fb + fa):
         notes.append(f"CPU frequency moved between {min(fb + fa):.0f} and {max(fb + fa):.0f} MHz")

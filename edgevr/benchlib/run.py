@@ -116,7 +116,7 @@ def _run_bench(cfg, command: str, trace_path: str | None, progress: bool) -> dic
     after = noise.sample(cfg.noise_window_s)
     pairs = measure.ratio_pairs(modes, cfg.reference) + [(m, engine_mode(m)) for m in modes if m != engine_mode(m)]
     ratios = measure.ratios(run["reps"], pairs)
-    verdict = noise.assess(before, during, after, ratios, target=cfg.target)
+    verdict = noise.assess(before, during, after, ratios, target=cfg.target, own_load=collect is not None)
     report = dict(schema_version=SCHEMA_VERSION, kind="latency", model=cfg.model, backend=cfg.backend,
                   config=asdict(cfg), command=command, machine=machine_info(cfg.device),
                   fingerprint=fingerprint(cfg.device), software=software(), params=info["params"],
