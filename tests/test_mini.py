@@ -314,3 +314,23 @@ def test_the_random_hint_has_a_random_direction_and_at_most_the_patch_norm():
     assert torch.equal(a, b) and not torch.equal(a, r.RandomHint(3.0, 16, 2).hint(None, pt, pt))
     pe = torch.zeros(40, 16, dtype=torch.float16)
     assert r.RandomHint(3.0, 16, 1).add_hint(None, pe, pt, pt).dtype == torch.float16
+
+
+def test_the_layout_continuation_trains_in_the_pass2_layout_and_saves_a_loadable_backbone(tmp_path):
+    from edgevr.backbones import load_backbone
+
+    r = recipe()
+    data = tmp_path / "data"
+    r.make_data(data, r.BUDGETS["tiny"], 0)
+    spec = importlib.util.spec_from_file_location("layout_continue", ROOT / "training" / "mini" / "layout_continue.py")
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    out = tmp_path / "lc"
+    assert mod.main(["--model", "tiny-qwen2.5-vl", "--data", str(data), "--out", str(out), "--steps", "4",
+                     "--batch", "4", "--share", "1.0", "--threads", "1"]) == 0
+    rows = [json.loads(x) for x in (out / "metrics.jsonl").read_text().splitlines()]
+    assert [x["step"] for x in rows] == [1, 2, 3, 4] and all(x["pass2_rows"] == 4 for x in rows)  # --share 1.0
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["mcq_rows"] > 0 and summary["text_rows"] > 0 and not summary["people"]
+    bb = load_backbone(str(out / "model"))  # a checkpoint directory the engines load
+    assert bb.llm_width == load_backbone("tiny-qwen2.5-vl").llm_width
