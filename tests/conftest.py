@@ -15,6 +15,20 @@ def random_image(seed: int = 0, size=(120, 90)) -> Image.Image:
     return Image.fromarray(rng.randint(0, 255, (size[1], size[0], 3), dtype=np.uint8))
 
 
+def png(img) -> bytes:
+    import io
+
+    buf = io.BytesIO()
+    img.save(buf, "PNG")
+    return buf.getvalue()
+
+
+def data_url(img) -> str:
+    import base64
+
+    return "data:image/png;base64," + base64.b64encode(png(img)).decode()
+
+
 def tiny_backbone(name: str):
     """A fresh tiny backbone (cheap: well under a second); tests that add LoRA or hooks get their own."""
     from edgevr.backbones import load_backbone

@@ -1,7 +1,6 @@
 """edgevr serve: the real server (uvicorn on 127.0.0.1, a free port) driven by the official openai client."""
 
 import base64
-import io
 import json
 import logging
 import os
@@ -15,7 +14,7 @@ import time
 from pathlib import Path
 
 import pytest
-from conftest import random_image
+from conftest import data_url, png, random_image
 
 import openai  # noqa: E402  (the serve extra, part of dev)
 try:  # the HTTP client the openai package ships with: httpx2 (openai 3) or httpx (older)
@@ -32,16 +31,6 @@ ROOT = Path(__file__).resolve().parents[1]
 MODEL = "tiny-qwen2.5-vl"
 KEY = "test-key"
 PROMPT = "Who is waiting for the robot?"
-
-
-def png(img) -> bytes:
-    buf = io.BytesIO()
-    img.save(buf, "PNG")
-    return buf.getvalue()
-
-
-def data_url(img) -> str:
-    return "data:image/png;base64," + base64.b64encode(png(img)).decode()
 
 
 def user(url, text=PROMPT):

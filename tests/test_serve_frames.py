@@ -2,14 +2,13 @@
 supersede), and several reasoners in one server. Real servers on 127.0.0.1 (a free port), bounded traffic."""
 
 import base64
-import io
 import json
 import threading
 import time
 from pathlib import Path
 
 import pytest
-from conftest import random_image
+from conftest import data_url, png, random_image
 
 import openai  # noqa: E402  (the serve extra, part of dev)
 from websockets.sync.client import connect  # noqa: E402
@@ -31,16 +30,6 @@ MODEL = "tiny-qwen2.5-vl"
 KEY = "k"
 Q = "Who is waiting for the robot?"
 AUTH = {"Authorization": f"Bearer {KEY}"}
-
-
-def png(img) -> bytes:
-    buf = io.BytesIO()
-    img.save(buf, "PNG")
-    return buf.getvalue()
-
-
-def data_url(img) -> str:
-    return "data:image/png;base64," + base64.b64encode(png(img)).decode()
 
 
 def msgs(url, text=Q):

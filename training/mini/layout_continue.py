@@ -41,8 +41,6 @@ def main(argv=None) -> int:
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--threads", type=int, default=2)
     args = ap.parse_args(argv)
-    import dataclasses
-
     import torch
 
     from edgevr.backbones.load import load_backbone
@@ -50,7 +48,6 @@ def main(argv=None) -> int:
     from edgevr.files import write_json
     from edgevr.loop import two_pass_loss
     from edgevr.train import Examples
-    from edgevr.train.data import duplicate_plan
 
     torch.set_num_threads(args.threads)
     torch.manual_seed(args.seed)
@@ -70,7 +67,7 @@ def main(argv=None) -> int:
     warm = max(1, args.steps // 20)
     sched = torch.optim.lr_scheduler.LambdaLR(opt, lambda s: min(1.0, (s + 1) / warm) * 0.5 * (
         1 + math.cos(math.pi * min(1.0, s / max(1, args.steps)))))
-    norm_width, log = None, []
+    norm, log = {}, []
     for step in range(args.steps):
         rng = random.Random(f"edgevr-layout:{args.seed}:{step}")
         parts: dict = {}
@@ -82,15 +79,8 @@ def main(argv=None) -> int:
         tokens = sum(exs["image_first"].n_tokens(i) for idx in parts.values() for i in idx)
         total = 0.0
         for (order, kind), idx in parts.items():
-            ex = exs[order]
-            images, plans, answers = ex.batch(idx, plain=kind == "plain")
-            hint = None
-            if kind == "dup":
-                plans = [duplicate_plan(q) for q in plans]
-            elif kind == "hint":
-                plans = [dataclasses.replace(q, self_hint=True) for q in plans]
-                norm_width = norm_width or recipe.patch_norm(bb, ex.get(idx[0])[0])
-                hint = recipe.RandomHint(*norm_width, seed=args.seed * 100003 + step)
+            images, plans, answers, hint = recipe.layout_rows(bb, exs[order], idx, kind, args.seed * 100003 + step,
+                                                              norm)
             loss, _ = two_pass_loss(bb, hint, images, plans, answers, reduction="sum", train_encoder=True)
             (loss / tokens).backward()
             total += float(loss.detach())

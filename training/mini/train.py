@@ -29,7 +29,6 @@ Steps, each resumable (a finished step is skipped, an interrupted one continues 
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import json
 import math
 import os
@@ -610,6 +609,23 @@ def patch_norm(bb, image) -> tuple[float, int]:
     return float(seen[0].norm(dim=-1).mean()), seen[0].shape[-1]
 
 
+def layout_rows(bb, ex, idx, kind: str, hint_seed: int, norm: dict):
+    """(images, plans, answers, hint) of Examples rows idx in one layout: "plain" (the plain model's sequence),
+    "dup" (pass 2 with the image twice) or "hint" (pass 2 with the second span re-encoded with a RandomHint; hint is
+    None otherwise). norm caches the patch-embedding norm (the patch embedding is frozen)."""
+    from edgevr.train.data import duplicate_plan
+
+    images, plans, answers = ex.batch(idx, plain=kind == "plain")
+    if kind == "dup":
+        return images, [duplicate_plan(q) for q in plans], answers, None
+    if kind == "hint":
+        if "nw" not in norm:
+            norm["nw"] = patch_norm(bb, ex.get(idx[0])[0])
+        return images, [replace(q, self_hint=True) for q in plans], answers, RandomHint(
+            *norm["nw"], seed=hint_seed)
+    return images, plans, answers, None
+
+
 def train_config(**kw):
     from edgevr.train import TrainConfig
 
@@ -683,7 +699,7 @@ def stage0(out: Path, data: Path, tok, b: Budget, seed: int, resume: bool, stop_
     from tqdm import tqdm
 
     from edgevr.loop import two_pass_loss
-    from edgevr.train.data import duplicate_plan, global_batch
+    from edgevr.train.data import global_batch
     from edgevr.train.metrics import append_metrics, eval_loss, mcq_accuracy, truncate_metrics
 
     out.mkdir(parents=True, exist_ok=True)
@@ -719,7 +735,7 @@ def stage0(out: Path, data: Path, tok, b: Budget, seed: int, resume: bool, stop_
     hook = bb.model.model.visual.merger.register_forward_hook(lambda mod, args, o: feats.append(o))
     val_letters = letter_batch(bb, random.Random(f"edgevr-mini-letter-val:{seed}"), 64)
     bar = tqdm(total=total, initial=start, desc="stage 0 (backbone)", disable=not progress, dynamic_ncols=True)
-    t0, every, row, norm_width = time.time(), max(1, total // 20), {}, None
+    t0, every, row, norm = time.time(), max(1, total // 20), {}, {}
     phase_ends = {b.steps0, b.steps0 + b.stepsL, b.steps0 + b.stepsL + b.stepsL2} - {total}  # validation after each
     for step in range(start, total):
         # (rows, share of the batch): the short image questions alone, then 3/4 MCQ and 1/4 free text, then the
@@ -750,14 +766,8 @@ def stage0(out: Path, data: Path, tok, b: Budget, seed: int, resume: bool, stop_
         loss_sum, square = 0.0, torch.zeros(())
         for (ex, kind), idx in parts.items():
             if idx:
-                images, plans, answers = ex.batch(idx, plain=kind == "plain")
-                hint = None
-                if kind == "dup":
-                    plans = [duplicate_plan(q) for q in plans]
-                elif kind == "hint":
-                    plans = [dataclasses.replace(q, self_hint=True) for q in plans]
-                    norm_width = norm_width or patch_norm(bb, ex.get(idx[0])[0])  # the patch embedding is frozen
-                    hint = RandomHint(*norm_width, seed=seed * 100003 + step)  # per step: the same on --resume
+                # a RandomHint per step: the same on --resume
+                images, plans, answers, hint = layout_rows(bb, ex, idx, kind, seed * 100003 + step, norm)
                 feats.clear()
                 loss, _ = two_pass_loss(bb, hint, images, plans, answers, reduction="sum", train_encoder=True)
                 square = torch.cat(feats).float().pow(2).mean()
