@@ -5,8 +5,7 @@ rows with `--share` of the image rows in the pass-2 layout: half the image twice
 span re-encoded with a random hint of 0-1x the patch norm (RandomHint); 3 of 4 rows image first. Then measure it
 with benchmarks/bench_reasoner.py --gate on the selection split (synth seed 300):
 
-    python training/mini/train.py --out runs/v2 --budget v2 --stop-after 1      # or any run's OUT/data
-    python training/mini/layout_continue.py --data runs/v2/data --out runs/layout --steps 300
+    python training/mini/layout_continue.py --out runs/layout --steps 400 [--data A_RECIPE_RUN/data]
     python benchmarks/bench_reasoner.py --model runs/layout/model --configs plain,duplicate --seed 300 \\
         --n 1000 --control-n 1000 --gate --json benchmarks/results/mini_layout_gate.json
 
@@ -31,7 +30,8 @@ import train as recipe  # noqa: E402  (the mini recipe: its rows, plans and Rand
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--model", default="mini-social")
-    ap.add_argument("--data", required=True, help="a recipe run's data directory (mcqtext_train.jsonl, text_train.jsonl)")
+    ap.add_argument("--data", default=None, help="a recipe run's data directory (mcqtext_train.jsonl, "
+                    "text_train.jsonl); default: OUT/data, rendered here as the recipe's full budget renders it")
     ap.add_argument("--out", required=True)
     ap.add_argument("--steps", type=int, default=300)
     ap.add_argument("--batch", type=int, default=16)
@@ -51,8 +51,11 @@ def main(argv=None) -> int:
 
     torch.set_num_threads(args.threads)
     torch.manual_seed(args.seed)
-    t0, out, data = time.time(), Path(args.out), Path(args.data)
+    t0, out = time.time(), Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
+    data = Path(args.data) if args.data else out / "data"
+    if not args.data:
+        recipe.make_data(data, recipe.BUDGETS["full"], 0)  # the shipped model's own scenes (seed 0; done once)
     bb = load_backbone(args.model)
     bb.model.float().train()
     for name, p in bb.model.named_parameters():  # the recipe's stage 0: LLM + merger, the tower's blocks frozen
