@@ -3,7 +3,7 @@ intervals, noise readings, traces, comparisons), FLOPs (executed, or at the publ
 and per-mode peak memory.
 
 The implementation lives in edgevr.benchlib (one module per concern); this module is the command's entry
-point and the public names used elsewhere (count_flops, register_cpu_attention_flops, reduced_preset, frames,
+point and the public names used elsewhere (count_flops, register_cpu_attention_flops, frames,
 machine_info, ...)."""
 
 from edgevr.benchlib.cli import add_parser, cmd_bench, plot, table  # noqa: F401

@@ -85,6 +85,22 @@ PRESETS = {
 }
 
 
+def reduced(p: Preset, text_layers: int, vision_layers: int, full_vision: list[int]) -> Preset:
+    """A public shape at full width cut to a few layers: allocatable on a CPU, seeded random weights, the
+    tokenizer's vocabulary (speed and quantisation at the real layer shapes, not answers)."""
+    text = dict(p.text, num_hidden_layers=text_layers)
+    text.pop("vocab_size", None)
+    if "layer_types" in text:
+        text["layer_types"] = text["layer_types"][:text_layers]
+    key = "depth" if "depth" in p.vision else "num_hidden_layers"
+    vision = dict(p.vision, **{key: vision_layers})
+    if "fullatt_block_indexes" in vision:
+        vision["fullatt_block_indexes"] = full_vision
+    return Preset(f"{p.name}-L{text_layers}V{vision_layers}", p.kind, text, vision, dict(p.image), dict(p.extra))
+
+
+PRESETS["qwen2.5-vl-7b-L2V2"] = reduced(PRESETS["qwen2.5-vl-7b"], 2, 2, [1])
+
 MODELS_DIR = Path(__file__).resolve().parent / "models"
 
 # Trained models shipped as package data (edgevr/models/NAME: a checkpoint directory with its trained reasoner in

@@ -1,3 +1,4 @@
+import contextlib
 import os
 
 os.environ.setdefault("HF_HUB_OFFLINE", "1")
@@ -52,3 +53,21 @@ def lora_backbone(name: str, scale: float = 0.2):
 @pytest.fixture(params=TINY)
 def tiny_name(request):
     return request.param
+
+
+@contextlib.contextmanager
+def serving(session, cfg=None, key: str = "x"):
+    """A real server for `session` (or a dict of them) on 127.0.0.1, a free port, with an openai client for it as
+    `.client`; the sessions are closed on the way out."""
+    import openai
+
+    from edgevr.serve.app import ServeConfig, ServerThread, build_app
+
+    try:
+        with ServerThread(build_app(cfg or ServeConfig(), session=session)) as srv:
+            srv.session = session
+            srv.client = openai.OpenAI(base_url=srv.url + "/v1", api_key=key, max_retries=0, timeout=120)
+            yield srv
+    finally:
+        for s in session.values() if isinstance(session, dict) else [session]:
+            s.close()

@@ -14,7 +14,7 @@ import time
 from pathlib import Path
 
 import pytest
-from conftest import data_url, png, random_image
+from conftest import data_url, png, random_image, serving
 
 import openai  # noqa: E402  (the serve extra, part of dev)
 try:  # the HTTP client the openai package ships with: httpx2 (openai 3) or httpx (older)
@@ -23,7 +23,7 @@ except ImportError:
     import httpx
 
 from edgevr.cli import main  # noqa: E402
-from edgevr.serve.app import ServeConfig, ServerThread, build_app  # noqa: E402
+from edgevr.serve.app import ServeConfig  # noqa: E402
 from edgevr.serve.protocol import Limits  # noqa: E402
 from edgevr.session import Session  # noqa: E402
 
@@ -56,15 +56,13 @@ def engine():
 def server(engine, image_dir):
     session = Session(engine, model_id=MODEL, max_batch=4, batch_wait_ms=100, max_queue=16)
     cfg = ServeConfig(Limits(max_image_bytes=100_000, image_dirs=[str(image_dir)]), api_key=KEY, request_timeout=60)
-    with ServerThread(build_app(cfg, session=session)) as srv:
-        srv.session = session
+    with serving(session, cfg, KEY) as srv:
         yield srv
-    session.close()
 
 
 @pytest.fixture(scope="module")
 def client(server):
-    return openai.OpenAI(base_url=server.url + "/v1", api_key=KEY, max_retries=0, timeout=60)
+    return server.client
 
 
 def ask(client, img, text=PROMPT, **kw):
@@ -216,8 +214,8 @@ def test_disconnect_mid_stream_then_the_next_request_succeeds(server, client):
 
 def test_full_queue_is_429_with_retry_after(engine):
     session = Session(engine, model_id=MODEL, max_batch=1, max_queue=1, warmup=False)
-    with ServerThread(build_app(ServeConfig(), session=session)) as srv:
-        c = openai.OpenAI(base_url=srv.url + "/v1", api_key="x", max_retries=0, timeout=60)
+    with serving(session) as srv:
+        c = srv.client
         img = random_image(5, (96, 64))
         codes, retry = [], []
         barrier = threading.Barrier(6)
@@ -237,13 +235,12 @@ def test_full_queue_is_429_with_retry_after(engine):
         assert 429 in codes and 200 in codes and len(codes) == 6
         assert all(r is not None and int(r) >= 1 for r in retry)
         assert "edgevr_requests_total{status=\"429\"}" in httpx.get(srv.url + "/metrics").text
-    session.close()
 
 
 def test_cache_on_equals_cache_off(client):
     cached = Session.load(MODEL, cache_mb=32, warmup=False)
-    with ServerThread(build_app(ServeConfig(), session=cached)) as srv:
-        c = openai.OpenAI(base_url=srv.url + "/v1", api_key="x", max_retries=0, timeout=60)
+    with serving(cached) as srv:
+        c = srv.client
         img = random_image(6, (96, 64))
         for i, q in enumerate([PROMPT, "Where is the door?", "Is anyone sad?"]):
             on, off = ask(c, img, q, max_tokens=5), ask(client, img, q, max_tokens=5)
@@ -251,7 +248,6 @@ def test_cache_on_equals_cache_off(client):
             assert on.model_extra["edgevr"]["cache_hit"] == (i > 0) and not off.model_extra["edgevr"]["cache_hit"]
         metrics = httpx.get(srv.url + "/metrics").text
         assert "edgevr_frame_cache_hits_total 2.0" in metrics and "edgevr_frame_cache_bytes 0.0" not in metrics
-    cached.close()
 
 
 def _free_port() -> int:
@@ -438,12 +434,11 @@ def test_the_shipped_model_served_with_a_json_schema_answers_schema_valid_json(t
     from PIL import Image
 
     img = Image.open(ROOT / "examples" / "scene.png")
-    with ServerThread(build_app(ServeConfig(Limits()), session=session)) as srv:
-        c = openai.OpenAI(base_url=srv.url + "/v1", api_key="x", max_retries=0, timeout=120)
+    with serving(session, ServeConfig(Limits())) as srv:
+        c = srv.client
         for schema in (ACTION, scene):
             r = c.chat.completions.create(model="mini-social", max_tokens=48, messages=user(
                 data_url(img), "Describe the scene as JSON."), response_format={
                 "type": "json_schema", "json_schema": {"name": "answer", "schema": schema, "strict": True}})
             assert r.choices[0].finish_reason == "stop"
             jsonschema.validate(json.loads(r.choices[0].message.content), schema)
-    session.close()

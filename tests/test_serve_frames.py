@@ -8,7 +8,7 @@ import time
 from pathlib import Path
 
 import pytest
-from conftest import data_url, png, random_image
+from conftest import data_url, png, random_image, serving
 
 import openai  # noqa: E402  (the serve extra, part of dev)
 from websockets.sync.client import connect  # noqa: E402
@@ -21,7 +21,7 @@ except ImportError:
 from edgevr.engine import EngineSpec, open_engine  # noqa: E402
 from edgevr.framecache import FrameCache  # noqa: E402
 from edgevr.serve import parse_reasoners  # noqa: E402
-from edgevr.serve.app import ServeConfig, ServerThread, build_app  # noqa: E402
+from edgevr.serve.app import ServeConfig  # noqa: E402
 from edgevr.serve.protocol import Limits  # noqa: E402
 from edgevr.session import Session  # noqa: E402
 from edgevr.errors import EdgevrError  # noqa: E402
@@ -52,15 +52,13 @@ def engine():
 def server(engine):
     session = Session(engine, model_id=MODEL, max_queue=16, frame_cache=engine.frame_cache)
     cfg = ServeConfig(Limits(max_image_bytes=200_000), api_key=KEY, request_timeout=60, frames_mb=0.1)
-    with ServerThread(build_app(cfg, session=session)) as srv:
-        srv.session = session
+    with serving(session, cfg, KEY) as srv:
         yield srv
-    session.close()
 
 
 @pytest.fixture(scope="module")
 def client(server):
-    return openai.OpenAI(base_url=server.url + "/v1", api_key=KEY, max_retries=0, timeout=60)
+    return server.client
 
 
 def upload(server, img, **query):
@@ -185,13 +183,20 @@ def test_30_frames_a_second_for_10_s_answers_name_the_newest_frame(server, engin
             assert server.session.frame_cache.bytes <= server.session.frame_cache.max_bytes
         cam.join()
         rss.append(rss_mb())
+        # a burst: frames that arrive before a question takes one replace each other and are counted as dropped
+        # (at 30 fps a fast machine may answer between every two frames and drop none)
+        for i in range(3):
+            ws.send(blobs[i])
+        ws.send(json.dumps({"type": "question", "text": Q, "max_tokens": 2}))
+        burst, _ = recv(ws)
     assert len(answers) >= 10
     for k, m, text in answers:
         assert m["frame_seq"] >= k  # never older than the newest frame at the question's start
         assert m["frame_id"] == (f"f{m['frame_seq'] - 1}" if m["frame_seq"] % 2 == 0 else f"seq-{m['frame_seq']}")
         assert text == m["text"] and m["finish_reason"] in ("stop", "length")
     last = answers[-1][1]["frames"]
-    assert last["received"] == 300 and last["dropped"] == 300 - last["taken"] - last["fresh"] > 0
+    assert last["received"] == 300 and last["dropped"] == 300 - last["taken"] - last["fresh"] >= 0
+    assert burst["frame_seq"] == 303 and burst["frames"]["dropped"] == last["dropped"] + last["fresh"] + 2
     assert last["taken"] == len({m["frame_seq"] for _, m, _ in answers})
     for _, m, _ in answers[::max(1, len(answers) // 4)]:  # the answer is the one about that frame
         ref = engine.answer(imgs[(m["frame_seq"] - 1) % 12], Q, max_new_tokens=4)
@@ -252,8 +257,8 @@ def test_two_reasoners_in_one_server_the_model_picks_one_and_they_never_share_pa
     alone = {name: open_engine(EngineSpec(model=MODEL, reasoner=r), bb=a.bb).answer(img, q, max_new_tokens=8).tokens
              for name, r in (("r1", "random:1"), ("r2", "random:2"))}
     assert alone["r1"] != alone["r2"]
-    with ServerThread(build_app(ServeConfig(), session=sessions)) as srv:
-        c = openai.OpenAI(base_url=srv.url + "/v1", api_key="x", max_retries=0, timeout=60)
+    with serving(sessions) as srv:
+        c = srv.client
         assert [m.id for m in c.models.list().data] == ["r1", "r2"]
         fid = httpx.post(srv.url + "/v1/frames", content=png(img), headers={"Content-Type": "image/png"}).json()["id"]
         for name in ("r1", "r2", "r1", "r2"):
@@ -262,8 +267,6 @@ def test_two_reasoners_in_one_server_the_model_picks_one_and_they_never_share_pa
         with pytest.raises(openai.NotFoundError) as e:
             c.chat.completions.create(model="r3", messages=msgs(data_url(img)), max_tokens=2)
         assert "'r1', 'r2'" in e.value.body["message"]
-    for s in sessions.values():
-        s.close()
 
 
 def test_reasoner_flags_name_several_reasoners_and_keep_the_bare_form():

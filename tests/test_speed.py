@@ -17,6 +17,7 @@ from edgevr.errors import EdgevrError
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "benchmarks"))
+from bench_int8_widths import matmul_model  # noqa: E402
 
 CPUINFO_AVX2 = """processor\t: 0
 model name\t: AMD EPYC 7B13
@@ -54,22 +55,6 @@ def test_this_machine_cpu_info_reads():
         assert info["model"] != "unknown" and info["all_flags"]
 
 
-def _linear_model(path: Path, k=64, n=48, seed=0):
-    import onnx
-    from onnx import TensorProto, helper, numpy_helper
-
-    rng = np.random.default_rng(seed)
-    w = rng.standard_normal((k, n)).astype(np.float32) * 0.1
-    g = helper.make_graph([helper.make_node("MatMul", ["x", "w"], ["y"])], "g",
-                          [helper.make_tensor_value_info("x", TensorProto.FLOAT, [1, "T", k])],
-                          [helper.make_tensor_value_info("y", TensorProto.FLOAT, [1, "T", n])],
-                          [numpy_helper.from_array(w, "w")])
-    m = helper.make_model(g, opset_imports=[helper.make_opsetid("", 17)])
-    m.ir_version = 8
-    onnx.save(m, str(path))
-    return w
-
-
 @pytest.mark.parametrize("wtype,zp_dtype", [("s8", np.int8), ("u8", np.uint8)])
 def test_dynamic_int8_weight_type(tmp_path, wtype, zp_dtype):
     import onnx
@@ -80,7 +65,7 @@ def test_dynamic_int8_weight_type(tmp_path, wtype, zp_dtype):
     from edgevr.export.quantize import quantize_graph, weight_bytes
 
     p = tmp_path / "m.onnx"
-    w = _linear_model(p)
+    w = matmul_model(p, 64, 48)  # the int8 width benchmark's one-MatMul graph
     quantize_graph(p, 8, ExportConfig(quant="int8", int8_method="dynamic", int8_weight_type=wtype))
     m = onnx.load(str(p))
     ops = {n.op_type for n in m.graph.node}
@@ -100,7 +85,7 @@ def test_unknown_int8_weight_type_is_refused(tmp_path):
     from edgevr.export.quantize import quantize_graph
 
     p = tmp_path / "m.onnx"
-    _linear_model(p)
+    matmul_model(p, 64, 48)
     with pytest.raises(EdgevrError, match="int8 weight type"):
         quantize_graph(p, 8, ExportConfig(quant="int8", int8_method="dynamic", int8_weight_type="s4"))
 
@@ -138,6 +123,28 @@ def test_shape_only_preset_stays_shape_only_on_cpu():
     with pytest.raises(EdgevrError, match="shape-only"):
         load_preset("qwen2.5-vl-7b", device="cpu")
 
+
+def test_the_reduced_7b_preset_has_7b_layers_and_is_allocatable():
+    """qwen2.5-vl-7b-L2V2: the public 7B shape at full width, 2 LLM layers and 2 vision blocks (one of them full
+    attention), the tokenizer's vocabulary: what the int8 loop benchmark times at 7B-shaped layers on a CPU."""
+    from accelerate import init_empty_weights
+
+    from edgevr.backbones.load import build_config, build_tokenizer, model_class
+    from edgevr.presets import PRESETS
+
+    full, cut = PRESETS["qwen2.5-vl-7b"], PRESETS["qwen2.5-vl-7b-L2V2"]
+    assert not cut.shape_only and full.shape_only
+    tok = build_tokenizer(cut.kind)
+    cfg, ref = build_config(cut, tok), build_config(full)
+    for key in ("hidden_size", "intermediate_size", "num_attention_heads", "num_key_value_heads"):
+        assert getattr(cfg.text_config, key) == getattr(ref.text_config, key)
+    for key in ("hidden_size", "intermediate_size", "num_heads", "out_hidden_size", "window_size"):
+        assert getattr(cfg.vision_config, key) == getattr(ref.vision_config, key)
+    assert (cfg.text_config.num_hidden_layers, cfg.vision_config.depth) == (2, 2)
+    assert cfg.vision_config.fullatt_block_indexes == [1] and cfg.text_config.vocab_size == len(tok)
+    with init_empty_weights():
+        n = sum(p.numel() for p in model_class(cut.kind)(cfg).parameters())
+    assert 5.0e8 < n < 6.0e8  # ~2.2 GB in fp32: fits a 24 GiB box with its ONNX copies
 
 def test_materialize_builds_on_the_requested_device_and_dtype():
     import torch

@@ -50,24 +50,6 @@ def count_flops(engine, images, prompts, mode: str, tau: float, max_new_tokens: 
     return float(fc.get_total_flops())
 
 
-def reduced_preset(name: str, text_layers: int, vision_layers: int, full_vision: list[int]):
-    """A shape-only preset cut to a few layers at full width, with a small vocabulary (lm_head rescaled)."""
-    import copy
-
-    from edgevr import presets
-
-    p = copy.deepcopy(presets.PRESETS[name])
-    p.name, p.shape_only = f"{name}-L{text_layers}V{vision_layers}", False
-    p.text["num_hidden_layers"] = text_layers
-    if "layer_types" in p.text:
-        p.text["layer_types"] = p.text["layer_types"][:text_layers]
-    key = "depth" if "depth" in p.vision else "num_hidden_layers"
-    p.vision[key] = vision_layers
-    if "fullatt_block_indexes" in p.vision:
-        p.vision["fullatt_block_indexes"] = full_vision
-    return p
-
-
 def vision_kinds(name: str) -> tuple[int, int]:
     """(window-attention blocks, full-attention blocks) of a preset's vision tower."""
     from edgevr import presets
