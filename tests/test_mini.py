@@ -334,3 +334,27 @@ def test_the_layout_continuation_trains_in_the_pass2_layout_and_saves_a_loadable
     assert summary["mcq_rows"] > 0 and summary["text_rows"] > 0 and not summary["people"]
     bb = load_backbone(str(out / "model"))  # a checkpoint directory the engines load
     assert bb.llm_width == load_backbone("tiny-qwen2.5-vl").llm_width
+
+
+def test_reasoner_sweep_trains_and_selects_on_the_people_split(tmp_path):
+    """training/mini/reasoner_sweep.py --people: stage 1's rows, validation and selection all come from the people
+    split (the question names one of 2-3 people), the sweep picks an lr and the full run trains it."""
+    spec = importlib.util.spec_from_file_location("reasoner_sweep", ROOT / "training" / "mini" / "reasoner_sweep.py")
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    out = tmp_path / "rs"
+    assert mod.main(["--out", str(out), "--model", "tiny-qwen2.5-vl", "--budget", "tiny", "--people", "--order",
+                     "prompt_first", "--n-lrs", "2", "--short-steps", "2", "--steps", "2", "--select", "4",
+                     "--threads", "1"]) == 0
+    res = json.loads((out / "result.json").read_text())
+    assert len(res["sweep"]["runs"]) == 2 and res["best_lr"] in [r["lr"] for r in res["sweep"]["runs"]]
+    assert res["full"]["final"]["step"] == 2 and (out / "best" / "reasoner" / "reasoner.safetensors").is_file()
+    people = {json.loads(x)["image"] for x in (out / "data" / "mcq_train.jsonl").read_text().splitlines()
+              if "asked" in json.loads(x)}
+    rows = [json.loads(x) for x in (out / "data" / "mcqtext_train_people.jsonl").read_text().splitlines()]
+    assert len(rows) == 3 and {r["image"] for r in rows} == people  # the people rows, taught as text answers
+    assert len((out / "data" / "mcqtext_val_people.jsonl").read_text().splitlines()) == 1
+    select = [json.loads(x) for x in (out / "data" / "mcq_select_people.jsonl").read_text().splitlines()]
+    assert len(select) == 4 and all(len(r["people"]) in (2, 3) for r in select)
+    with pytest.raises(SystemExit, match="people scenes"):
+        mod.main(["--out", str(tmp_path / "x"), "--model", "tiny-qwen2.5-vl", "--budget", "full", "--people"])

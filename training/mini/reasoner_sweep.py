@@ -4,6 +4,8 @@ the test seed, never training scenes), then the best learning rate trained for t
 the package's trainer (edgevr.train: its checkpoints, guards, metrics and sweep).
 
     python training/mini/reasoner_sweep.py --out runs/reasoner-sweep [--order image_first] [--threads 2]
+    python training/mini/reasoner_sweep.py --out runs/rs-people --model runs/v2/mini-social --budget v2 --people \
+        --order prompt_first            # the people split, where the question can steer a prompt-first hint
 
 Writes OUT/sweep (edgevr sweep's runs, sweep.json/md, loss curves), OUT/best (the full run: reasoner/, summary)
 and OUT/result.json (settings, per-lr scores, the chosen lr, walls, machine).
@@ -42,6 +44,38 @@ def selection_split(out: Path, n: int, size) -> Path:
     return path
 
 
+def people_selection_split(out: Path, n: int, size) -> Path:
+    """n people-split scenes at SELECT_SEED: the question names one of 2-3 people (where language can steer)."""
+    from edgevr.synth import make_people_sample
+
+    path = out / "mcq_select_people.jsonl"
+    if path.is_file() and len(path.read_text().splitlines()) == n:
+        return path
+    (out / "images").mkdir(parents=True, exist_ok=True)
+    rows = []
+    for i in range(n):
+        s = make_people_sample(i, SELECT_SEED, size)
+        rel = f"images/{s.id}.png"
+        s.image.save(out / rel, format="PNG")
+        rows.append(json.dumps(s.row(rel)))
+    path.write_text("".join(r + "\n" for r in rows))
+    return path
+
+
+def people_stage1_files(data: Path, b) -> tuple[Path, Path]:
+    """The people-split MCQ rows of the recipe's data (written after the default and hard scenes' rows)."""
+    files = []
+    for name, n in (("train", b.people), ("val", b.people * b.val_scenes // max(b.scenes, 1))):
+        mcq, text = ((data / f"{k}_{name}.jsonl").read_text().splitlines() for k in ("mcq", "mcqtext"))
+        rows = [t for m, t in zip(mcq, text, strict=True) if "asked" in json.loads(m)]  # one text row per MCQ row
+        if len(rows) != n:
+            raise SystemExit(f"reasoner_sweep: {data} has {len(rows)} people rows in mcqtext_{name}.jsonl, not {n}")
+        f = data / f"mcqtext_{name}_people.jsonl"
+        f.write_text("".join(r + "\n" for r in rows))
+        files.append(f)
+    return files[0], files[1]
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--out", required=True)
@@ -57,6 +91,10 @@ def main(argv=None) -> int:
     ap.add_argument("--select", type=int, default=1000, help="selection rows (MCQ accuracy of each run)")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--threads", type=int, default=2)
+    ap.add_argument("--budget", default="full", choices=sorted(recipe.BUDGETS),
+                    help="the recipe budget whose training data the reasoner sees (v2 adds the people split)")
+    ap.add_argument("--people", action="store_true", help="train, validate and select on the people split only "
+                    "(the question names one of 2-3 people; needs a budget with people scenes)")
     args = ap.parse_args(argv)
     import torch
 
@@ -67,11 +105,13 @@ def main(argv=None) -> int:
 
     torch.set_num_threads(args.threads)
     out, t0 = Path(args.out), time.time()
-    b = recipe.BUDGETS["full"]
+    b = recipe.BUDGETS[args.budget]
+    if args.people and not b.people:
+        raise SystemExit(f"reasoner_sweep: --people needs a budget with people scenes (v2), not {args.budget!r}")
     data = out / "data"
     recipe.make_data(data, b, 0)  # the recipe's own training and validation scenes (seed 0: the shipped model's)
-    rows, val = recipe.stage1_files(data, b)
-    select = selection_split(data, args.select, b.size)
+    rows, val = people_stage1_files(data, b) if args.people else recipe.stage1_files(data, b)
+    select = (people_selection_split if args.people else selection_split)(data, args.select, b.size)
     recipe.log(f"data ready in {time.time() - t0:.0f} s: {rows.name}, {val.name}, {select.name} ({args.select} rows)")
     base = TrainConfig(model=args.model, data=str(rows), val_data=str(val), mcq_data=str(select),
                        mcq_eval=args.select, mcq_tokens=recipe.MCQ_TOKENS, out=str(out / "sweep"), stage=1,
