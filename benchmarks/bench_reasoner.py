@@ -43,13 +43,16 @@ def main(argv=None) -> int:
     ap.add_argument("--control-n", type=int, default=2000, help="items of the duplicate and shipped controls (the "
                     "first N of the split; plain and the reasoner under test take all --n)")
     ap.add_argument("--report-only", action="store_true", help="no new answers: report what the records hold")
+    ap.add_argument("--order", default="image_first", choices=("image_first", "prompt_first"),
+                    help="every configuration's order (the trained reasoner must have been trained in it)")
     args = ap.parse_args(argv)
     from edgevr.benchlib.env import machine_info
     from edgevr.eval import EvalConfig, run_eval
 
     t0 = time.time()
     out, test, _ = open_split(args)
-    base = EvalConfig(task="intentions", model=args.model, data=str(test), max_new_tokens=args.max_new_tokens)
+    base = EvalConfig(task="intentions", model=args.model, data=str(test), max_new_tokens=args.max_new_tokens,
+                      order=args.order)
     cfgs = {"plain": replace(base, mode="baseline", reasoner=None),
             "duplicate": replace(base, mode="loop", ablation="duplicate_image", limit=args.control_n),
             "shipped": replace(base, mode="loop", reasoner="auto", limit=args.control_n),
@@ -87,7 +90,7 @@ def main(argv=None) -> int:
     report = dict(model=args.model, reasoner=args.reasoner, split=dict(synth_seed=args.seed, n=args.n, size=args.size,
                                                                        hard=args.hard, people=args.people,
                                                                        file=str(test)),
-                  pass2_layout="user_turn", max_new_tokens=args.max_new_tokens, rows=rows, paired=diffs,
+                  order=args.order, pass2_layout="user_turn", max_new_tokens=args.max_new_tokens, rows=rows, paired=diffs,
                   machine=machine_info("cpu"), command="python " + " ".join(sys.argv), wall_s=round(time.time() - t0, 1))
     md = ["| config | n | accuracy | 95% CI | phrase accuracy | wrong letter given the right phrase |",
           "|---|---|---|---|---|---|"]
@@ -113,8 +116,8 @@ def layout_gate(rows: list[dict], diffs: dict) -> dict | None:
     if "plain" not in by or "duplicate" not in by:
         return None
     acc = diffs["duplicate_minus_plain"]["accuracy"]["diff"]
-    letter = by["duplicate"]["letter_error_given_phrase"] - by["plain"]["letter_error_given_phrase"]
-    ok = acc >= -0.01 and letter <= 0.01
+    letter = round(by["duplicate"]["letter_error_given_phrase"] - by["plain"]["letter_error_given_phrase"], 6)
+    ok = round(acc, 6) >= -0.01 and letter <= 0.01  # the bounds included (rates are 4-decimal fractions)
     return {"pass": ok, "duplicate_minus_plain": acc, "letter_error_minus_plain": round(letter, 4),
             "n": diffs["duplicate_minus_plain"]["n"],
             "why": f"duplicate - plain {acc:+.3f}, letter error {letter:+.3f} on "

@@ -358,3 +358,45 @@ def test_reasoner_sweep_trains_and_selects_on_the_people_split(tmp_path):
     assert len(select) == 4 and all(len(r["people"]) in (2, 3) for r in select)
     with pytest.raises(SystemExit, match="people scenes"):
         mod.main(["--out", str(tmp_path / "x"), "--model", "tiny-qwen2.5-vl", "--budget", "full", "--people"])
+
+
+def _bench(name: str):
+    spec = importlib.util.spec_from_file_location(name, ROOT / "benchmarks" / f"{name}.py")
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
+
+
+def test_bench_reasoner_pairs_its_configurations_on_one_split_in_one_order(tmp_path):
+    """benchmarks/bench_reasoner.py: plain, the duplicated image and a reasoner on the same items of one split
+    (here the people split at the selection seed, prompt-first), paired over the items both ran; --gate says
+    whether the duplicate is within 1 point of plain (exit 1 when not)."""
+    mod = _bench("bench_reasoner")
+    js = tmp_path / "r.json"
+    rc = mod.main(["--model", "tiny-qwen2.5-vl", "--reasoner", "random:0", "--configs", "plain,duplicate,trained",
+                   "--people", "--order", "prompt_first", "--seed", "300", "--n", "3", "--control-n", "2",
+                   "--max-new-tokens", "4", "--gate", "--json", str(js), "--out", str(tmp_path / "o")])
+    rep = json.loads(js.read_text())
+    assert rep["order"] == "prompt_first" and rep["split"]["people"] and rep["split"]["synth_seed"] == 300
+    assert {r["config"]: r["n"] for r in rep["rows"]} == {"plain": 3, "duplicate": 2, "trained": 3}
+    assert rep["paired"]["trained_minus_plain"]["n"] == 3 and rep["paired"]["duplicate_minus_plain"]["n"] == 2
+    assert rc == (0 if rep["gate"]["pass"] else 1)
+    again = mod.main(["--model", "tiny-qwen2.5-vl", "--reasoner", "random:0", "--configs", "plain,duplicate,trained",
+                      "--people", "--order", "prompt_first", "--seed", "300", "--n", "3", "--control-n", "2",
+                      "--max-new-tokens", "4", "--report-only", "--json", str(tmp_path / "again.json"),
+                      "--out", str(tmp_path / "o")])
+    assert again == 0 and json.loads((tmp_path / "again.json").read_text())["rows"] == rep["rows"]  # from the records
+
+
+def test_the_layout_gate_wants_the_duplicate_within_a_point_and_no_extra_letter_errors():
+    gate = _bench("bench_reasoner").layout_gate
+
+    def verdict(acc_diff, plain_letter, dup_letter):
+        rows = [dict(config="plain", letter_error_given_phrase=plain_letter),
+                dict(config="duplicate", letter_error_given_phrase=dup_letter)]
+        return gate(rows, {"duplicate_minus_plain": {"n": 1000, "accuracy": {"diff": acc_diff}}})["pass"]
+
+    assert verdict(-0.004, 0.003, 0.002) and verdict(-0.010, 0.040, 0.050)
+    assert not verdict(-0.023, 0.047, 0.050)  # the shipped backbone's accuracy gap
+    assert not verdict(+0.002, 0.010, 0.025)  # right phrases, wrong letters
+    assert gate([dict(config="plain", letter_error_given_phrase=0.0)], {}) is None  # nothing to gate
