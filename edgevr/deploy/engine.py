@@ -12,6 +12,7 @@ import onnxruntime as ort
 from edgevr import index
 from edgevr.deploy.artifact import artifact_layout, load_manifest
 from edgevr.deploy.preprocess import Pixels, build_processor
+from edgevr.deploy.step import KvBuffers, as_dict, open_step
 from edgevr.deploy.text import Text
 from edgevr.driver import Driver
 from edgevr.errors import EdgevrError
@@ -94,6 +95,7 @@ class OnnxBackend:
         self.providers = providers_for(device)
         self.vision = Graph(self.root / files["vision"], self.providers, threads)
         self.decoder = Graph(self.root / files["decoder"], self.providers, threads)
+        self.step_graph = open_step(self.root, m, self.providers, threads)  # None: every step on decoder.onnx
         self.embed_table = np.load(self.root / files["embed"], mmap_mode="r")
         self.reasoner = None
         if "reasoner" in files:  # absent for the duplicate_image ablation
@@ -169,9 +171,12 @@ class OnnxBackend:
                 for i in range(self.n_layers) for kv in ("key", "value")}
 
     def fork(self, cache: dict) -> dict:
+        if isinstance(cache, KvBuffers):  # the step graph writes these in place
+            return cache.fork()
         return dict(cache)  # the arrays are never written in place: each run returns new ones
 
     def crop(self, cache: dict, n: int) -> dict:
+        cache = as_dict(cache)
         def head(v):
             if isinstance(v, np.ndarray):
                 return v[:, :, :n]
@@ -182,6 +187,7 @@ class OnnxBackend:
     def prefill(self, seq, start, stop, image_embeds, cache):
         if cache is None:
             cache = self.new_cache()
+        cache = as_dict(cache)
         x = self.embed(seq.ids[0, start:stop], image_embeds)
         logits, hidden, cache = self._run(x, seq.positions[..., start:stop], cache, self._masks(seq, start, stop))
         return hidden, logits, cache
@@ -196,6 +202,9 @@ class OnnxBackend:
         return np.where(allowed, logits, -np.inf).astype(np.float32)
 
     def step(self, seq, tokens, cache):
+        if self.step_graph is not None and seq.mask.all():  # the step graph attends to every key (and the window)
+            return self.step_graph.step(self.embed(np.asarray(tokens), None), seq.positions[..., -1:], cache)
+        cache = as_dict(cache)
         masks = self.attn.decode_masks(seq.mask)
         logits, _, cache = self._run(self.embed(np.asarray(tokens), None), seq.positions[..., -1:], cache, masks)
         return logits, cache
@@ -208,6 +217,8 @@ class OnnxBackend:
             return total_bytes(x.feeds, self.nbytes)
         if isinstance(x, ort.OrtValue):
             return int(np.prod(x.shape())) * _ORT_ITEMSIZE[x.data_type()]
+        if isinstance(x, KvBuffers):
+            return x.nbytes()
         raise TypeError(f"OnnxBackend.nbytes: not one of this backend's values: {type(x).__name__}")
 
     # --- graphs -------------------------------------------------------------------------------------------------

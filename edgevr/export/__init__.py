@@ -5,6 +5,8 @@ vision.onnx   pixels (+ host-computed index tensors for Qwen's dynamic resolutio
               (Qwen's window blocks batched over host-computed padded windows), so one graph takes any grid.
 decoder.onnx  inputs_embeds, position ids ((3, 1, T) for M-RoPE), bool attention mask(s), past KV -> last-token
               logits, final hidden states, present KV (the fast loop's pass-1 cache reuse, on ORT).
+decoder_step.onnx  the decode step (T=1) on GroupQueryAttention writing the KV in place (edgevr.export.step),
+              where it reproduces decoder.onnx; manifest.decode_step says which (file null: the old path).
 embed_tokens.npy, reasoner.npz (the fused kernel's weights), tokenizer.json, chat_template.jinja,
 preprocessor_config.json and manifest.json (dims, sequence strings, quantisation, sha256 of every file and the
 validation report of the artifact against the torch loop).
@@ -48,6 +50,7 @@ def export_artifact(cfg: ExportConfig, bb=None, reasoner=None, progress: bool = 
     from edgevr.export.graphs import export_decoder, export_vision
     from edgevr.export.manifest import manifest, write_tables
     from edgevr.export.quantize import byte_report, quantize_graph, weight_bytes
+    from edgevr.export.step import export_step_graph
 
     if cfg.quant not in QUANTS:
         raise EdgevrError(f"unknown --quant {cfg.quant!r} for export; use one of {', '.join(QUANTS)}")
@@ -90,6 +93,7 @@ def export_artifact(cfg: ExportConfig, bb=None, reasoner=None, progress: bool = 
         bar.update(1)
         stage("decoder graph")
         export_decoder(bb, tmp / "decoder.onnx", cfg)
+        step = export_step_graph(bb, tmp, cfg)
         bar.update(1)
         stage("tables")
         write_tables(bb, reasoner, tmp, cfg.quant)
@@ -97,13 +101,15 @@ def export_artifact(cfg: ExportConfig, bb=None, reasoner=None, progress: bool = 
         stage("quantise")
         fp32 = weight_bytes(tmp / "decoder.onnx")
         if cfg.quant != "none":
-            quantize_graph(tmp / "decoder.onnx", 8 if cfg.quant == "int8" else 4, cfg)
+            for graph in ["decoder.onnx"] + ([step["file"]] if step["file"] else []):
+                quantize_graph(tmp / graph, 8 if cfg.quant == "int8" else 4, cfg)
         if cfg.vision_quant == "int8":
             quantize_graph(tmp / "vision.onnx", 8, cfg)
         sizes = byte_report(tmp, fp32)
         bar.update(1)
         stage("validate")
         m = manifest(bb, reasoner, cfg, sizes)
+        m["decode_step"] = step
         (tmp / "manifest.json").write_text(json.dumps(m, indent=2) + "\n")
         rep = validate(bb, reasoner, tmp, cfg)
         gate = cfg.gate()

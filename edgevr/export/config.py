@@ -88,6 +88,7 @@ class ExportConfig:
     min_agreement: float | None = None
     max_image_rel: float | None = None
     fixture_tokens: int = 8
+    decode_step: bool = True  # decoder_step.onnx beside decoder.onnx (edgevr.export.step), where it is exact
     force: bool = False
 
     def __post_init__(self):
