@@ -180,8 +180,8 @@ def test_an_artifact_without_a_step_graph_keeps_the_old_path(tmp_path, monkeypat
     monkeypatch.setattr(step, "step_error", lambda bb, root: 1.0)
     out = tmp_path / "art"
     m = export_artifact(ExportConfig(model="tiny-qwen2.5-vl", out=str(out), fixture_tokens=4), progress=False)
-    assert m["decode_step"]["file"] is None and "differ" in m["decode_step"]["reason"]
-    assert not (out / "decoder_step.onnx").exists()
+    assert m["decode_step"]["file"] is None and "differs" in m["decode_step"]["reason"]
+    assert not list(out.glob("decoder_step.onnx*"))
     eng = DeployEngine(out, threads=1, keep_logits=True)
     assert eng.backend.step_graph is None
     assert m["validation"]["passed"]

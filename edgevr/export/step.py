@@ -179,21 +179,27 @@ def export_step_graph(bb, root: Path, cfg) -> dict:
     decode_step section either way (file null and the reason where the runtime keeps the old path)."""
     why = step_inexact(bb) if cfg.decode_step else "not asked for (ExportConfig.decode_step=False)"
     if why is None:
-        export_step(bb, root / STEP_FILE, root / "decoder.onnx")
-        err = step_error(bb, root)
-        if err > STEP_TOL:
-            (root / STEP_FILE).unlink()
-            why = f"the step graph's logits differ from decoder.onnx's by {err:.2e} (> {STEP_TOL})"
+        try:
+            export_step(bb, root / STEP_FILE, root / "decoder.onnx")
+            err = step_error(bb, root)
+        except Exception as e:  # an optional graph: the artifact keeps the old path
+            err, why = None, f"the step graph's export failed: {type(e).__name__}: {str(e)[:200]}"
+        if err is not None and err > STEP_TOL:
+            why = f"the step graph differs from decoder.onnx by {err:.2e} (> {STEP_TOL})"
     if why is not None:
+        for f in root.glob(STEP_FILE + "*"):
+            f.unlink()
+        shutil.rmtree(root / f".{Path(STEP_FILE).stem}.scratch", ignore_errors=True)
         return dict(file=None, reason=why)
-    return dict(file=STEP_FILE, attention="com.microsoft.GroupQueryAttention", kv="in_place", max_dlogits=err)
+    return dict(file=STEP_FILE, attention="com.microsoft.GroupQueryAttention", kv="in_place", max_error=err)
 
 
-STEP_TOL = 1e-4
+STEP_TOL = 1e-4  # max |d| / max(1, max |ref|) over the logits and the KV columns
 
 
 def step_error(bb, root: Path) -> float:
-    """max |dlogits| and |dK/V| of one step on a random cache, decoder_step.onnx vs decoder.onnx (fp32)."""
+    """One step on a random cache, decoder_step.onnx vs decoder.onnx (fp32): max |d| / max(1, max |ref|) over the
+    logits and the present KV."""
     import numpy as np
     import onnxruntime as ort
 
@@ -216,12 +222,12 @@ def step_error(bb, root: Path) -> float:
     if "sliding_mask" in {i.name for i in dec.get_inputs()}:
         feeds["sliding_mask"] = sliding
     ref = dict(zip([o.name for o in dec.get_outputs()], dec.run(None, feeds)))
+    del dec  # one session's weights in memory at a time
     bufs = {k: np.concatenate([v, np.zeros((1, nkv, 3, hd), np.float32)], 2) for k, v in kv.items()}
     step = sess(STEP_FILE)
     got = dict(zip([o.name for o in step.get_outputs()], step.run(None, {
         "inputs_embeds": x, "position_ids": pos, "seqlens_k": np.array([past], np.int32),
         "total_sequence_length": np.array(past + 1, np.int32), **bufs})))
-    err = float(np.abs(got["logits"] - ref["logits"]).max())
-    for k in kv_names(n, "present"):
-        err = max(err, float(np.abs(got[k][:, :, :past + 1] - ref[k]).max()))
-    return err
+    rel = lambda a, r: float(np.abs(a - r).max() / max(1.0, np.abs(r).max()))  # noqa: E731
+    return max([rel(got["logits"], ref["logits"])] + [rel(got[k][:, :, :past + 1], ref[k])
+                                                      for k in kv_names(n, "present")])
