@@ -22,11 +22,13 @@ class KvBuffers:
         self.io = None  # the session's binding to these buffers, made at the first step
 
     @classmethod
-    def of(cls, cache, capacity: int) -> KvBuffers:
+    def of(cls, cache, capacity: int | None = None) -> KvBuffers:
+        """cache itself if it is a KvBuffers, else its copy into buffers of `capacity` columns (n + HEADROOM)."""
         if isinstance(cache, KvBuffers):
             return cache
         n = next(iter(cache.values())).shape[2]
-        kv = cls({k: _alloc(v.shape[:2] + (max(capacity, n),) + v.shape[3:]) for k, v in cache.items()}, n)
+        capacity = max(capacity or n + HEADROOM, n)
+        kv = cls({k: _alloc(v.shape[:2] + (capacity,) + v.shape[3:]) for k, v in cache.items()}, n)
         for k, v in cache.items():
             kv.bufs[k][:, :, :n] = v
         return kv
@@ -70,7 +72,7 @@ class StepGraph:
         self.vocab = self.sess.get_outputs()[0].shape[-1]
 
     def step(self, x: np.ndarray, pos: np.ndarray, cache) -> tuple[np.ndarray, KvBuffers]:
-        kv = KvBuffers.of(cache, next(iter(cache.values())).shape[2] + HEADROOM if isinstance(cache, dict) else 0)
+        kv = KvBuffers.of(cache)
         kv.reserve(kv.n + 1)
         if kv.io is None:
             kv.io = self._bind(kv, x.shape, pos.shape)
