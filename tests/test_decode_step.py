@@ -186,3 +186,16 @@ def test_an_artifact_without_a_step_graph_keeps_the_old_path(tmp_path, monkeypat
     assert eng.backend.step_graph is None
     assert m["validation"]["passed"]
     assert eng.answer(random_image(0, (120, 90)), PROMPT, max_new_tokens=4).tokens
+
+
+def test_export_no_decode_step_writes_the_old_artifact(tmp_path):
+    """`edgevr export --no-decode-step`: no decoder_step.onnx (the decoder's weights once in RAM), said in the
+    manifest; the runtime decodes on decoder.onnx."""
+    from edgevr.cli import main
+
+    out = tmp_path / "art"
+    assert main(["export", "--model", "tiny-qwen2.5-vl", "--out", str(out), "--no-decode-step",
+                 "--fixture-tokens", "2"]) == 0
+    m = json.loads((out / "manifest.json").read_text())
+    assert m["decode_step"] == {"file": None, "reason": "not asked for (ExportConfig.decode_step=False)"}
+    assert not list(out.glob("decoder_step.onnx*")) and DeployEngine(out, threads=1).backend.step_graph is None

@@ -30,7 +30,8 @@ def add_parser(sub) -> None:
                    help="int8: 8-bit MatMulNBits (weight-only) or quantize_dynamic (default: dynamic, the fastest "
                         "measured on CPU)")
     p.add_argument("--int8-weight-type", default=None, choices=["s8", "u8"],
-                   help="dynamic int8 weights: u8 (default; no saturation on CPUs without VNNI) or s8")
+                   help="dynamic int8 weights (default: by this CPU's features, edgevr.hw.int8_weight_type: s8 "
+                        "with VNNI/AMX, u8 without, where s8 products saturate)")
     p.add_argument("--vision-quant", default="auto", choices=["auto", "none", "int8"],
                    help="vision tower weights (auto: int8 with --quant int8, else none)")
     p.add_argument("--accuracy-level", type=int, default=None, choices=[0, 1, 2, 3, 4],
@@ -43,6 +44,9 @@ def add_parser(sub) -> None:
     p.add_argument("--min-agreement", type=UNIT, default=None, help="gate: min greedy-token agreement")
     p.add_argument("--max-image-rel", type=POSITIVE, default=None, help="gate: max image-embedding relative error")
     p.add_argument("--fixture-tokens", type=Range(int, 1, 4096), default=8, help="tokens decoded per validation fixture")
+    p.add_argument("--no-decode-step", dest="decode_step", action="store_false",
+                   help="no decoder_step.onnx (the in-place decode step): decode on decoder.onnx, and hold the "
+                        "decoder's weights once in RAM instead of twice (each ORT session keeps its own copy)")
     p.add_argument("--json", action="store_true", help="print the validation report as JSON")
     p.set_defaults(func=cmd_export)
 
@@ -56,7 +60,7 @@ def cmd_export(args) -> int:
                        ablation=args.ablation, seed=args.seed,
                        max_dlogits=args.max_dlogits, max_rel_dlogits=args.max_rel_dlogits,
                        min_agreement=args.min_agreement, max_image_rel=args.max_image_rel,
-                       fixture_tokens=args.fixture_tokens, force=args.force)
+                       fixture_tokens=args.fixture_tokens, decode_step=args.decode_step, force=args.force)
     if cfg.quant == "int8" and cfg.int8_weight_reason:
         print(f"edgevr export: int8 {cfg.int8_weight_reason} (--int8-weight-type to choose)", file=sys.stderr)
     from edgevr.export import export_artifact
