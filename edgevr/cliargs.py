@@ -296,6 +296,13 @@ def add_model_args(p: argparse.ArgumentParser, only=None) -> None:
     add_fields(p, ModelArgs, only=only)
 
 
+def add_compile_decode(p: argparse.ArgumentParser) -> None:
+    """--compile-decode: EngineSpec.compile_decode (edgevr.compiled; torch only, off by default)."""
+    p.add_argument("--compile-decode", action="store_true",
+                   help="torch: run the decode step as one torch.compile'd graph (compiled once per machine, cached "
+                        "under ~/.cache/edgevr/inductor or $EDGEVR_INDUCTOR_CACHE; CUDA graphs on a GPU)")
+
+
 def add_max_pixels(p: argparse.ArgumentParser, default=None) -> None:
     """--max-pixels: the image gate's pixel cap (edgevr.datasets.MAX_PIXELS, 40 MP) for this process."""
     p.add_argument("--max-pixels", type=Range(int, 1, 1 << 40), default=default,

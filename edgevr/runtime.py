@@ -98,12 +98,17 @@ class _Text:
 
 
 class TorchBackend:
-    def __init__(self, bb, reasoner=None):
+    def __init__(self, bb, reasoner=None, compile_decode: bool = False):
         self.bb, self.reasoner = bb, reasoner
         self.text = _Text(bb)
         self.eos_ids, self.pad_id, self.image_token_id = bb.eos_ids, bb.pad_id, bb.image_token_id
         self.lora = bb.lora
         self.cuda = bb.device.type == "cuda"
+        self.compiled = None  # edgevr.compiled.CompiledStep: step through one compiled graph
+        if compile_decode:
+            from edgevr.compiled import CompiledStep
+
+            self.compiled = CompiledStep(bb, self.eager_step, KV_HEADROOM)
 
     @property
     def has_lora(self) -> bool:
@@ -161,6 +166,11 @@ class TorchBackend:
         return logits.masked_fill(~torch.from_numpy(allowed).to(logits.device), float("-inf"))
 
     def step(self, seq, tokens, cache):
+        if self.compiled is not None:
+            return self.compiled(seq, tokens, cache)
+        return self.eager_step(seq, tokens, cache)
+
+    def eager_step(self, seq, tokens, cache):
         bb = self.bb
         x = bb.embed(torch.tensor(tokens)[:, None], None)
         pos = torch.from_numpy(np.ascontiguousarray(seq.positions[..., -1:]))
@@ -190,10 +200,11 @@ class Engine(LoopEngine):
     modes = MODES
 
     def __init__(self, bb, reasoner=None, order: str = "image_first", ablation: str | None = None,
-                 keep_logits: bool = False, frame_cache: FrameCache | None = None, pass2_layout: str = "user_turn"):
+                 keep_logits: bool = False, frame_cache: FrameCache | None = None, pass2_layout: str = "user_turn",
+                 compile_decode: bool = False):
         self.bb, self.reasoner, self.order, self.ablation = bb, reasoner, order, ablation
         self.keep_logits, self.pass2_layout = keep_logits, pass2_layout
-        self.backend = TorchBackend(bb, reasoner)
+        self.backend = TorchBackend(bb, reasoner, compile_decode)
         scope = Scope(instance_token(bb), None if reasoner is None else weights_digest(reasoner))
         self.driver = Driver(self.backend, order, ablation, frame_cache, pass2_layout, scope)
 
@@ -203,13 +214,17 @@ class Engine(LoopEngine):
                       reasoner=sum(p.numel() for p in self.reasoner.parameters()) if self.reasoner else 0)
         return dict(backend="torch", model=getattr(self, "model", None) or self.bb.name,
                     reasoner=getattr(self.reasoner, "source", None), order=self.order, ablation=self.ablation,
-                    pass2_layout=self.pass2_layout, params=params, notes=[])
+                    pass2_layout=self.pass2_layout, params=params, notes=self._notes())
+
+    def _notes(self) -> list:
+        c = self.backend.compiled
+        return [] if c is None or not c.failed else [f"--compile-decode is off: {c.failed}"]
 
     @classmethod
     def load(cls, model: str, reasoner: str | None = "auto", dtype: str = "fp32", order="image_first",
              ablation=None, quant: str = "none", seed: int = 0, device: str = "cpu",
              frame_cache: FrameCache | None = None, pass2_layout: str = "user_turn",
-             keep_logits: bool = False) -> "Engine":
+             keep_logits: bool = False, compile_decode: bool = False) -> "Engine":
         from edgevr.backbones import load_backbone
         from edgevr.reasoner import resolve_reasoner
 
@@ -217,7 +232,7 @@ class Engine(LoopEngine):
         spec = None if ablation == "duplicate_image" else reasoner
         r = resolve_reasoner(spec, bb, no_mlp=ablation == "no_mlp", order=order)
         eng = cls(bb, r.to(bb.device) if r is not None else None, order, ablation, keep_logits=keep_logits,
-                  frame_cache=frame_cache, pass2_layout=pass2_layout)
+                  frame_cache=frame_cache, pass2_layout=pass2_layout, compile_decode=compile_decode)
         eng.model = model
         return eng
 

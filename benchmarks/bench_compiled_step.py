@@ -1,0 +1,224 @@
+"""Decode ms/token of the torch backend's eager step vs the compiled step (EngineSpec(compile_decode=True),
+edgevr.compiled) at several KV lengths, against the bandwidth floor; and the compile's cold and warm cost.
+
+    python benchmarks/bench_compiled_step.py [--model small-qwen2.5-vl] [--kv-lengths 100,744,3000] [--reps 5]
+                                             [--threads 1] [--variants no_freezing,capacity] [--note TEXT]
+                                             [--tag cpu]
+
+Step: one token (batch 1) on a KVCache of L columns of random keys/values, cropped back to L after each step, so
+every step reads L columns; ms/step is the median of --reps rounds of 10 steps, eager and compiled interleaved.
+floor = (the LLM weights a step reads + the KV bytes of L columns) / the triad bandwidth at --threads, both as
+benchmarks/bench_bandwidth.py computes them. Driver: the fast loop with 16 teacher-forced decode steps, ms/token
+from the driver's "decode" stage, eager vs compiled. Compile: the first compiled step's latency in a fresh process
+on an empty inductor cache (cold) and again in a second fresh process on the cache the first one filled (warm),
+next to a fresh process's first eager step, with each process's peak RSS. --variants also times other
+CompileConfigs: no_freezing (the weights stay parameters, no prepacked copy), capacity (attend over the whole
+buffer under a mask), capacity_static (that, one graph per capacity). Writes compiled_step_<tag>.json into --out.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import statistics
+import subprocess
+import sys
+import tempfile
+import time
+import types
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+os.environ.setdefault("HF_HUB_OFFLINE", "1")
+
+from bench_bandwidth import PROMPT, _kv_bytes, _llm_weight_bytes_torch, stream  # noqa: E402
+
+
+def kv_geometry(bb) -> tuple[int, int, int]:
+    tc = bb.text_config
+    return (tc.num_hidden_layers, tc.num_key_value_heads,
+            getattr(tc, "head_dim", None) or tc.hidden_size // tc.num_attention_heads)
+
+
+def random_cache(be, L: int, seed: int = 0):
+    """A KVCache of L columns of random keys/values, and the Seq of a text token after them (batch 1)."""
+    import torch
+
+    from edgevr.driver import Seq
+
+    n_layers, heads, dim = kv_geometry(be.bb)
+    g, cache = torch.Generator().manual_seed(seed), be.new_cache()
+    for i in range(n_layers):
+        cache.update(*(torch.randn(1, heads, L, dim, generator=g) for _ in range(2)), i)
+    mask = np.ones((1, L + 1), dtype=np.int64)
+    pos = np.arange(L + 1, dtype=np.int64)[None]
+    pos = np.broadcast_to(pos, (3, 1, L + 1)).copy() if be.bb.mrope else pos
+    return cache, Seq(np.zeros((1, L + 1), dtype=np.int64), mask, pos, L)
+
+
+def time_step(step, be, cache, seq, L: int, n: int = 10) -> float:
+    t = time.perf_counter()
+    for _ in range(n):
+        step(seq, [1], cache)
+        be.crop(cache, L)
+    return (time.perf_counter() - t) / n * 1e3
+
+
+def step_sweep(eng, lengths, weight_bytes: int, gbs: float, reps: int, variants: dict) -> list[dict]:
+    import torch
+
+    be, rows = eng.backend, []
+    for L in lengths:
+        steps = {"eager": be.eager_step, **variants}
+        # a cache each: a tensor keeps the dynamic mark one variant puts on it, which another must not see
+        caches = {k: random_cache(be, L) for k in steps}
+        for k, fn in steps.items():  # compile (or load) and warm up at this capacity
+            time_step(fn, be, *caches[k], L, n=2)
+        times = {k: [] for k in steps}
+        graphs = torch._dynamo.utils.counters["stats"]["unique_graphs"]
+        for _ in range(reps):
+            for k, fn in steps.items():
+                times[k].append(time_step(fn, be, *caches[k], L))
+        cache = caches["eager"][0]
+        kv = _kv_bytes(*kv_geometry(be.bb), L)
+        floor = (weight_bytes + kv) / (gbs * 1e9) * 1e3
+        row = dict(kv_len=L, capacity=cache.layers[0]._k.shape[-2], kv_bytes=kv, floor_ms=floor,
+                   graphs_while_timing=torch._dynamo.utils.counters["stats"]["unique_graphs"] - graphs)
+        for k, ts in times.items():
+            ms = statistics.median(ts)
+            row[k] = dict(ms_per_step=ms, ms_runs=ts, x_floor=ms / floor)
+        row["speedup"] = row["eager"]["ms_per_step"] / row["compiled"]["ms_per_step"]
+        rows.append(row)
+        print(f"KV {L}: eager {row['eager']['ms_per_step']:.2f} ms ({row['eager']['x_floor']:.2f}x floor), "
+              f"compiled {row['compiled']['ms_per_step']:.2f} ms ({row['compiled']['x_floor']:.2f}x), "
+              f"floor {floor:.2f} ms", file=sys.stderr)
+    return rows
+
+
+def driver_decode(eng_eager, eng_fast, reps: int, steps: int = 16) -> dict:
+    from edgevr.export import fixture_image
+
+    frame = fixture_image((640, 360), seed=11)
+    first = eng_eager.answer(frame, PROMPT, mode="loop", max_new_tokens=4)
+    forced = (first.tokens * (steps + 1))[: steps + 1]
+    out = {}
+    for name, e in (("eager", eng_eager), ("compiled", eng_fast)):
+        out[name] = dict(tokens=e.answer(frame, PROMPT, mode="loop", force_tokens=forced).tokens, ms_runs=[])
+    for _ in range(reps):
+        for name, e in (("eager", eng_eager), ("compiled", eng_fast)):
+            out[name]["ms_runs"].append(e.answer(frame, PROMPT, mode="loop", force_tokens=forced)
+                                        .timings_ms["decode"] / steps)
+    for v in out.values():
+        v["ms_per_token"] = statistics.median(v["ms_runs"])
+    out["same_tokens"] = out["eager"].pop("tokens") == out["compiled"].pop("tokens")
+    return out
+
+
+def own_code(cls, name: str):
+    """cls with a forward of its own code object: dynamo keeps graphs per code object and does not guard on the
+    CompileConfig, so a variant on the same backbone would otherwise run the first variant's graph."""
+    f = cls.forward
+    g = types.FunctionType(f.__code__.replace(co_name=f"forward_{name}"), f.__globals__, f"forward_{name}",
+                           f.__defaults__, f.__closure__)
+    return type(f"{cls.__name__}_{name}", (cls,), {"forward": g})
+
+
+def first_step(model: str, threads: int, compiled: bool, L: int = 744) -> dict:
+    """In this (fresh) process: load, then one step on an L-column cache; seconds of each."""
+    import torch
+
+    torch.set_num_threads(threads)
+    from edgevr.engine import EngineSpec, open_engine
+
+    t = time.perf_counter()
+    eng = open_engine(EngineSpec(model=model, reasoner=None, compile_decode=compiled))
+    load = time.perf_counter() - t
+    cache, seq = random_cache(eng.backend, L)
+    t = time.perf_counter()
+    eng.backend.step(seq, [1], cache)
+    first = time.perf_counter() - t
+    import resource
+
+    rss = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+    return dict(load_s=load, first_step_s=first, kv_len=L, peak_rss_mib=rss,
+                compiled_ok=None if not compiled else eng.backend.compiled.failed is None)
+
+
+def fresh_process(args, compiled: bool, cache_dir: str) -> dict:
+    env = dict(os.environ, EDGEVR_INDUCTOR_CACHE=cache_dir, OMP_NUM_THREADS=str(args.threads or 1))
+    env.pop("TORCHINDUCTOR_CACHE_DIR", None)
+    cmd = [sys.executable, __file__, "--first-step", "--model", args.model, "--threads", str(args.threads or 1)]
+    t = time.perf_counter()
+    out = subprocess.run(cmd + (["--compiled"] if compiled else []), env=env, capture_output=True, text=True,
+                         check=True)
+    row = json.loads(out.stdout.strip().splitlines()[-1])
+    row["process_s"] = time.perf_counter() - t
+    return row
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    p.add_argument("--model", default="small-qwen2.5-vl")
+    p.add_argument("--kv-lengths", default="100,744,3000")
+    p.add_argument("--reps", type=int, default=5)
+    p.add_argument("--threads", type=int, default=0)
+    p.add_argument("--mib", type=int, default=256, help="triad array size")
+    p.add_argument("--variants", default="no_freezing,capacity", help="other CompileConfigs to time (see above)")
+    p.add_argument("--note", default="", help="a line about the machine kept in the JSON")
+    p.add_argument("--tag", default="cpu")
+    p.add_argument("--out", default=str(Path(__file__).resolve().parent / "results"))
+    p.add_argument("--first-step", action="store_true", help=argparse.SUPPRESS)  # the fresh-process probe
+    p.add_argument("--compiled", action="store_true", help=argparse.SUPPRESS)
+    args = p.parse_args(argv)
+    import torch
+
+    if args.first_step:
+        print(json.dumps(first_step(args.model, args.threads or 1, args.compiled)))
+        return 0
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    threads = torch.get_num_threads()
+    from edgevr.benchlib.env import cpu_features, machine_info
+    from edgevr.compiled import CompileConfig, CompiledStep
+    from edgevr.engine import EngineSpec, open_engine
+    from edgevr.runtime import KV_HEADROOM
+
+    with tempfile.TemporaryDirectory() as tmp:  # cold, then warm, each a fresh process on its own cache
+        compile_rows = dict(eager=fresh_process(args, False, tmp), cold=fresh_process(args, True, tmp),
+                            warm=fresh_process(args, True, tmp))
+    for k, r in compile_rows.items():
+        print(f"first step, {k}: {r['first_step_s']:.2f} s (process {r['process_s']:.1f} s)", file=sys.stderr)
+    bw = stream(args.mib, reps=3, threads=threads)
+    gbs = bw[f"triad_{threads}t_gbs"]
+    eager = open_engine(EngineSpec(model=args.model, reasoner="random:0"))
+    fast = open_engine(EngineSpec(model=args.model, compile_decode=True), bb=eager.bb, reasoner=eager.reasoner)
+    configs = dict(no_freezing=CompileConfig(freezing=False), capacity=CompileConfig(shape="capacity"),
+                   capacity_static=CompileConfig(shape="capacity", dynamic=False))
+    variants = {"compiled": fast.backend.compiled}
+    for name in filter(None, args.variants.split(",")):
+        variants[name] = own_code(CompiledStep, name)(eager.bb, eager.backend.eager_step, KV_HEADROOM, configs[name])
+    wb = _llm_weight_bytes_torch(eager.bb)
+    lengths = [int(x) for x in args.kv_lengths.split(",")]
+    sweep = step_sweep(fast, lengths, wb, gbs, args.reps, variants)
+    drive = driver_decode(eager, fast, args.reps)
+    print(f"driver decode: eager {drive['eager']['ms_per_token']:.2f}, compiled {drive['compiled']['ms_per_token']:.2f}"
+          f" ms/token, same tokens {drive['same_tokens']}", file=sys.stderr)
+    res = dict(model=args.model, threads=threads, note=args.note, machine=machine_info("cpu"),
+               cpu_features=cpu_features(), bandwidth=bw, floor_gbs=gbs, weight_bytes=wb, first_step=compile_rows,
+               kv_sweep=sweep, driver_decode=drive,
+               configs={k: str(v.cfg) for k, v in variants.items()},
+               compiled_failed={k: v.failed for k, v in variants.items()},
+               graphs=torch._dynamo.utils.counters["stats"]["unique_graphs"])
+    out = Path(args.out) / f"compiled_step_{args.tag}.json"
+    out.parent.mkdir(parents=True, exist_ok=True)
+    out.write_text(json.dumps(res, indent=1))
+    print(out, file=sys.stderr)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
