@@ -11,9 +11,10 @@ floor = (the LLM weights a step reads + the KV bytes of L columns) / the triad b
 benchmarks/bench_bandwidth.py computes them. Driver: the fast loop with 16 teacher-forced decode steps, ms/token
 from the driver's "decode" stage, eager vs compiled. Compile: the first compiled step's latency in a fresh process
 on an empty inductor cache (cold) and again in a second fresh process on the cache the first one filled (warm),
-next to a fresh process's first eager step, with each process's peak RSS. --variants also times other
-CompileConfigs: no_freezing (the weights stay parameters, no prepacked copy), capacity (attend over the whole
-buffer under a mask), capacity_static (that, one graph per capacity). Writes compiled_step_<tag>.json into --out.
+with and without freezing, next to a fresh process's first eager step, with each process's peak RSS. --variants
+also times other CompileConfigs: no_freezing (the weights stay parameters, no prepacked copy), capacity (attend
+over the whole buffer under a mask), capacity_static (that, one graph per capacity). Writes
+compiled_step_<tag>.json into --out.
 """
 
 from __future__ import annotations
@@ -127,15 +128,20 @@ def own_code(cls, name: str):
     return type(f"{cls.__name__}_{name}", (cls,), {"forward": g})
 
 
-def first_step(model: str, threads: int, compiled: bool, L: int = 744) -> dict:
+def first_step(model: str, threads: int, compiled: bool, freezing: bool = True, L: int = 744) -> dict:
     """In this (fresh) process: load, then one step on an L-column cache; seconds of each."""
     import torch
 
     torch.set_num_threads(threads)
+    from edgevr.compiled import CompileConfig, CompiledStep
     from edgevr.engine import EngineSpec, open_engine
+    from edgevr.runtime import KV_HEADROOM
 
     t = time.perf_counter()
     eng = open_engine(EngineSpec(model=model, reasoner=None, compile_decode=compiled))
+    if compiled and not freezing:
+        be = eng.backend
+        be.compiled = CompiledStep(be.bb, be.eager_step, KV_HEADROOM, CompileConfig(freezing=False))
     load = time.perf_counter() - t
     cache, seq = random_cache(eng.backend, L)
     t = time.perf_counter()
@@ -148,12 +154,13 @@ def first_step(model: str, threads: int, compiled: bool, L: int = 744) -> dict:
                 compiled_ok=None if not compiled else eng.backend.compiled.failed is None)
 
 
-def fresh_process(args, compiled: bool, cache_dir: str) -> dict:
+def fresh_process(args, compiled: bool, cache_dir: str, freezing: bool = True) -> dict:
     env = dict(os.environ, EDGEVR_INDUCTOR_CACHE=cache_dir, OMP_NUM_THREADS=str(args.threads or 1))
     env.pop("TORCHINDUCTOR_CACHE_DIR", None)
     cmd = [sys.executable, __file__, "--first-step", "--model", args.model, "--threads", str(args.threads or 1)]
     t = time.perf_counter()
-    out = subprocess.run(cmd + (["--compiled"] if compiled else []), env=env, capture_output=True, text=True,
+    cmd += (["--compiled"] if compiled else []) + ([] if freezing else ["--no-freezing"])
+    out = subprocess.run(cmd, env=env, capture_output=True, text=True,
                          check=True)
     row = json.loads(out.stdout.strip().splitlines()[-1])
     row["process_s"] = time.perf_counter() - t
@@ -173,11 +180,12 @@ def main(argv=None) -> int:
     p.add_argument("--out", default=str(Path(__file__).resolve().parent / "results"))
     p.add_argument("--first-step", action="store_true", help=argparse.SUPPRESS)  # the fresh-process probe
     p.add_argument("--compiled", action="store_true", help=argparse.SUPPRESS)
+    p.add_argument("--no-freezing", action="store_true", help=argparse.SUPPRESS)
     args = p.parse_args(argv)
     import torch
 
     if args.first_step:
-        print(json.dumps(first_step(args.model, args.threads or 1, args.compiled)))
+        print(json.dumps(first_step(args.model, args.threads or 1, args.compiled, not args.no_freezing)))
         return 0
     if args.threads:
         torch.set_num_threads(args.threads)
@@ -187,9 +195,12 @@ def main(argv=None) -> int:
     from edgevr.engine import EngineSpec, open_engine
     from edgevr.runtime import KV_HEADROOM
 
-    with tempfile.TemporaryDirectory() as tmp:  # cold, then warm, each a fresh process on its own cache
-        compile_rows = dict(eager=fresh_process(args, False, tmp), cold=fresh_process(args, True, tmp),
-                            warm=fresh_process(args, True, tmp))
+    compile_rows = {}
+    for freezing, tail in ((True, ""), (False, "_no_freezing")):  # cold, then warm: fresh processes, a new cache
+        with tempfile.TemporaryDirectory() as tmp:
+            compile_rows["cold" + tail] = fresh_process(args, True, tmp, freezing)
+            compile_rows["warm" + tail] = fresh_process(args, True, tmp, freezing)
+    compile_rows["eager"] = fresh_process(args, False, tempfile.gettempdir())
     for k, r in compile_rows.items():
         print(f"first step, {k}: {r['first_step_s']:.2f} s (process {r['process_s']:.1f} s)", file=sys.stderr)
     bw = stream(args.mib, reps=3, threads=threads)
