@@ -14,7 +14,7 @@ of the gain; it holds a second copy of the LLM's weights, and weights changed in
 seen). Dynamo guards on each parameter's identity, so another backbone gets its own graph.
 
 The compile is paid once per machine: inductor's FX-graph and AOT-autograd caches live under cache_dir()
-(~/.cache/edgevr/inductor, or $EDGEVR_INDUCTOR_CACHE; it replaces TORCHINDUCTOR_CACHE_DIR in this process), so a
+(~/.cache/edgevr/inductor, or $EDGEVR_INDUCTOR_CACHE, or a TORCHINDUCTOR_CACHE_DIR set before edgevr starts), so a
 second process compiles warm.
 
 The first compiled step of each CompiledStep is checked against the eager step on the same cache; a mismatch (or
@@ -39,11 +39,13 @@ import torch._inductor.config as inductor_config
 from edgevr import index
 
 CACHE_ENV = "EDGEVR_INDUCTOR_CACHE"
+_USER_INDUCTOR_DIR = os.environ.get("TORCHINDUCTOR_CACHE_DIR")  # read before inductor writes its /tmp default there
 log = logging.getLogger("edgevr")
 
 
 def cache_dir() -> Path:
-    return Path(os.environ.get(CACHE_ENV) or Path.home() / ".cache" / "edgevr" / "inductor")
+    """$EDGEVR_INDUCTOR_CACHE, else a TORCHINDUCTOR_CACHE_DIR the user set, else ~/.cache/edgevr/inductor."""
+    return Path(os.environ.get(CACHE_ENV) or _USER_INDUCTOR_DIR or Path.home() / ".cache" / "edgevr" / "inductor")
 
 
 def use_disk_cache() -> Path:

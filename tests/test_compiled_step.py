@@ -96,7 +96,10 @@ def test_onnx_refuses_compile_decode():
 
 def test_the_inductor_cache_is_per_user_and_overridable(monkeypatch, tmp_path):
     monkeypatch.delenv(compiled.CACHE_ENV, raising=False)
+    monkeypatch.setattr(compiled, "_USER_INDUCTOR_DIR", None)
     assert compiled.cache_dir().parts[-3:] == (".cache", "edgevr", "inductor")
+    monkeypatch.setattr(compiled, "_USER_INDUCTOR_DIR", str(tmp_path / "theirs"))  # a TORCHINDUCTOR_CACHE_DIR of the user's
+    assert compiled.cache_dir() == tmp_path / "theirs"
     monkeypatch.setenv(compiled.CACHE_ENV, str(tmp_path))
     assert compiled.cache_dir() == tmp_path
 
