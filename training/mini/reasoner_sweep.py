@@ -91,7 +91,7 @@ def main(argv=None) -> int:
     ap.add_argument("--select", type=int, default=1000, help="selection rows (MCQ accuracy of each run)")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--threads", type=int, default=2)
-    ap.add_argument("--budget", default="full", choices=sorted(recipe.BUDGETS),
+    ap.add_argument("--budget", default="v2", choices=sorted(recipe.BUDGETS),
                     help="the recipe budget whose training data the reasoner sees (v2 adds the people split)")
     ap.add_argument("--people", action="store_true", help="train, validate and select on the people split only "
                     "(the question names one of 2-3 people; needs a budget with people scenes)")

@@ -1,7 +1,7 @@
 """The recipe of the shipped `mini-social` model: a Qwen2.5-VL-architecture model trained from random
 initialisation on the synthetic social scenes (edgevr.synth), then its visual reasoner.
 
-    python training/mini/train.py --out runs/mini --seed 0              # the shipped model (~60 min: 2 threads, idle 2-core box)
+    python training/mini/train.py --out runs/mini --seed 0              # the shipped model (51 min: 1 thread, AVX-512 2-core box)
     python training/mini/train.py --out runs/mini --seed 0 --resume     # continues an interrupted run
     python training/mini/train.py --out runs/mini --seed 0 --install    # ... and copies it to edgevr/models/
     python training/mini/train.py --out /tmp/m --budget tiny            # a few steps of a tinier model (the test)
@@ -122,8 +122,9 @@ BUDGETS = {
                    steps1=500, batch1=8, lr1=3e-4, stage1_rows=4000, save_every=100, val_rows=300, image_only0=500,
                    stepsL=900, stepsL2=300, stepsL3=150, pass2_share=0.5, steps1_ablations=200,
                    stepsV=1000, batchV=32, lrV=1e-3, stepsV2=400),
-    # issue 27's backbone, not yet run: the people split beside the old scenes (stage V per person, stage 0's rows)
-    # and 40% of the main phase's and L2's image rows in the paper's pass-2 layout (the image twice)
+    # the shipped model's (issue 27): the people split beside the old scenes (stage V per person, stage 0's rows)
+    # and 40% of the main phase's and L2's image rows in the paper's pass-2 layout (half the image twice, half a
+    # random hint)
     "v2": Budget(scenes=2000, val_scenes=150, size=(320, 180), vocab=1024, steps0=1400, batch0=16, lr0=8e-4,
                  steps1=500, batch1=8, lr1=3e-4, stage1_rows=4000, save_every=100, val_rows=300, image_only0=500,
                  stepsL=900, stepsL2=300, stepsL3=150, pass2_share=0.5, pass2_share0=0.4, people=2000, random_hint=True,
@@ -953,7 +954,9 @@ def main(argv=None) -> int:
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--out", required=True, help="run directory")
     p.add_argument("--seed", type=int, default=0, help="model init, data order and the training scenes (0-99)")
-    p.add_argument("--budget", default="full", choices=sorted(BUDGETS))
+    p.add_argument("--budget", default="v2", choices=sorted(BUDGETS),
+                   help="v2: the shipped model's (the people split, 40 %% of the image rows in the pass-2 layout); "
+                        "full: the previous shipped model's (run 11)")
     p.add_argument("--resume", action="store_true", help="continue an interrupted run in --out")
     p.add_argument("--stop-after", type=int, default=0, help="stop stage 0 after this step (checkpointed)")
     p.add_argument("--threads", type=int, default=2, help="torch intra-op threads (2: both cores of the idle 2-core "
