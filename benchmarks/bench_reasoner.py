@@ -1,6 +1,7 @@
 """A reasoner against the plain model and its controls on the held-out intention split of bench_mini (synth seed
 900, never used by training or selection), in the paper's pass-2 layout: the plain model, the duplicated image
-(the loop's layout with no hint), the shipped reasoner and the reasoner under test (--reasoner DIR). Per item:
+(the loop's layout with no hint), the shipped reasoner, the reasoner under test (--reasoner DIR) and its self-hint
+control (the same reasoner fed the image's own encoding: no language feedback). Per item:
 accuracy, phrase accuracy (the answer's behaviour phrase names the right behaviour: what the hint can change) and
 the letter step (wrong letter given the right phrase: what the layout can break). Paired differences with
 percentile-bootstrap intervals (items resampled). Resumable: every configuration is an `edgevr eval` run with its
@@ -24,7 +25,7 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from bench_mini import open_split, paired_diff, records, recipe, split_parser, wilson, write_results  # noqa: E402
 
-CONFIGS = ("plain", "duplicate", "shipped", "trained")
+CONFIGS = ("plain", "duplicate", "shipped", "trained", "self_hint")
 
 
 def phrase_of(raw: str) -> str | None:
@@ -56,13 +57,15 @@ def main(argv=None) -> int:
     cfgs = {"plain": replace(base, mode="baseline", reasoner=None),
             "duplicate": replace(base, mode="loop", ablation="duplicate_image", limit=args.control_n),
             "shipped": replace(base, mode="loop", reasoner="auto", limit=args.control_n),
-            "trained": replace(base, mode="loop", reasoner=args.reasoner)}
+            "trained": replace(base, mode="loop", reasoner=args.reasoner),
+            # the reasoner under test fed the image's own encoding instead of the LLM's states: no language feedback
+            "self_hint": replace(base, mode="loop", reasoner=args.reasoner, ablation="self_hint", limit=args.control_n)}
     want = [c for c in args.configs.split(",") if c]
     bad = [c for c in want if c not in cfgs]
     if bad:
         raise SystemExit(f"unknown --configs {', '.join(bad)}; use {', '.join(CONFIGS)}")
-    if "trained" in want and not args.reasoner:
-        raise SystemExit("the trained config needs --reasoner DIR")
+    if {"trained", "self_hint"} & set(want) and not args.reasoner:
+        raise SystemExit("the trained and self_hint configs need --reasoner DIR")
     if not args.report_only:
         for name in want:
             run_eval(replace(cfgs[name], out=str(out / name)), resume=(out / name / "records.jsonl").is_file(),
@@ -80,8 +83,8 @@ def main(argv=None) -> int:
                          ci=wilson(int(c.sum()), int(c.size)), phrase_accuracy=round(float(phrase.mean()), 4),
                          letter_error_given_phrase=round(float(letter_err.sum() / max(phrase.sum(), 1)), 4)))
     diffs = {}
-    for a, b in (("plain", "trained"), ("duplicate", "trained"), ("shipped", "trained"), ("plain", "duplicate"),
-                 ("plain", "shipped")):
+    for a, b in (("plain", "trained"), ("duplicate", "trained"), ("shipped", "trained"), ("self_hint", "trained"),
+                 ("plain", "duplicate"), ("plain", "shipped"), ("plain", "self_hint")):
         if a in per and b in per:  # over the items both ran
             both = sorted(set(per[a]) & set(per[b]), key=lambda i: int(i.split()[-1]))
             (ca, pa), (cb, pb) = (np.array([per[x][i] for i in both]).T for x in (a, b))

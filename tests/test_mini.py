@@ -373,18 +373,17 @@ def test_bench_reasoner_pairs_its_configurations_on_one_split_in_one_order(tmp_p
     whether the duplicate is within 1 point of plain (exit 1 when not)."""
     mod = _bench("bench_reasoner")
     js = tmp_path / "r.json"
-    rc = mod.main(["--model", "tiny-qwen2.5-vl", "--reasoner", "random:0", "--configs", "plain,duplicate,trained",
-                   "--people", "--order", "prompt_first", "--seed", "300", "--n", "3", "--control-n", "2",
-                   "--max-new-tokens", "4", "--gate", "--json", str(js), "--out", str(tmp_path / "o")])
+    split = ["--model", "tiny-qwen2.5-vl", "--reasoner", "random:0", "--configs", "plain,duplicate,trained,self_hint",
+             "--people", "--order", "prompt_first", "--seed", "300", "--n", "3", "--control-n", "2",
+             "--max-new-tokens", "4", "--out", str(tmp_path / "o")]
+    rc = mod.main(split + ["--gate", "--json", str(js)])
     rep = json.loads(js.read_text())
     assert rep["order"] == "prompt_first" and rep["split"]["people"] and rep["split"]["synth_seed"] == 300
-    assert {r["config"]: r["n"] for r in rep["rows"]} == {"plain": 3, "duplicate": 2, "trained": 3}
+    assert {r["config"]: r["n"] for r in rep["rows"]} == {"plain": 3, "duplicate": 2, "trained": 3, "self_hint": 2}
     assert rep["paired"]["trained_minus_plain"]["n"] == 3 and rep["paired"]["duplicate_minus_plain"]["n"] == 2
+    assert rep["paired"]["trained_minus_self_hint"]["n"] == 2
     assert rc == (0 if rep["gate"]["pass"] else 1)
-    again = mod.main(["--model", "tiny-qwen2.5-vl", "--reasoner", "random:0", "--configs", "plain,duplicate,trained",
-                      "--people", "--order", "prompt_first", "--seed", "300", "--n", "3", "--control-n", "2",
-                      "--max-new-tokens", "4", "--report-only", "--json", str(tmp_path / "again.json"),
-                      "--out", str(tmp_path / "o")])
+    again = mod.main(split + ["--report-only", "--json", str(tmp_path / "again.json")])
     assert again == 0 and json.loads((tmp_path / "again.json").read_text())["rows"] == rep["rows"]  # from the records
 
 
