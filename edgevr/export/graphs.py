@@ -45,15 +45,19 @@ def _graph_attention(module, q, k, v, mask, scaling=None, **kwargs):
 
 
 @contextlib.contextmanager
-def graph_attention(bb):
-    """While tracing the decoder, its attention layers dispatch to _graph_attention (registered on first use)."""
-    AttentionInterface.register("edgevr_graph", _graph_attention)
+def traced_attention(bb, name: str, fn):
+    """While tracing a decoder graph, its attention layers dispatch to `fn`, registered with transformers as `name`."""
+    AttentionInterface.register(name, fn)
     config = bb.lm.config
-    impl, config._attn_implementation = config._attn_implementation, "edgevr_graph"
+    impl, config._attn_implementation = config._attn_implementation, name
     try:
         yield
     finally:
         config._attn_implementation = impl
+
+
+def graph_attention(bb):
+    return traced_attention(bb, "edgevr_graph", _graph_attention)
 
 
 class Decoder(nn.Module):

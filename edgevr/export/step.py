@@ -13,9 +13,8 @@ from pathlib import Path
 
 import torch
 from torch import nn
-from transformers import AttentionInterface
 
-from edgevr.export.graphs import _is_large, head_dim, kv_names
+from edgevr.export.graphs import _is_large, head_dim, kv_names, traced_attention
 
 STEP_FILE = "decoder_step.onnx"
 
@@ -78,13 +77,10 @@ def _step_attention(module, q, k, v, mask, scaling=None, dropout=0.0, sliding_wi
 
 @contextlib.contextmanager
 def step_attention(bb):
-    AttentionInterface.register("edgevr_step", _step_attention)
-    config = bb.lm.config
-    impl, config._attn_implementation = config._attn_implementation, "edgevr_step"
     try:
-        yield
+        with traced_attention(bb, "edgevr_step", _step_attention):
+            yield
     finally:
-        config._attn_implementation = impl
         _STATE.clear()
 
 

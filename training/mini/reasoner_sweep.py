@@ -26,35 +26,18 @@ import train as recipe  # noqa: E402  (the mini recipe: its data and settings)
 SELECT_SEED = 300  # the selection split: its own scenes (training 100+, validation 200+, test 900)
 
 
-def selection_split(out: Path, n: int, size) -> Path:
-    """n default-split scenes at SELECT_SEED as intentions rows (the population of the test split)."""
-    from edgevr.synth import make_sample
+def selection_split(out: Path, n: int, size, people: bool = False) -> Path:
+    """n scenes at SELECT_SEED as intentions rows: the default split (the population of the test split), or with
+    `people` the people split (the question names one of 2-3 people: where language can steer)."""
+    from edgevr.synth import make_people_sample, make_sample
 
-    path = out / "mcq_select.jsonl"
+    path = out / ("mcq_select_people.jsonl" if people else "mcq_select.jsonl")
     if path.is_file() and len(path.read_text().splitlines()) == n:
         return path
     (out / "images").mkdir(parents=True, exist_ok=True)
     rows = []
     for i in range(n):
-        s = make_sample(i, SELECT_SEED, size)
-        rel = f"images/{s.id}.png"
-        s.image.save(out / rel, format="PNG")
-        rows.append(json.dumps(s.row(rel)))
-    path.write_text("".join(r + "\n" for r in rows))
-    return path
-
-
-def people_selection_split(out: Path, n: int, size) -> Path:
-    """n people-split scenes at SELECT_SEED: the question names one of 2-3 people (where language can steer)."""
-    from edgevr.synth import make_people_sample
-
-    path = out / "mcq_select_people.jsonl"
-    if path.is_file() and len(path.read_text().splitlines()) == n:
-        return path
-    (out / "images").mkdir(parents=True, exist_ok=True)
-    rows = []
-    for i in range(n):
-        s = make_people_sample(i, SELECT_SEED, size)
+        s = make_people_sample(i, SELECT_SEED, size) if people else make_sample(i, SELECT_SEED, size)
         rel = f"images/{s.id}.png"
         s.image.save(out / rel, format="PNG")
         rows.append(json.dumps(s.row(rel)))
@@ -111,7 +94,7 @@ def main(argv=None) -> int:
     data = out / "data"
     recipe.make_data(data, b, 0)  # the recipe's own training and validation scenes (seed 0: the shipped model's)
     rows, val = people_stage1_files(data, b) if args.people else recipe.stage1_files(data, b)
-    select = (people_selection_split if args.people else selection_split)(data, args.select, b.size)
+    select = selection_split(data, args.select, b.size, people=args.people)
     recipe.log(f"data ready in {time.time() - t0:.0f} s: {rows.name}, {val.name}, {select.name} ({args.select} rows)")
     base = TrainConfig(model=args.model, data=str(rows), val_data=str(val), mcq_data=str(select),
                        mcq_eval=args.select, mcq_tokens=recipe.MCQ_TOKENS, out=str(out / "sweep"), stage=1,
