@@ -1,7 +1,8 @@
 """A reasoner against the plain model and its controls on the held-out intention split of bench_mini (synth seed
 900, never used by training or selection), in the paper's pass-2 layout: the plain model, the duplicated image
-(the loop's layout with no hint), the shipped reasoner, the reasoner under test (--reasoner DIR) and its self-hint
-control (the same reasoner fed the image's own encoding: no language feedback). Per item:
+(the loop's layout with no hint), the shipped reasoner, the reasoner under test (--reasoner DIR), its self-hint
+control (the same reasoner fed the image's own encoding: no language feedback) and, on the people split, its
+mismatched-question control (pass 1 asks about another person of the scene; pass 2 the real question). Per item:
 accuracy, phrase accuracy (the answer's behaviour phrase names the right behaviour: what the hint can change) and
 the letter step (wrong letter given the right phrase: what the layout can break). Paired differences with
 percentile-bootstrap intervals (items resampled). Resumable: every configuration is an `edgevr eval` run with its
@@ -25,7 +26,7 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from bench_mini import open_split, paired_diff, records, recipe, split_parser, wilson, write_results  # noqa: E402
 
-CONFIGS = ("plain", "duplicate", "shipped", "trained", "self_hint")
+CONFIGS = ("plain", "duplicate", "shipped", "trained", "self_hint", "mismatched")
 
 
 def phrase_of(raw: str) -> str | None:
@@ -59,13 +60,18 @@ def main(argv=None) -> int:
             "shipped": replace(base, mode="loop", reasoner="auto", limit=args.control_n),
             "trained": replace(base, mode="loop", reasoner=args.reasoner),
             # the reasoner under test fed the image's own encoding instead of the LLM's states: no language feedback
-            "self_hint": replace(base, mode="loop", reasoner=args.reasoner, ablation="self_hint", limit=args.control_n)}
+            "self_hint": replace(base, mode="loop", reasoner=args.reasoner, ablation="self_hint", limit=args.control_n),
+            # the reasoner under test with pass 1 asking about another person of the scene (people split)
+            "mismatched": replace(base, mode="loop", reasoner=args.reasoner, mismatched_question=True,
+                                  limit=args.control_n)}
     want = [c for c in args.configs.split(",") if c]
     bad = [c for c in want if c not in cfgs]
     if bad:
         raise SystemExit(f"unknown --configs {', '.join(bad)}; use {', '.join(CONFIGS)}")
-    if {"trained", "self_hint"} & set(want) and not args.reasoner:
-        raise SystemExit("the trained and self_hint configs need --reasoner DIR")
+    if {"trained", "self_hint", "mismatched"} & set(want) and not args.reasoner:
+        raise SystemExit("the trained, self_hint and mismatched configs need --reasoner DIR")
+    if "mismatched" in want and not args.people:
+        raise SystemExit("the mismatched config asks about another person: it needs --people")
     if not args.report_only:
         for name in want:
             run_eval(replace(cfgs[name], out=str(out / name)), resume=(out / name / "records.jsonl").is_file(),
@@ -84,7 +90,8 @@ def main(argv=None) -> int:
                          letter_error_given_phrase=round(float(letter_err.sum() / max(phrase.sum(), 1)), 4)))
     diffs = {}
     for a, b in (("plain", "trained"), ("duplicate", "trained"), ("shipped", "trained"), ("self_hint", "trained"),
-                 ("plain", "duplicate"), ("plain", "shipped"), ("plain", "self_hint")):
+                 ("mismatched", "trained"), ("plain", "duplicate"), ("plain", "shipped"), ("plain", "self_hint"),
+                 ("plain", "mismatched")):
         if a in per and b in per:  # over the items both ran
             both = sorted(set(per[a]) & set(per[b]), key=lambda i: int(i.split()[-1]))
             (ca, pa), (cb, pb) = (np.array([per[x][i] for i in both]).T for x in (a, b))

@@ -52,6 +52,8 @@ class IntentionRecord:
     answer: int
     label: str | None
     source_line: str
+    who: str | None = None  # people-split rows: how the question names the asked person
+    others: tuple = ()  # ... and how it would name each other person of the scene (the mismatched question)
 
 
 @dataclass
@@ -234,6 +236,23 @@ def check_images(loaded: Loaded, skip_bad: bool = False, what: str = "data") -> 
     return loaded
 
 
+def _people(row: dict) -> tuple[str | None, tuple]:
+    """(who, the other people's who-phrases) of a people-split row (edgevr.synth.PeopleSample.row), else (None, ())."""
+    if "people" not in row:
+        return None, ()
+    from edgevr.synth import who_phrase
+
+    people, asked, referent, who = row["people"], row.get("asked"), row.get("referent"), row.get("who")
+    if not isinstance(people, list) or not all(isinstance(p, dict) and isinstance(p.get("slot"), str) and
+                                               isinstance(p.get("shirt"), str) for p in people):
+        raise BadRow("'people' must be a list of {slot, shirt, ...} objects")
+    if not isinstance(asked, int) or isinstance(asked, bool) or not 0 <= asked < len(people):
+        raise BadRow("'asked' must index 'people'")
+    if referent not in ("slot", "shirt") or not isinstance(who, str) or who != who_phrase(people[asked], referent):
+        raise BadRow("'who' must name people[asked] by its 'referent' (slot or shirt)")
+    return who, tuple(who_phrase(p, referent) for i, p in enumerate(people) if i != asked)
+
+
 def read_intentions(path, skip_bad: bool = False) -> Loaded:
     path = Path(path)
 
@@ -243,7 +262,7 @@ def read_intentions(path, skip_bad: bool = False) -> Loaded:
         if label is not None and not isinstance(label, str):
             raise BadRow("'label' must be a string")
         return IntentionRecord(_image(path.parent, row.get("image")), _text(row, "question"), options, answer,
-                               label, where)
+                               label, where, *_people(row))
 
     return _read(path, parse, skip_bad, "intentions")
 

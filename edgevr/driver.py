@@ -110,6 +110,25 @@ class Call:
     on_token: Callable[[int, int], None] | None = None  # (sample, token) as each token is decoded
     should_stop: Callable[[], bool] | None = None  # checked after pass 1, after the re-encode, before each decode step
     constraints: list | None = None  # per row: an edgevr.constraint.Constraint or None (free); None: all free
+    pass1_prompts: list | None = None  # per row: what pass 1 reads instead of the prompt (None: the prompt)
+
+
+def check_pass1_prompts(call: Call, n: int) -> None:
+    """A separate pass-1 prompt (the mismatched-question control) only where pass 2 always runs."""
+    if call.pass1_prompts is None:
+        return
+    if len(call.pass1_prompts) != n:
+        raise EdgevrError(f"{len(call.pass1_prompts)} pass-1 prompts for {n} samples")
+    if call.mode not in ("loop", "naive"):
+        raise EdgevrError(f"a separate pass-1 prompt needs mode loop (or naive), not {call.mode}: pass 1 must not "
+                          f"answer")
+
+
+def suffix_spans(plan: Plan, image_token: int) -> int:
+    """Image spans of pass 2 past its shared prefix with pass 1 (the k new ones, or all 2k)."""
+    ids = np.asarray(plan.pass2_ids[plan.reuse:])
+    starts = (ids == image_token) & np.concatenate([[True], ids[:-1] != image_token])
+    return int(starts.sum())
 
 
 def pad_left(rows: list[list[int]], pad: int) -> tuple[np.ndarray, np.ndarray]:
@@ -177,10 +196,10 @@ class Driver:
             self._tok = tokenizer(self.be.text.tokenizer_json, self.be.eos_ids)
         return Guide(constraints, self._tok)
 
-    def plan(self, imgs, prompt: str, baseline: bool) -> Plan:
+    def plan(self, imgs, prompt: str, baseline: bool, pass1_prompt: str | None = None) -> Plan:
         abl = None if self.ablation == "no_mlp" else self.ablation  # no_mlp is a property of the reasoner
         return build_plan(self.be.text, prompt, imgs, order=self.order, ablation=abl, baseline=baseline,
-                          pass2_layout=self.pass2_layout)
+                          pass2_layout=self.pass2_layout, pass1_prompt=pass1_prompt)
 
     def answer_batch(self, images, prompts, call: Call) -> list[Result]:
         """images[b]: sample b's image, or its k images (every sample of a batch has the same k)."""
@@ -193,6 +212,7 @@ class Driver:
             raise EdgevrError("a prompt needs at least one image")
         if call.constraints is not None and (len(call.constraints) != len(frames) or call.force_tokens is not None):
             raise EdgevrError("constraints: one per sample, and none with forced tokens")
+        check_pass1_prompts(call, len(frames))
         if call.mode == "adaptive" and len(frames) > 1:  # each sample takes its own branch
             rows = call.constraints or [None] * len(frames)
             return [self.answer_batch([f], [p], replace(call, constraints=None if c is None else [c]))[0]
@@ -214,7 +234,9 @@ class Driver:
             digests = [[image_digest(im) for im in f] for f in frames] if held is not None else None
             imgs = [[self._preprocess(im, held, digests and digests[b][i]) for i, im in enumerate(f)]
                     for b, f in enumerate(frames)]
-            plans = [self.plan(im, p, baseline=call.mode == "baseline") for im, p in zip(imgs, prompts)]
+            firsts = call.pass1_prompts or [None] * len(prompts)
+            plans = [self.plan(im, p, baseline=call.mode == "baseline", pass1_prompt=q)
+                     for im, p, q in zip(imgs, prompts, firsts)]
         if len({tuple(p.pass2_images) for p in plans}) > 1 or len({len(f) for f in frames}) > 1:
             raise EdgevrError("all samples of a batch must use the same sequence layout (and number of images)")
         n_new = call.max_new_tokens if call.force_tokens is None else len(call.force_tokens)
@@ -278,7 +300,12 @@ class Driver:
         # pass 2 continues pass 1's cache at its shared prefix: pass 1 stops there, and computes its own question /
         # answer cue after it only where its logits are needed (adaptive's decision)
         shared = seq2.L1 if pass2_possible and plans[0].prefix_reuse else seq.L1
-        logits, cache, z, entry = self._pass1(seq, h_v, need_z, key, k, entry, held, sw, shared)
+        # a pass-1 prompt of its own (the mismatched question) may part from pass 2's before the images end: pass 1
+        # then runs through them for z, and pass 2 continues from the shared prefix only
+        stop = max(shared, self._images_end(seq, len(h_v[0]))) if need_z else shared
+        logits, cache, z, entry = self._pass1(seq, h_v, need_z, key, k, entry, held, sw, stop)
+        if stop > shared:
+            cache, logits = be.crop(cache, shared), None
         if pass2_possible and plans[0].self_hint:  # the control: the hint from each image's own encoding
             z = [list(row) for row in h_v]
         run_pass2 = pass2_possible and call.mode in ("loop", "adaptive")
@@ -297,8 +324,11 @@ class Driver:
         with be.lora(False):  # pass 2 and decoding are the plain model's
             if run_pass2:
                 with sw("reasoner+reencode"):
-                    second = be.cat([e for b in range(B) for e in
-                                     self._second(imgs[b], h_v[b], z[b] if z else None, plans[b], entry)])
+                    rows2 = [self._second(imgs[b], h_v[b], z[b] if z else None, plans[b], entry) for b in range(B)]
+                    extra = suffix_spans(plans[0], be.image_token_id) - len(imgs[0]) if plans[0].prefix_reuse else 0
+                    # originals past the shared prefix too (a pass-1 prompt of its own parts from pass 2 before them)
+                    second = be.cat([e for b in range(B) for e in list(h_v[b][len(h_v[b]) - extra:] if extra else [])
+                                     + list(rows2[b])])
                 if _stop(call):
                     return _stopped(B, call, sw, False, hit)
                 with sw("pass2"):
@@ -346,6 +376,11 @@ class Driver:
                     _, logits, cache = be.prefill(seq, k, stop, None, cache)
             z = [entry.z]
         return logits, cache, z, entry
+
+    def _images_end(self, seq: Seq, n_img: int) -> int:
+        """The column after the last of pass 1's image spans, over the rows."""
+        return max(index.span_end(seq.ids[b, :seq.L1], self.be.image_token_id, n_img - 1)
+                   for b in range(seq.ids.shape[0]))
 
     def _z(self, hidden, seq: Seq, b: int, start: int, n_img: int) -> list:
         """Final-layer states at each of row b's first n_img image spans; hidden holds columns start: of seq."""

@@ -54,10 +54,11 @@ def reencode(bb, reasoner, image, z: torch.Tensor, stats: dict | None = None) ->
 
 
 def prepare(bb, images, prompt: str, order: str, ablation: str | None, baseline: bool,
-            pass2_layout: str = "user_turn"):
+            pass2_layout: str = "user_turn", pass1_prompt: str | None = None):
     """(preprocessed image(s), plan) for one image or a list of k."""
     imgs = [bb.preprocess(im) for im in frames(images)]
-    plan = build_plan(bb, prompt, imgs, order=order, ablation=ablation, baseline=baseline, pass2_layout=pass2_layout)
+    plan = build_plan(bb, prompt, imgs, order=order, ablation=ablation, baseline=baseline, pass2_layout=pass2_layout,
+                      pass1_prompt=pass1_prompt)
     return (imgs if isinstance(images, (list, tuple)) else imgs[0]), plan
 
 
@@ -143,13 +144,15 @@ def forward_full(bb, ids: torch.Tensor, mask: torch.Tensor, grids, image_embeds)
 
 
 def two_pass_loss(bb, reasoner, images, plans: list[Plan], answers: list[list[int]], reduction: str = "mean",
-                  train_encoder: bool = False):
+                  train_encoder: bool = False, final_lora: bool = False):
     """Training forward of the loop (Algorithm 1): pass 1 with LoRA on, re-encode each image with its hint
     through the frozen encoder, pass 2 with LoRA off over prompt + images + answer; cross-entropy on answer
     tokens only. images[b]: sample b's preprocessed image, or its k. Returns (loss, stats): stats has n_tokens
     (answer tokens) and the first image's mean hint and patch-embedding norms. reduction="sum" gives the summed
     token loss (for exact gradient accumulation). train_encoder=True lets gradient reach the vision encoder through
-    the first encoding (training a backbone on the plain model's plans, edgevr.train.data.baseline_plan)."""
+    the first encoding (training a backbone on the plain model's plans, edgevr.train.data.baseline_plan).
+    final_lora=True keeps LoRA on in the last forward: on baseline plans, the plain+adapter control's loss (the
+    plain model's one pass with its adapter)."""
     pad = bb.tokenizer.pad_token_id or 0
     rows = [frames(x) for x in images]
     flat = [im for row in rows for im in row]
@@ -179,7 +182,7 @@ def two_pass_loss(bb, reasoner, images, plans: list[Plan], answers: list[list[in
     parts = {ORIGINAL: per_image, REENCODED: second}
     spans = [(b, im, i, kind) for b, p in enumerate(plans) for im, i, kind in pass2_images(p, rows[b])]
     embeds = torch.cat([parts[kind][b][i] for b, _, i, kind in spans])
-    with bb.lora(False):
+    with bb.lora(final_lora):
         hidden2 = forward_full(bb, ids2, m2, [im for _, im, _, _ in spans], embeds)
     logits = bb.logits(hidden2[:, :-1]).float()
     loss = torch.nn.functional.cross_entropy(logits.reshape(-1, logits.shape[-1]), labels[:, 1:].reshape(-1),

@@ -50,22 +50,26 @@ class LoopEngine:
 
     def answer_request(self, image, req: Request, **hooks) -> Result:
         """A Request, already checked when it was made."""
+        first = None if req.pass1_prompt is None else [req.pass1_prompt]
         return self.answer(image, req.prompt, req.mode, req.tau, req.max_new_tokens, constraint=req.constraint,
-                           **hooks)
+                           pass1_prompts=first, **hooks)
 
     def answer_batch(self, images, prompts, mode: str = "loop", tau: float = 0.9, max_new_tokens: int = 32,
                      force_tokens: list[int] | None = None, on_token=None, should_stop=None,
-                     constraint=None) -> list[Result]:
+                     constraint=None, pass1_prompts: list[str] | None = None) -> list[Result]:
         """images[b]: sample b's image, or its k images. force_tokens (validation): decode by feeding these tokens
         instead of the argmax (teacher forcing); `tokens` is still each step's argmax. on_token(b, token) as each
         token is decoded; should_stop() is checked after pass 1, after the re-encode and before each decode step
         (stopped before the first token: no tokens). constraint: an
-        edgevr.constraint.Constraint for every sample, or a list with one per sample (None: free text)."""
+        edgevr.constraint.Constraint for every sample, or a list with one per sample (None: free text).
+        pass1_prompts (mode loop): per sample, what pass 1 reads instead of its prompt (the mismatched-question
+        control)."""
         if mode not in self.modes:
             raise EdgevrError(f"unknown mode {mode!r} for the {self.describe()['backend']} backend; use one of "
                               f"{', '.join(self.modes)}")
         rows = per_row(constraint, len(images))
-        call = Call(mode, tau, max_new_tokens, self.keep_logits, force_tokens, on_token, should_stop, rows)
+        call = Call(mode, tau, max_new_tokens, self.keep_logits, force_tokens, on_token, should_stop, rows,
+                    pass1_prompts)
         if self.batch_rows is None or len(images) <= self.batch_rows:
             return self._run(images, prompts, call)
         out = []
@@ -73,7 +77,7 @@ class LoopEngine:
             part = slice(b, b + self.batch_rows)
             hook = None if on_token is None else (lambda i, t, b=b: on_token(b + i, t))
             call = Call(mode, tau, max_new_tokens, self.keep_logits, force_tokens, hook, should_stop,
-                        rows and per_row(rows[part], len(images[part])))
+                        rows and per_row(rows[part], len(images[part])), pass1_prompts and pass1_prompts[part])
             out += self._run(images[part], prompts[part], call)
         return out
 

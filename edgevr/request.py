@@ -19,14 +19,10 @@ class Request:
     tau: float = 0.9  # adaptive: answer from pass 1 when its first token's probability is above tau
     max_new_tokens: int = 32
     constraint: Constraint | None = None  # structured output (edgevr.constraint): checked when it was made
+    pass1_prompt: str | None = None  # mode loop: what pass 1 reads instead of the prompt (a control, not a feature)
 
     def __post_init__(self):
-        if not isinstance(self.prompt, str) or not self.prompt.strip():
-            raise EdgevrError("the prompt is empty")
-        try:
-            self.prompt.encode("utf-8")
-        except UnicodeEncodeError:
-            raise EdgevrError("the prompt is not valid Unicode text (it holds a lone surrogate)") from None
+        check_text(self.prompt, "the prompt")
         if self.mode not in MODES:
             raise EdgevrError(f"unknown mode {self.mode!r}; use one of {', '.join(MODES)}")
         tau = self.tau
@@ -37,4 +33,17 @@ class Request:
             raise EdgevrError(f"max_new_tokens must be a positive integer, got {n!r}")
         if self.constraint is not None and not isinstance(self.constraint, Constraint):
             raise EdgevrError(f"constraint must be an edgevr.constraint.Constraint, got {type(self.constraint).__name__}")
+        if self.pass1_prompt is not None:
+            check_text(self.pass1_prompt, "the pass-1 prompt")
+            if self.mode not in ("loop", "naive"):
+                raise EdgevrError(f"a separate pass-1 prompt needs mode loop (or naive), not {self.mode}")
         object.__setattr__(self, "tau", float(tau))
+
+
+def check_text(text, what: str) -> None:
+    if not isinstance(text, str) or not text.strip():
+        raise EdgevrError(f"{what} is empty")
+    try:
+        text.encode("utf-8")
+    except UnicodeEncodeError:
+        raise EdgevrError(f"{what} is not valid Unicode text (it holds a lone surrogate)") from None

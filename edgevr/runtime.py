@@ -11,7 +11,7 @@ from transformers import DynamicCache
 from transformers.cache_utils import Cache, DynamicLayer
 
 from edgevr.backbones.base import ImageInput
-from edgevr.driver import Call, Driver
+from edgevr.driver import Call, Driver, check_pass1_prompts
 from edgevr.errors import EdgevrError
 from edgevr.framecache import FrameCache, Scope, bytes_digest, instance_token, total_bytes
 from edgevr.loop import prepare, reencode, run_naive
@@ -243,7 +243,10 @@ class Engine(LoopEngine):
         if call.force_tokens is not None:
             raise EdgevrError("the naive oracle runs transformers' generate: it takes no forced tokens")
         abl = None if self.ablation == "no_mlp" else self.ablation
-        prepared = [prepare(self.bb, im, p, self.order, abl, False, self.pass2_layout) for im, p in zip(images, prompts)]
+        check_pass1_prompts(call, len(images))
+        firsts = call.pass1_prompts or [None] * len(images)
+        prepared = [prepare(self.bb, im, p, self.order, abl, False, self.pass2_layout, q)
+                    for im, p, q in zip(images, prompts, firsts)]
         for _, plan in prepared:
             check_context(plan, call.max_new_tokens, self.bb.max_positions, pass2=True)
         rows = call.constraints or [None] * len(prepared)

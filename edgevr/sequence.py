@@ -153,10 +153,11 @@ def check_layout(pass2_layout: str) -> str:
 
 
 def build_plan(bb, prompt: str, images, order: str = "image_first", ablation: str | None = None,
-               baseline: bool = False, pass2_layout: str = "user_turn") -> Plan:
+               baseline: bool = False, pass2_layout: str = "user_turn", pass1_prompt: str | None = None) -> Plan:
     """`bb` is the text side of a model: chat_prompt, placeholder, image_span, encode_text, encode_user_text
     (special tokens as plain text) and max_positions (the torch Backbone, or the deploy runtime's Text). `images`: one image or a list of k, each
-    needing only `.n_tokens`."""
+    needing only `.n_tokens`. pass1_prompt: what pass 1 reads instead of `prompt` (the mismatched-question
+    control: the hint comes from another question; pass 2 and the answer are `prompt`'s)."""
     images = frames(images)
     if not images:
         raise EdgevrError("a prompt needs at least one image")
@@ -169,7 +170,14 @@ def build_plan(bb, prompt: str, images, order: str = "image_first", ablation: st
     if ablation is not None and ablation not in ABLATIONS:
         raise EdgevrError(f"unknown ablation {ablation!r}; use one of {', '.join(ABLATIONS)}")
     check_layout(pass2_layout)
-    pass1 = _prompt_ids(bb, prompt, images, order)
+    if pass1_prompt is not None:
+        if not isinstance(pass1_prompt, str) or not pass1_prompt.strip():
+            raise EdgevrError("the pass-1 prompt is empty")
+        if baseline or pass2_layout == "suffix" or ablation in ("duplicate_image", "self_hint"):
+            raise EdgevrError("a separate pass-1 prompt needs the loop's second pass in the user-turn layout, with a "
+                              "hint from pass 1 (not the baseline, the suffix layout, duplicate_image or self_hint)")
+    asked = _prompt_ids(bb, prompt, images, order)
+    pass1 = asked if pass1_prompt is None else _prompt_ids(bb, pass1_prompt, images, order)
     if pass2_layout == "suffix":
         pass2 = pass1 + bb.encode_text("".join(bb.image_span(im.n_tokens) for im in images) + ANSWER_CUE)
     else:
@@ -180,11 +188,13 @@ def build_plan(bb, prompt: str, images, order: str = "image_first", ablation: st
         raise EdgevrError(f"the prompt is too long: {len(pass1)} tokens with {what}, the model's context is "
                           f"{limit} and the loop needs room for {len(pass2) - len(pass1)} more (the re-encoded "
                           f"images)")
+    if limit is not None and len(pass1) > limit:
+        raise EdgevrError(f"the pass-1 prompt is too long: {len(pass1)} tokens, the model's context is {limit}")
     if baseline:
         return Plan(pass1, None, [], needs_reasoner=False, reuse=len(pass1))
     k = len(images)
     if ablation == "no_original":
-        return Plan(pass1, list(pass1), [REENCODED] * k, needs_reasoner=True, reuse=0)
+        return Plan(pass1, list(asked), [REENCODED] * k, needs_reasoner=True, reuse=0)
     second = ORIGINAL if ablation == "duplicate_image" else REENCODED
     return Plan(pass1, pass2, [ORIGINAL] * k + [second] * k, needs_reasoner=second == REENCODED,
                 reuse=common_prefix(pass1, pass2), self_hint=ablation == "self_hint")

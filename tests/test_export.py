@@ -221,3 +221,15 @@ def test_calibrated_floor_sits_below_the_artifacts_that_keep_answers():
     lost = row("int8", 0.6, 0.5) | {"gate": {"token_agreement": 0.6, "max_rel_dlogits": 0.9}}
     assert calibrated_floor({"a": sharp, "b": lost})["int8"]["max_rel_dlogits"] == round(REL_MARGIN * 0.1, 4)
     assert "max_rel_dlogits" not in calibrated_floor({"a": row("int8", 0.97, 0.99)})["int8"]
+
+
+def test_a_pass1_prompt_of_its_own_gives_the_torch_loops_tokens():
+    """The mismatched-question control on an artifact: prompt_first, pass 1 parts from pass 2 before the image."""
+    art = artifact("tiny-qwen2.5-vl", order="prompt_first")
+    _, _, eng = models("tiny-qwen2.5-vl", "prompt_first")
+    dep = DeployEngine(art, keep_logits=True)
+    img, other = random_image(5, (90, 70)), "Where should the robot not go, and why?"
+    ref = eng.answer(img, PROMPT, max_new_tokens=5, pass1_prompts=[other])
+    got = dep.answer(img, PROMPT, max_new_tokens=5, pass1_prompts=[other])
+    assert got.tokens == ref.tokens
+    assert max(np.abs(g - r.numpy()).max() for g, r in zip(got.logits, ref.logits)) < 1e-4

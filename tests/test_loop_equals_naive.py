@@ -141,3 +141,47 @@ def test_loop_output_depends_on_the_hint():
     c = Engine(bb, None, ablation="duplicate_image", keep_logits=True).answer(img, PROMPTS[0], max_new_tokens=3)
     assert (a.logits[0] - b.logits[0]).abs().max() > 1e-3
     assert torch.equal(b.logits[0], c.logits[0])  # zero hint == the original image twice
+
+
+@pytest.mark.parametrize("name", TINY)
+@pytest.mark.parametrize("order", ORDERS)
+def test_a_pass1_prompt_of_its_own_equals_naive_and_only_steers_the_hint(name, order):
+    """The mismatched-question control: pass 1 reads another question, pass 2 and the answer the real one. The
+    fast path equals the oracle (prompt_first: the two part before the image, so pass 2 reuses less of pass 1);
+    the hint is the other question's, so in image_first (causal: the image's states never see the question) the
+    answer is the plain loop's, while in prompt_first it is not."""
+    bb = tiny_backbone(name)
+    eng = Engine(bb, resolve_reasoner("random:5", bb), order=order, keep_logits=True)
+    img, other = random_image(6), "What is the person on the right doing? Tell me now."
+    mism = eng.answer(img, PROMPTS[0], "loop", max_new_tokens=5, pass1_prompts=[other])
+    _close(mism, eng.answer(img, PROMPTS[0], "naive", max_new_tokens=5, pass1_prompts=[other]))
+    same = eng.answer(img, PROMPTS[0], "loop", max_new_tokens=5)
+    diff = max((x - y).abs().max().item() for x, y in zip(mism.logits, same.logits))
+    assert (diff == 0) if order == "image_first" else diff > 1e-4
+    two = eng.answer_batch([img, random_image(7)], PROMPTS[:2], "loop", max_new_tokens=4,
+                           pass1_prompts=[other, PROMPTS[2]])
+    _close(two[1], eng.answer(random_image(7), PROMPTS[1], "naive", max_new_tokens=4, pass1_prompts=[PROMPTS[2]]))
+
+
+def test_a_pass1_prompt_of_its_own_is_refused_where_pass1_could_answer():
+    from edgevr.errors import EdgevrError
+    from edgevr.request import Request
+
+    bb = tiny_backbone("tiny-qwen2.5-vl")
+    eng = Engine(bb, resolve_reasoner("random:5", bb))
+    img = random_image(1)
+    for mode in ("baseline", "adaptive"):
+        with pytest.raises(EdgevrError, match="pass-1 prompt needs mode loop"):
+            eng.answer(img, PROMPTS[0], mode, max_new_tokens=2, pass1_prompts=[PROMPTS[1]])
+        with pytest.raises(EdgevrError, match="pass-1 prompt needs mode loop"):
+            Request(PROMPTS[0], mode=mode, pass1_prompt=PROMPTS[1])
+    with pytest.raises(EdgevrError, match="pass-1 prompt is empty"):
+        Request(PROMPTS[0], pass1_prompt="  ")
+    with pytest.raises(EdgevrError, match="2 pass-1 prompts for 1 samples"):
+        eng.answer(img, PROMPTS[0], "loop", max_new_tokens=2, pass1_prompts=PROMPTS[:2])
+    dup = Engine(bb, None, ablation="duplicate_image")
+    with pytest.raises(EdgevrError, match="separate pass-1 prompt needs the loop's second pass"):
+        dup.answer(img, PROMPTS[0], "loop", max_new_tokens=2, pass1_prompts=[PROMPTS[1]])
+    req = Request(PROMPTS[0], max_new_tokens=3, pass1_prompt=PROMPTS[1])
+    assert eng.answer_request(img, req).tokens == eng.answer(img, PROMPTS[0], "loop", max_new_tokens=3,
+                                                             pass1_prompts=[PROMPTS[1]]).tokens

@@ -370,18 +370,27 @@ def _bench(name: str):
 def test_bench_reasoner_pairs_its_configurations_on_one_split_in_one_order(tmp_path):
     """benchmarks/bench_reasoner.py: plain, the duplicated image and a reasoner on the same items of one split
     (here the people split at the selection seed, prompt-first), paired over the items both ran; --gate says
-    whether the duplicate is within 1 point of plain (exit 1 when not)."""
+    whether the duplicate is within 1 point of plain (exit 1 when not); the mismatched control's pass 1 asks the
+    same question about another person of the scene."""
     mod = _bench("bench_reasoner")
     js = tmp_path / "r.json"
-    split = ["--model", "tiny-qwen2.5-vl", "--reasoner", "random:0", "--configs", "plain,duplicate,trained,self_hint",
+    split = ["--model", "tiny-qwen2.5-vl", "--reasoner", "random:0", "--configs",
+             "plain,duplicate,trained,self_hint,mismatched",
              "--people", "--order", "prompt_first", "--seed", "300", "--n", "3", "--control-n", "2",
              "--max-new-tokens", "4", "--out", str(tmp_path / "o")]
     rc = mod.main(split + ["--gate", "--json", str(js)])
     rep = json.loads(js.read_text())
     assert rep["order"] == "prompt_first" and rep["split"]["people"] and rep["split"]["synth_seed"] == 300
-    assert {r["config"]: r["n"] for r in rep["rows"]} == {"plain": 3, "duplicate": 2, "trained": 3, "self_hint": 2}
+    assert {r["config"]: r["n"] for r in rep["rows"]} == {"plain": 3, "duplicate": 2, "trained": 3, "self_hint": 2,
+                                                          "mismatched": 2}
     assert rep["paired"]["trained_minus_plain"]["n"] == 3 and rep["paired"]["duplicate_minus_plain"]["n"] == 2
-    assert rep["paired"]["trained_minus_self_hint"]["n"] == 2
+    assert rep["paired"]["trained_minus_self_hint"]["n"] == 2 and rep["paired"]["trained_minus_mismatched"]["n"] == 2
+    recs = [json.loads(x) for x in (tmp_path / "o" / "people-seed300" / "mismatched" / "records.jsonl").read_text()
+            .splitlines()]
+    for r in recs:  # the same question and options, about someone else
+        first, asked = r["pass1_prompt"].splitlines(), r["prompt"].splitlines()
+        assert len(first) == len(asked) == 6 and all(a != b for a, b in zip(first[:5], asked[:5]))
+        assert first[5] == asked[5]
     assert rc == (0 if rep["gate"]["pass"] else 1)
     again = mod.main(split + ["--report-only", "--json", str(tmp_path / "again.json")])
     assert again == 0 and json.loads((tmp_path / "again.json").read_text())["rows"] == rep["rows"]  # from the records
@@ -399,3 +408,29 @@ def test_the_layout_gate_wants_the_duplicate_within_a_point_and_no_extra_letter_
     assert not verdict(-0.023, 0.047, 0.050)  # the shipped backbone's accuracy gap
     assert not verdict(+0.002, 0.010, 0.025)  # right phrases, wrong letters
     assert gate([dict(config="plain", letter_error_given_phrase=0.0)], {}) is None  # nothing to gate
+
+
+def test_the_mismatched_question_wants_the_loop_and_people_rows(tmp_path):
+    from edgevr.datasets import read_intentions
+    from edgevr.eval import EvalConfig, run_eval
+    from edgevr.synth import make_people_sample, make_sample
+
+    base = dict(task="intentions", model="tiny-qwen2.5-vl", reasoner="random:0", max_new_tokens=2,
+                mismatched_question=True)
+    with pytest.raises(EdgevrError, match="needs --mode loop"):
+        run_eval(EvalConfig(**base, mode="baseline", out=str(tmp_path / "b")), progress=False)
+    s = make_sample(0, 5, (160, 90))
+    s.image.save(tmp_path / "a.png")
+    (tmp_path / "plain.jsonl").write_text(json.dumps(s.row("a.png")) + "\n")
+    with pytest.raises(EdgevrError, match="needs people-split rows"):
+        run_eval(EvalConfig(**base, data=str(tmp_path / "plain.jsonl"), out=str(tmp_path / "p")), progress=False)
+    row = make_people_sample(0, 5, (160, 90)).row("a.png")
+    rec = read_intentions(_write(tmp_path / "people.jsonl", row)).records[0]
+    assert rec.who == row["who"] and len(rec.others) == len(row["people"]) - 1 and rec.who not in rec.others
+    with pytest.raises(EdgevrError, match="'who' must name people"):
+        read_intentions(_write(tmp_path / "bad.jsonl", row | {"asked": (row["asked"] + 1) % len(row["people"])}))
+
+
+def _write(path, row: dict):
+    path.write_text(json.dumps(row) + "\n")
+    return path

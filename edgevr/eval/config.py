@@ -49,6 +49,9 @@ class EvalConfig(ModelArgs):  # model, reasoner, order, ablation, dtype, quant, 
         "navigation: decode free text (by default replies are constrained to the action JSON schema)"))
     letter_choice: bool = field(default=False, metadata=arg(
         "intentions: constrain the answer to one of the option letters (a choice constraint; default: free text)"))
+    mismatched_question: bool = field(default=False, metadata=arg(
+        "intentions, people-split rows: pass 1 reads the question about another person of the scene, pass 2 and "
+        "the answer the real one (issue 27's control of the loop's hint; --mode loop)"))
     sim: str = field(default="navsim", metadata=arg(choices=("navsim", "habitat")))
     scene: str | None = field(default=None, metadata=arg("--sim habitat: the scene file"))
     goals: str | None = field(default=None, metadata=arg(
@@ -69,5 +72,6 @@ def default_out(cfg: EvalConfig) -> str:
     name = Path(cfg.model).name if cfg.backend == "torch" else Path(cfg.artifact or "artifact").name
     parts = [name, cfg.mode] + ([cfg.order] if cfg.order != "image_first" else []) + (
         [cfg.ablation] if cfg.ablation else []) + ([f"history{cfg.history}"] if cfg.history > 1 else []) + (
-        ["suffix"] if cfg.pass2_layout == "suffix" else []) + (["free-text"] if cfg.free_text else []) + (["letters"] if cfg.letter_choice else [])
+        ["suffix"] if cfg.pass2_layout == "suffix" else []) + (["free-text"] if cfg.free_text else []) + (["letters"] if cfg.letter_choice else []) + (
+        ["mismatched"] if cfg.mismatched_question else [])
     return str(Path("runs") / cfg.task / "-".join(parts))

@@ -98,9 +98,11 @@ def mean(xs):
     return sum(xs) / len(xs) if xs else None
 
 
-def timed_answer(ctx: Context, image, prompt: str, constraint=None) -> tuple[object, float]:
+def timed_answer(ctx: Context, image, prompt: str, constraint=None,
+                 pass1_prompt: str | None = None) -> tuple[object, float]:
     t = time.perf_counter()
-    kw = {} if constraint is None else {"constraint": constraint}
+    kw = ({} if constraint is None else {"constraint": constraint}) | (
+        {} if pass1_prompt is None else {"pass1_prompts": [pass1_prompt]})
     res = ctx.engine.answer(image, prompt, mode=ctx.cfg.mode, tau=ctx.cfg.tau, max_new_tokens=ctx.cfg.max_new_tokens,
                             **kw)
     return res, (time.perf_counter() - t) * 1e3
