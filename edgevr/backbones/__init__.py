@@ -5,5 +5,5 @@ registry.py, its preset in edgevr.presets, and its tests."""
 from __future__ import annotations
 
 from edgevr.backbones.base import LORA_TARGETS, Backbone, ImageInput  # noqa: F401
-from edgevr.backbones.load import load_backbone  # noqa: F401
+from edgevr.backbones.load import load_backbone, save_backbone  # noqa: F401
 from edgevr.backbones.registry import ADAPTERS  # noqa: F401

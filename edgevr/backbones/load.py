@@ -40,6 +40,26 @@ def load_backbone(model: str, dtype: str = "fp32", seed: int = 0, quant: str = "
     return ADAPTERS[kind](m, tok, ip, name=model)
 
 
+def save_backbone(bb: Backbone, path, dtype: str | None = None, model=None) -> Path:
+    """A checkpoint directory load_backbone reads (config, safetensors weights, tokenizer, preprocessor config),
+    replaced atomically. model: the weights to save instead of bb.model's (a copy with its LoRA merged); dtype:
+    saved as a copy in this dtype (default: as held)."""
+    import copy
+
+    from edgevr.files import atomic_dir
+
+    m = bb.model if model is None else model
+    if model is None and bb.peft_model is not None:
+        raise EdgevrError("save_backbone: the model carries LoRA adapters; pass a merged copy (merge_and_unload)")
+    if dtype is not None:
+        m = copy.deepcopy(m).to(torch_dtype(dtype))
+    with atomic_dir(path) as tmp, quiet_transformers():
+        m.save_pretrained(str(tmp))
+        bb.tokenizer.save_pretrained(str(tmp))
+        bb.image_processor.save_pretrained(str(tmp))
+    return Path(path)
+
+
 def _adapter(kind: str):
     if kind not in ADAPTERS:
         raise EdgevrError(f"unknown backbone kind {kind!r}")

@@ -3,8 +3,8 @@
   config       TrainConfig, SweepConfig (every field is a flag)
   distributed  Dist, process-group setup, the hand-written gradient all-reduce
   data         records -> (image, Plan, answer ids); the global batch of each step and its shards
-  model        what is trained (reasoner, LoRA) on the frozen backbone; autocast
-  checkpoint   atomic checkpoints with exact resume; the trained reasoner directory
+  model        what is trained (reasoner, LoRA, or LoRA alone: the plain+adapter control); autocast
+  checkpoint   atomic checkpoints with exact resume; the trained reasoner directory; the control's merged model
   metrics      metrics.jsonl, validation loss, MCQ accuracy
   trainer      the training loop (Algorithm 1 on edgevr.loop.two_pass_loss)
   sweep        the learning-rate sweep and the merge of two reasoner directories

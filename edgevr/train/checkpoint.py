@@ -1,4 +1,5 @@
-"""Checkpoints and the trained reasoner directory, safetensors + JSON only (no pickle), written atomically.
+"""Checkpoints, the trained reasoner directory and the plain+adapter control's merged model, safetensors + JSON
+only (no pickle), written atomically.
 
 OUT/checkpoints/step-N/: trainable.safetensors, optimizer.safetensors + optimizer.json, rng-rankR.safetensors +
 rng-rankR.json (torch, CUDA, numpy and python RNG of every rank), state.json (step, scheduler, config, the run's
@@ -262,3 +263,13 @@ def save_reasoner_dir(t: Trainable, out_dir: Path, info: dict) -> Path:
             t.bb.peft_model.save_pretrained(str(tmp / "lora"))
         write_json(tmp / "train.json", info)
     return Path(out_dir)
+
+
+def save_merged_dir(t: Trainable, out_dir: Path) -> Path:
+    """The plain+adapter control: the backbone with its LoRA merged into the weights (on a copy), as a checkpoint
+    directory --model loads."""
+    import copy
+
+    from edgevr.backbones import save_backbone
+
+    return save_backbone(t.bb, out_dir, model=copy.deepcopy(t.bb.peft_model).merge_and_unload())

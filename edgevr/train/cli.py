@@ -18,11 +18,13 @@ def _rank0() -> bool:
 def cmd_train(args) -> int:
     from edgevr.train.trainer import train
 
-    summary = train(from_args(TrainConfig, args, read_config(args.config, TrainConfig)))
+    cfg = from_args(TrainConfig, args, read_config(args.config, TrainConfig))
+    summary = train(cfg)
     if _rank0():
         keys = ("steps", "val_loss", "val_mcq_acc", "skipped_rows", "rank_max_abs_diff")
+        saved = "model" if cfg.plain_adapter else "reasoner"
         print(json.dumps({k: summary[k] for k in keys if k in summary} | {
-            "loss": summary["final"].get("loss"), "reasoner": str(Path(summary["out"]) / "reasoner")}))
+            "loss": summary["final"].get("loss"), saved: str(Path(summary["out"]) / saved)}))
     return 0
 
 
@@ -48,7 +50,8 @@ def cmd_merge(args) -> int:
 
 
 def add_parser(subparsers) -> None:
-    p = subparsers.add_parser("train", help="train the reasoner (stage 1) or reasoner + LoRA (stage 2)")
+    p = subparsers.add_parser("train", help="train the reasoner (stage 1), reasoner + LoRA (stage 2) or the "
+                                          "plain+adapter control (--plain-adapter)")
     p.add_argument("--config", default=None, help="JSON file of TrainConfig fields; flags override it")
     add_fields(p, TrainConfig, sparse=True)
     p.set_defaults(func=cmd_train)

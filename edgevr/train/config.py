@@ -20,7 +20,7 @@ class TrainConfig:
     out: str = _f("runs/train", "run directory", out_dir)
     val_data: str | None = _f(None, "JSONL for the validation loss (synthetic: OUT/data/val.jsonl)")
     image_root: str | None = _f(None, "image folder of the JSONL rows (default: the JSONL's folder)")
-    stage: int = _f(1, "1 = reasoner only, 2 = reasoner + LoRA", choices=(1, 2))
+    stage: int = _f(1, "1 = reasoner only, 2 = reasoner + LoRA (--plain-adapter: LoRA alone)", choices=(1, 2))
     lr: float = _f(1e-4, type=POSITIVE)
     steps: int = _f(0, "optimizer steps; 0 = derive from --epochs", NONNEG_INT)
     epochs: float = _f(1.0, type=POSITIVE)
@@ -40,6 +40,9 @@ class TrainConfig:
     no_mlp: bool = _f(False, "the no-MLP ablation's reasoner: the unmerger alone (eval/ablate --ablation no_mlp)")
     self_hint: bool = _f(False, "the self-hint control's reasoner: fed each image's own encoding instead of the "
                          "LLM's states (eval/ablate --ablation self_hint)")
+    plain_adapter: bool = _f(False, "the plain+adapter control: LoRA alone on the plain model's one-pass loss (no "
+                             "reasoner, no second pass), saved merged into OUT/model (a checkpoint directory --model "
+                             "loads)")
     lora_rank: int = _f(8, type=Range(int, 1, 4096))
     lora_alpha: int = _f(32, type=Range(int, 1, 1 << 16))
     lora_dropout: float = _f(0.05, type=DROPOUT)

@@ -44,9 +44,10 @@ def eval_mode(bb, reasoner):
 
 @torch.no_grad()
 def row_losses(bb, reasoner, ex: Examples, batch_size: int = 4, plain: bool = False, max_batches: int = 0,
-               amp=None) -> tuple[list[float], list[int]]:
-    """Per row of `ex`: the summed answer-token cross-entropy of the loop (or the plain model, plain=True) and
-    its answer-token count (for paired comparisons of two reasoners on the same rows)."""
+               amp=None, final_lora: bool = False) -> tuple[list[float], list[int]]:
+    """Per row of `ex`: the summed answer-token cross-entropy of the loop (or the plain model, plain=True; with
+    final_lora=True the plain+adapter control's, its LoRA on) and its answer-token count (for paired comparisons
+    of two reasoners on the same rows)."""
     from edgevr.loop import two_pass_loss
 
     sums, counts = [], []
@@ -57,16 +58,16 @@ def row_losses(bb, reasoner, ex: Examples, batch_size: int = 4, plain: bool = Fa
             idx = list(range(s, min(s + batch_size, len(ex))))
             images, plans, answers = ex.batch(idx, plain=plain)
             with amp or torch.autocast("cpu", enabled=False):
-                loss, _ = two_pass_loss(bb, reasoner, images, plans, answers, reduction="none")
+                loss, _ = two_pass_loss(bb, reasoner, images, plans, answers, reduction="none", final_lora=final_lora)
             sums += loss.view(len(idx), -1).sum(1).tolist()
             counts += [len(a) for a in answers]
     return sums, counts
 
 
 def eval_loss(bb, reasoner, ex: Examples, batch_size: int = 4, plain: bool = False, max_batches: int = 0,
-              amp=None) -> float:
-    """Mean answer-token cross-entropy of the loop (or the plain model, plain=True) over `ex`."""
-    sums, counts = row_losses(bb, reasoner, ex, batch_size, plain, max_batches, amp)
+              amp=None, final_lora: bool = False) -> float:
+    """Mean answer-token cross-entropy of the loop (or the plain model, plain=True) over `ex` (row_losses)."""
+    sums, counts = row_losses(bb, reasoner, ex, batch_size, plain, max_batches, amp, final_lora)
     return sum(sums) / max(sum(counts), 1)
 
 

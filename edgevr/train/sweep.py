@@ -70,6 +70,9 @@ def sweep(cfg: TrainConfig, s: SweepConfig) -> dict:
         raise EdgevrError(f"sweep: --lr-min {s.lr_min} is above --lr-max {s.lr_max}")
     if s.score not in ("val_loss", "mcq"):
         raise EdgevrError(f"sweep: --score must be val_loss or mcq, got {s.score!r}")
+    if cfg.plain_adapter:
+        raise EdgevrError("sweep: --plain-adapter trains no reasoner to merge; training/mini/plain_adapter.py sweeps "
+                          "the control's learning rate")
     d = setup_dist()
     with lock_dir(cfg.out) if d.main else nullcontext():
         d.barrier()

@@ -3,12 +3,14 @@
 Per optimizer step: a deterministic global batch of batch_size * grad_accum * world_size samples, sharded over
 ranks; each micro-batch goes through edgevr.loop.two_pass_loss (the one definition of the loop) with
 reduction="sum" and is divided by the answer-token count of the whole global batch, so any split of the same
-global batch (micro-batches, ranks) gives the same gradient. The run writes OUT/metrics.jsonl,
-OUT/checkpoints/ (edgevr.train.checkpoint), OUT/reasoner/ and OUT/summary.json (written last: a run with one
-is finished, and --resume on it changes nothing); --resume continues from the newest intact checkpoint exactly.
-The run holds OUT/.lock throughout. Every row and image of the training and validation data is checked before
-step 1. A step whose loss or gradient is not finite is skipped (a note on stderr); --max-bad-steps of them in a
-row stop the run with an error, and a reasoner with non-finite weights or validation loss is never saved.
+global batch (micro-batches, ranks) gives the same gradient. --plain-adapter trains the control instead: LoRA
+alone on the plain model's one pass (two_pass_loss on baseline plans, LoRA on). The run writes OUT/metrics.jsonl,
+OUT/checkpoints/ (edgevr.train.checkpoint), OUT/reasoner/ (the control: OUT/model, the merged checkpoint) and
+OUT/summary.json (written last: a run with one is finished, and --resume on it changes nothing); --resume
+continues from the newest intact checkpoint exactly. The run holds OUT/.lock throughout. Every row and image of
+the training and validation data is checked before step 1. A step whose loss or gradient is not finite is skipped
+(a note on stderr); --max-bad-steps of them in a row stop the run with an error, and a reasoner (or merged model)
+with non-finite weights or validation loss is never saved.
 """
 
 from __future__ import annotations
@@ -26,12 +28,13 @@ import torch
 from edgevr.cliargs import check_fields
 from edgevr.errors import EdgevrError
 from edgevr.files import lock_dir, write_json
-from edgevr.train.checkpoint import check_resumable, load_checkpoint, pick_checkpoint, save_checkpoint, save_reasoner_dir
+from edgevr.train.checkpoint import (check_resumable, load_checkpoint, pick_checkpoint, save_checkpoint,
+                                     save_merged_dir, save_reasoner_dir)
 from edgevr.train.config import TrainConfig
 from edgevr.train.data import Examples, global_batch, resolve_data, shard
 from edgevr.train.distributed import Dist, all_ranks, all_reduce_grads, rank_divergence, setup_dist
 from edgevr.train.metrics import append_metrics, eval_loss, mcq_accuracy, read_metrics, truncate_metrics
-from edgevr.train.model import Trainable, autocast, build_model
+from edgevr.train.model import Trainable, autocast, build_model, check_mode
 
 
 def train(cfg: TrainConfig) -> dict:
@@ -49,9 +52,9 @@ def accumulate(t: Trainable, ex: Examples, micro_batches: list[list[int]], total
 
     loss_sum, hint, patch = torch.zeros((), dtype=torch.float64, device="cpu"), [], []
     for mb in micro_batches:
-        images, plans, answers = ex.batch(mb)
+        images, plans, answers = ex.batch(mb, plain=t.plain)
         with amp:
-            loss, st = two_pass_loss(t.bb, t.reasoner, images, plans, answers, reduction="sum")
+            loss, st = two_pass_loss(t.bb, t.reasoner, images, plans, answers, reduction="sum", final_lora=t.plain)
         expected = sum(ex.n_tokens(i) for i in mb)
         if st["n_tokens"] != expected:  # the normaliser must count exactly what the loss sums
             raise EdgevrError(f"{st['n_tokens']} answer tokens in the loss, expected {expected}")
@@ -104,6 +107,7 @@ def train_model(cfg: TrainConfig) -> tuple[dict, Trainable | None]:
     """train(), also returning the trained model (backbone, reasoner, LoRA) in memory (None for a finished run
     that --resume left alone)."""
     check_fields(cfg)
+    check_mode(cfg)
     d = setup_dist()
     if d.device.type == "cuda":
         torch.set_default_device(d.device)
@@ -152,8 +156,8 @@ def _train(cfg: TrainConfig, d: Dist, out: Path) -> tuple[dict, Trainable | None
             metrics.unlink()
     amp = autocast(cfg, d.device)
 
-    bar = tqdm(total=steps, initial=start, desc=f"train stage {cfg.stage}", disable=not (d.main and cfg.progress),
-               dynamic_ncols=True)
+    bar = tqdm(total=steps, initial=start, desc="train plain+adapter" if t.plain else f"train stage {cfg.stage}",
+               disable=not (d.main and cfg.progress), dynamic_ncols=True)
     last = (read_metrics(metrics) or [{}])[-1] if start and d.main and metrics.is_file() else {}
     warned, t0, bad_run, bad_steps = False, time.time(), 0, 0
     for step in range(start, steps):
@@ -211,15 +215,21 @@ def _train(cfg: TrainConfig, d: Dist, out: Path) -> tuple[dict, Trainable | None
     if steps > start:
         save_checkpoint(cfg, d, t, opt, sched, steps)
     summary = dict(out=str(out), steps=steps, final=last, skipped_rows=skipped, skipped_steps=bad_steps,
-                   world_size=d.world, global_batch=gbs, rank_max_abs_diff=rank_divergence(t.params(), d))
+                   world_size=d.world, global_batch=gbs, rank_max_abs_diff=rank_divergence(t.params(), d),
+                   trainable_params=sum(p.numel() for p in params))
     if d.main:
         summary.update(validate(cfg, t, val, val_path, d, amp))
         bad = [k for k in ("val_loss", "val_mcq_acc") if k in summary and not math.isfinite(summary[k])]
         if bad:
-            raise EdgevrError(f"{bad[0]} is {summary[bad[0]]}; the reasoner is not saved (lower --lr)")
-        info = dict(model=cfg.model, model_seed=cfg.model_seed, stage=cfg.stage, config=asdict(cfg),
-                    **{k: v for k, v in summary.items() if k != "final"})
-        save_reasoner_dir(t, out / "reasoner", info)
+            raise EdgevrError(f"{bad[0]} is {summary[bad[0]]}; the {'model' if t.plain else 'reasoner'} is not "
+                              f"saved (lower --lr)")
+        if t.plain:
+            save_merged_dir(t, out / "model")
+            summary.update(merged_mcq(cfg, out / "model", val, val_path, d))
+        else:
+            info = dict(model=cfg.model, model_seed=cfg.model_seed, stage=cfg.stage, config=asdict(cfg),
+                        **{k: v for k, v in summary.items() if k != "final"})
+            save_reasoner_dir(t, out / "reasoner", info)
         write_json(out / "summary.json", summary)
     d.barrier()
     return summary, t
@@ -230,9 +240,22 @@ def validate(cfg: TrainConfig, t: Trainable, val, val_path: str | None, d: Dist,
     if val is None:
         return {}
     vex = Examples(t.bb, val.records, cfg, d.device)
-    res = {"val_loss": eval_loss(t.bb, t.reasoner, vex, cfg.batch_size, max_batches=cfg.val_batches, amp=amp)}
-    if cfg.mcq_eval:
+    res = {"val_loss": eval_loss(t.bb, t.reasoner, vex, cfg.batch_size, plain=t.plain, max_batches=cfg.val_batches,
+                                 amp=amp, final_lora=t.plain)}
+    if cfg.mcq_eval and not t.plain:  # the control's: its merged checkpoint's (merged_mcq)
         res["val_mcq_acc"] = mcq_accuracy(t.bb, t.reasoner, cfg.mcq_data or val_path, cfg.mcq_eval,
                                           cfg.image_height, order=cfg.order, max_new_tokens=cfg.mcq_tokens,
                                           pass2_layout=cfg.pass2_layout)
     return res
+
+
+def merged_mcq(cfg: TrainConfig, model_dir: Path, val, val_path: str | None, d: Dist) -> dict:
+    """The plain+adapter control's val_mcq_acc (--mcq-eval): the plain engine on its saved merged checkpoint (the
+    engines run the plain model with LoRA off)."""
+    if val is None or not cfg.mcq_eval:
+        return {}
+    from edgevr.backbones import load_backbone
+
+    bb = load_backbone(str(model_dir), dtype=cfg.dtype, device=str(d.device))
+    return {"val_mcq_acc": mcq_accuracy(bb, None, cfg.mcq_data or val_path, cfg.mcq_eval, cfg.image_height,
+                                        mode="baseline", order=cfg.order, max_new_tokens=cfg.mcq_tokens)}

@@ -835,19 +835,9 @@ def stage0(out: Path, data: Path, tok, b: Budget, seed: int, resume: bool, stop_
 
 def save_checkpoint_dir(bb, path: Path) -> None:
     """The backbone as an fp16 checkpoint directory (config, safetensors, tokenizer, preprocessor config)."""
-    import copy
+    from edgevr.backbones import save_backbone
 
-    import torch
-
-    from edgevr.files import atomic_dir
-
-    from edgevr.backbones.load import quiet_transformers
-
-    with atomic_dir(path) as tmp, quiet_transformers():
-        m = copy.deepcopy(bb.model).to(torch.float16)
-        m.save_pretrained(str(tmp))
-        bb.tokenizer.save_pretrained(str(tmp))
-        bb.image_processor.save_pretrained(str(tmp))
+    save_backbone(bb, path, dtype="fp16")
 
 
 # --- stage 1: the reasoner, by `edgevr train` -------------------------------------------------------------------------
