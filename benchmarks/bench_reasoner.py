@@ -2,7 +2,9 @@
 900, never used by training or selection), in the paper's pass-2 layout: the plain model, the duplicated image
 (the loop's layout with no hint), the shipped reasoner, the reasoner under test (--reasoner DIR), its self-hint
 control (the same reasoner fed the image's own encoding: no language feedback) and, on the people split, its
-mismatched-question control (pass 1 asks about another person of the scene; pass 2 the real question). Per item:
+mismatched-question control (pass 1 asks about another person of the scene; pass 2 the real question), and the
+plain+adapter control (--plain-adapter DIR: the plain model after LoRA training of the reasoner's parameter count on
+the reasoner's rows, merged). Per item:
 accuracy, phrase accuracy (the answer's behaviour phrase names the right behaviour: what the hint can change) and
 the letter step (wrong letter given the right phrase: what the layout can break). Paired differences with
 percentile-bootstrap intervals (items resampled). Resumable: every configuration is an `edgevr eval` run with its
@@ -26,7 +28,7 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from bench_mini import open_split, paired_diff, records, recipe, split_parser, wilson, write_results  # noqa: E402
 
-CONFIGS = ("plain", "duplicate", "shipped", "trained", "self_hint", "mismatched")
+CONFIGS = ("plain", "duplicate", "shipped", "trained", "self_hint", "mismatched", "plain_adapter")
 
 
 def phrase_of(raw: str) -> str | None:
@@ -38,6 +40,8 @@ def phrase_of(raw: str) -> str | None:
 def main(argv=None) -> int:
     ap = split_parser(__doc__.splitlines()[0], "runs/mini-reasoner")
     ap.add_argument("--reasoner", default=None, help="the reasoner under test (a directory; the trained config)")
+    ap.add_argument("--plain-adapter", default=None, help="the plain+adapter control's merged model (a directory: "
+                    "training/mini/plain_adapter.py's OUT/best/model)")
     ap.add_argument("--gate", action="store_true",
                     help="issue 27's layout gate on the records: duplicate within 1 point of plain and its letter "
                          "error within plain's + 1 point (exit 1 when it fails)")
@@ -63,13 +67,18 @@ def main(argv=None) -> int:
             "self_hint": replace(base, mode="loop", reasoner=args.reasoner, ablation="self_hint", limit=args.control_n),
             # the reasoner under test with pass 1 asking about another person of the scene (people split)
             "mismatched": replace(base, mode="loop", reasoner=args.reasoner, mismatched_question=True,
-                                  limit=args.control_n)}
+                                  limit=args.control_n),
+            # the plain model after extra task training with the reasoner's parameter count (its LoRA merged)
+            "plain_adapter": replace(base, model=args.plain_adapter or "", mode="baseline", reasoner=None,
+                                     limit=args.control_n)}
     want = [c for c in args.configs.split(",") if c]
     bad = [c for c in want if c not in cfgs]
     if bad:
         raise SystemExit(f"unknown --configs {', '.join(bad)}; use {', '.join(CONFIGS)}")
     if {"trained", "self_hint", "mismatched"} & set(want) and not args.reasoner:
         raise SystemExit("the trained, self_hint and mismatched configs need --reasoner DIR")
+    if "plain_adapter" in want and not args.plain_adapter:
+        raise SystemExit("the plain_adapter config needs --plain-adapter DIR (training/mini/plain_adapter.py's model)")
     if "mismatched" in want and not args.people:
         raise SystemExit("the mismatched config asks about another person: it needs --people")
     if not args.report_only:
@@ -90,16 +99,15 @@ def main(argv=None) -> int:
                          letter_error_given_phrase=round(float(letter_err.sum() / max(phrase.sum(), 1)), 4)))
     diffs = {}
     for a, b in (("plain", "trained"), ("duplicate", "trained"), ("shipped", "trained"), ("self_hint", "trained"),
-                 ("mismatched", "trained"), ("plain", "duplicate"), ("plain", "shipped"), ("plain", "self_hint"),
-                 ("plain", "mismatched")):
+                 ("mismatched", "trained"), ("plain_adapter", "trained"), ("plain", "duplicate"), ("plain", "shipped"),
+                 ("plain", "self_hint"), ("plain", "mismatched"), ("plain", "plain_adapter")):
         if a in per and b in per:  # over the items both ran
             both = sorted(set(per[a]) & set(per[b]), key=lambda i: int(i.split()[-1]))
             (ca, pa), (cb, pb) = (np.array([per[x][i] for i in both]).T for x in (a, b))
             diffs[f"{b}_minus_{a}"] = dict(n=len(both), accuracy=paired_diff(ca, cb), phrase=paired_diff(pa, pb),
                                            disagree=round(float(np.mean(ca != cb)), 4))
-    report = dict(model=args.model, reasoner=args.reasoner, split=dict(synth_seed=args.seed, n=args.n, size=args.size,
-                                                                       hard=args.hard, people=args.people,
-                                                                       file=str(test)),
+    split = dict(synth_seed=args.seed, n=args.n, size=args.size, hard=args.hard, people=args.people, file=str(test))
+    report = dict(model=args.model, reasoner=args.reasoner, plain_adapter=args.plain_adapter, split=split,
                   order=args.order, pass2_layout="user_turn", max_new_tokens=args.max_new_tokens, rows=rows, paired=diffs,
                   machine=machine_info("cpu"), command="python " + " ".join(sys.argv), wall_s=round(time.time() - t0, 1))
     md = ["| config | n | accuracy | 95% CI | phrase accuracy | wrong letter given the right phrase |",

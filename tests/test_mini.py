@@ -375,16 +375,18 @@ def test_bench_reasoner_pairs_its_configurations_on_one_split_in_one_order(tmp_p
     mod = _bench("bench_reasoner")
     js = tmp_path / "r.json"
     split = ["--model", "tiny-qwen2.5-vl", "--reasoner", "random:0", "--configs",
-             "plain,duplicate,trained,self_hint,mismatched",
+             "plain,duplicate,trained,self_hint,mismatched,plain_adapter", "--plain-adapter", "tiny-qwen2.5-vl",
              "--people", "--order", "prompt_first", "--seed", "300", "--n", "3", "--control-n", "2",
              "--max-new-tokens", "4", "--out", str(tmp_path / "o")]
     rc = mod.main(split + ["--gate", "--json", str(js)])
     rep = json.loads(js.read_text())
     assert rep["order"] == "prompt_first" and rep["split"]["people"] and rep["split"]["synth_seed"] == 300
     assert {r["config"]: r["n"] for r in rep["rows"]} == {"plain": 3, "duplicate": 2, "trained": 3, "self_hint": 2,
-                                                          "mismatched": 2}
+                                                          "mismatched": 2, "plain_adapter": 2}
     assert rep["paired"]["trained_minus_plain"]["n"] == 3 and rep["paired"]["duplicate_minus_plain"]["n"] == 2
     assert rep["paired"]["trained_minus_self_hint"]["n"] == 2 and rep["paired"]["trained_minus_mismatched"]["n"] == 2
+    same = rep["paired"]["plain_adapter_minus_plain"]  # here the "adapted" model is the plain one itself
+    assert same["n"] == 2 and same["disagree"] == 0 and same["accuracy"]["diff"] == 0
     recs = [json.loads(x) for x in (tmp_path / "o" / "people-seed300" / "mismatched" / "records.jsonl").read_text()
             .splitlines()]
     for r in recs:  # the same question and options, about someone else
