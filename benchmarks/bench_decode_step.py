@@ -3,13 +3,15 @@
 memory-bandwidth floor (weights + KV bytes / benchmarks/bench_bandwidth.py's triad at the same thread count).
 
     python benchmarks/bench_decode_step.py [--model small-qwen2.5-vl] [--artifact DIR] [--threads 1]
-                                           [--kv-lengths 100,744,3000,6000] [--reps 5] [--tag cpu]
+                                           [--kv-lengths 100,744,3000,6000] [--reps 5] [--tag cpu] [--sharing]
 
 Per KV length L: one engine step (OnnxBackend.step: embedding, masks, the graph) on a random cache of L columns,
 repeated on the same L (the old path is handed the same dict each time; the step graph's KvBuffers is reset to L
 columns), median over --reps rounds of 10 steps, old and step interleaved. Also: the driver's decode stage on one
 frame (the fast loop, --steps teacher-forced tokens), the step session's extra RSS, and the node counts of both
-graphs after ORT's optimisations. Writes decode_step_<tag>.json into --out.
+graphs after ORT's optimisations. --sharing: also the ways the two sessions could hold the weights of
+decoder.onnx.data (SHARING), each one's RSS (a fresh process each) and its step and prefill ms (interleaved, the
+first KV length). Writes decode_step_<tag>.json into --out.
 """
 
 from __future__ import annotations
@@ -108,6 +110,114 @@ def end_to_end(eng, frame, steps: int, reps: int) -> dict:
                 **{k: dict(ms_per_token=statistics.median(v[1:]), ms_runs=v[1:]) for k, v in out.items()})
 
 
+# Whether both sessions take decoder.onnx.data's tensors as OrtValues over one memory map of it
+# (SessionOptions.add_initializer), and whether the decoder / the step session prepacks its MatMul weights.
+SHARING = {"own_copies": (False, True, True), "shared": (True, True, True),
+           "shared_step_unpacked": (True, True, False), "shared_unpacked": (True, False, False)}
+PREFILL = 64  # tokens of the prefill timed with each variant
+
+
+def mapped(graph: Path, data: np.ndarray) -> dict:
+    """OrtValues over `data` (decoder.onnx.data mapped), one per initializer of `graph` stored there."""
+    import onnx
+    import onnxruntime as ort
+    from onnx.helper import tensor_dtype_to_np_dtype
+
+    out = {}
+    for t in onnx.load(str(graph), load_external_data=False).graph.initializer:
+        ext = {e.key: e.value for e in t.external_data}
+        if ext.get("location") == "decoder.onnx.data":
+            a = data[int(ext["offset"]):int(ext["offset"]) + int(ext["length"])]
+            out[t.name] = ort.OrtValue.ortvalue_from_numpy(a.view(tensor_dtype_to_np_dtype(t.data_type))
+                                                           .reshape(tuple(t.dims)))
+    return out
+
+
+def sharing_sessions(art: Path, variant: str, threads: int):
+    """(decoder.onnx's session, a StepGraph, what they must outlive), opened as SHARING[variant] says."""
+    import onnxruntime as ort
+    from edgevr.deploy.step import StepGraph, session_options
+
+    share, *prepack = SHARING[variant]
+    data = np.memmap(art / "decoder.onnx.data", dtype=np.uint8, mode="r") if share else None
+    held, opts = [data], []
+    for graph, packed in zip(("decoder.onnx", "decoder_step.onnx"), prepack):
+        o = session_options(threads)
+        if not packed:
+            o.add_session_config_entry("session.disable_prepacking", "1")
+        values = mapped(art / graph, data) if share else {}
+        for name, v in values.items():
+            o.add_initializer(name, v)
+        held.append(values)
+        opts.append(o)
+    cpu = ["CPUExecutionProvider"]
+    return ort.InferenceSession(str(art / "decoder.onnx"), opts[0], providers=cpu), \
+        StepGraph(art / "decoder_step.onnx", opts[1], cpu), held
+
+
+def _cache(be, L: int, seed: int = 0):
+    from edgevr.deploy.step import KvBuffers
+
+    rng = np.random.default_rng(seed)
+    return KvBuffers.of({k: rng.standard_normal(a.shape[:2] + (L,) + a.shape[3:], dtype=np.float32)
+                         for k, a in be.new_cache().items()}, L + 1)
+
+
+def _use(be, dec, sg, kv, L: int):
+    """One prefill of PREFILL tokens and 10 steps at L KV columns on these sessions: (prefill ms, step ms)."""
+    be.decoder.sess, be.step_graph = dec, sg
+    pseq, seq, token = _seq(be, PREFILL - 1), _seq(be, L), [be.bb["eos_ids"][0]]
+    t = time.perf_counter()
+    be.prefill(pseq, 0, PREFILL, None, None)
+    t1 = time.perf_counter()
+    for _ in range(10):
+        kv.n = L
+        be.step(seq, token, kv)
+    return (t1 - t) * 1e3, (time.perf_counter() - t1) / 10 * 1e3
+
+
+def variant_rss(art: Path, variant: str, threads: int, L: int) -> dict:
+    """In this (fresh) process: the RSS a variant's two sessions add to an engine, opened and after one prefill
+    and one round of steps."""
+    from edgevr.deploy import DeployEngine
+
+    be = DeployEngine(art, device="cpu", threads=threads).backend
+    kv, _own = _cache(be, L), (be.decoder.sess, be.step_graph)  # the engine's sessions stay open
+    r0 = rss_mib()
+    dec, sg, _held = sharing_sessions(art, variant, threads)
+    r1 = rss_mib()
+    _use(be, dec, sg, kv, L)
+    return dict(opened=r1 - r0, after_runs=rss_mib() - r0)
+
+
+def sharing(be, art: Path, threads: int, L: int, reps: int) -> dict:
+    import subprocess
+
+    out = {}
+    for v in SHARING:
+        cmd = [sys.executable, __file__, "--artifact", str(art), "--threads", str(threads), "--kv-lengths", str(L),
+               "--rss-of", v]
+        out[v] = dict(rss_mib=json.loads(subprocess.run(cmd, check=True, capture_output=True, text=True).stdout))
+    held = {v: sharing_sessions(art, v, threads) for v in SHARING}
+    kv = {v: _cache(be, L) for v in SHARING}
+    times = {v: [] for v in SHARING}
+    own = be.decoder.sess, be.step_graph
+    for _ in range(reps + 1):
+        for v, (dec, sg, _) in held.items():
+            times[v].append(_use(be, dec, sg, kv[v], L))
+    be.decoder.sess, be.step_graph = own
+    for v, ts in times.items():
+        out[v].update(prefill_ms=statistics.median(t[0] for t in ts[1:]),
+                      step_ms=statistics.median(t[1] for t in ts[1:]), step_runs=[t[1] for t in ts[1:]])
+    base = out["own_copies"]
+    for row in out.values():
+        row.update(step_vs_own=row["step_ms"] / base["step_ms"], prefill_vs_own=row["prefill_ms"] / base["prefill_ms"],
+                   rss_vs_own_mib=row["rss_mib"]["after_runs"] - base["rss_mib"]["after_runs"])
+    return dict(kv_len=L, prefill_tokens=PREFILL, variants=out,
+                how="rss: a fresh process per variant, what its decoder + step sessions add to an engine "
+                    "(malloc_trim'd VmRSS; the mapped file's pages count once); ms interleaved in one process")
+
+
 def optimized_nodes(path: Path, threads: int) -> dict:
     import onnx
     import onnxruntime as ort
@@ -136,9 +246,14 @@ def main(argv=None) -> int:
     ap.add_argument("--mib", type=int, default=256, help="MiB per triad array")
     ap.add_argument("--note", default=None, help="what else the machine was doing (default: said for *shared* tags)")
     ap.add_argument("--tag", default="cpu")
+    ap.add_argument("--sharing", action="store_true", help="also measure the weight-sharing variants (SHARING)")
+    ap.add_argument("--rss-of", default=None, choices=list(SHARING), help=argparse.SUPPRESS)
     ap.add_argument("--out", default=str(HERE / "results"))
     args = ap.parse_args(argv)
     lengths = [int(x) for x in args.kv_lengths.split(",") if x]
+    if args.rss_of:  # the child process of sharing()
+        print(json.dumps(variant_rss(Path(args.artifact), args.rss_of, args.threads, lengths[0])))
+        return 0
     if args.note is None and "shared" in args.tag:
         args.note = "the machine's other core was busy with a training job the whole time"
 
@@ -164,6 +279,8 @@ def main(argv=None) -> int:
         art = Path(tmp.name) / "fp32"
         export_artifact(ExportConfig(model=args.model, out=str(art), fixture_tokens=4), progress=False)
     art = Path(art)
+    if args.sharing and not (art / "decoder.onnx.data").is_file():
+        raise SystemExit(f"--sharing: {art} has no decoder.onnx.data (exported before the graphs shared it)")
     r0 = rss_mib()
     eng = DeployEngine(art, device="cpu", threads=args.threads)
     be = eng.backend
@@ -186,6 +303,8 @@ def main(argv=None) -> int:
     report["floor"] = dict(bandwidth=f"triad_{bw['threads']}t", gbs=gbs, bytes="decoder weights + 2*layers*kv_heads*"
                            "head_dim*L*4 (one embedding row left out)")
     report["kv_sweep"] = sweep(be, be.step_graph, lengths, wb, gbs, args.reps)
+    if args.sharing:
+        report["sharing"] = sharing(be, art, args.threads, lengths[0], args.reps)
     report["end_to_end"] = end_to_end(eng, fixture_image((640, 360), seed=11), args.steps, max(args.reps // 2, 1))
     report["load_average_after"] = os.getloadavg()
     if tmp is not None:
@@ -212,6 +331,10 @@ def summary(r: dict) -> str:
     n = r["graph_nodes_after_ort_optimisation"]
     lines.append(f"nodes after ORT optimisation: old {n['old']['nodes']}, step {n['step']['nodes']}; "
                  f"step session RSS +{r['rss_mib']['step_session']:.0f} MiB")
+    for v, row in (r.get("sharing") or {}).get("variants", {}).items():
+        lines.append(f"{v:>20}: both sessions {row['rss_mib']['after_runs']:.0f} MiB ({row['rss_vs_own_mib']:+.0f}), "
+                     f"step {row['step_ms']:.2f} ms ({row['step_vs_own']:.2f}x), prefill {PREFILL} tokens "
+                     f"{row['prefill_ms']:.1f} ms ({row['prefill_vs_own']:.2f}x) at KV {r['sharing']['kv_len']}")
     return "\n".join(lines)
 
 

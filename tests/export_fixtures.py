@@ -24,9 +24,13 @@ def models(name: str, order: str = "image_first", ablation: str | None = None, p
                                 pass2_layout=pass2_layout)
 
 
-@functools.cache
 def artifact(name: str, quant: str = "none", order: str = "image_first", ablation: str | None = None,
              pass2_layout: str = "user_turn") -> Path:
+    return _artifact(name, quant, order, ablation, pass2_layout)  # one cache entry however the call spells it
+
+
+@functools.cache
+def _artifact(name: str, quant: str, order: str, ablation: str | None, pass2_layout: str) -> Path:
     from edgevr.export import ExportConfig, export_artifact
 
     bb, reasoner, _ = models(name, order, ablation, pass2_layout)

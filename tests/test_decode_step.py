@@ -1,8 +1,12 @@
 """decoder_step.onnx (issue 30): the decode step on GroupQueryAttention over KV buffers written in place gives the
 old path's (decoder.onnx, concatenated KV) greedy tokens and logits, on every tiny backbone and the quantised
-exports; forks of its cache are independent; artifacts without it keep the old path."""
+exports; forks of its cache are independent; artifacts without it keep the old path. Both graphs read the weights
+they share (quantised too) from one file, decoder.onnx.data, checked by the manifest like every other file; a step
+graph that holds its own weights (exported before) still loads."""
 
 import json
+import shutil
+from pathlib import Path
 
 import numpy as np
 import onnx
@@ -11,9 +15,11 @@ from conftest import TINY, random_image
 from export_fixtures import artifact
 
 from edgevr.deploy import DeployEngine
+from edgevr.deploy.artifact import seal
 from edgevr.deploy.step import KvBuffers
 from edgevr.driver import Seq
 from edgevr.engine import EngineSpec, open_engine
+from edgevr.errors import EdgevrError
 from edgevr.export import ExportConfig, export_artifact
 
 PROMPT = "What is in front of the robot?"
@@ -199,3 +205,67 @@ def test_export_no_decode_step_writes_the_old_artifact(tmp_path):
     m = json.loads((out / "manifest.json").read_text())
     assert m["decode_step"] == {"file": None, "reason": "not asked for (ExportConfig.decode_step=False)"}
     assert not list(out.glob("decoder_step.onnx*")) and DeployEngine(out, threads=1).backend.step_graph is None
+
+
+def _initializers(path):
+    """{name: (where its bytes are: None inside the graph, else (file, offset, length)), bytes}."""
+    out = {}
+    for t in onnx.load(str(path), load_external_data=False).graph.initializer:
+        ext = {e.key: e.value for e in t.external_data}
+        where = (ext["location"], int(ext["offset"]), int(ext["length"])) if ext else None
+        out[t.name] = where, where[2] if where else len(t.raw_data)
+    return out
+
+
+@pytest.mark.parametrize("quant", ["none", "int8", "int4"])
+def test_the_two_graphs_store_each_shared_weight_once(quant):
+    """Every initializer of the step graph of 64 bytes or more (quantised: the weights, their scales and zero
+    points) is one of decoder.onnx's, read from the same bytes of decoder.onnx.data; the step graph holds none."""
+    art = artifact("tiny-qwen2.5-vl", quant)
+    dec, step = _initializers(art / "decoder.onnx"), _initializers(art / "decoder_step.onnx")
+    big = {k: where for k, (where, n) in step.items() if n >= 64}
+    assert big and all(w is not None and w[0] == "decoder.onnx.data" for w in big.values())
+    assert set(big.values()) <= {w for w, _ in dec.values()}
+    assert not list(art.glob("decoder_step.onnx.data"))
+    shared = sum(w[2] for w in big.values())
+    inside = sum(n for w, n in step.values() if w is None)
+    assert inside < 0.01 * shared  # the rest of decoder_step.onnx is the graph
+    data = (art / "decoder.onnx.data").stat().st_size  # decoder.onnx's weights once, page-aligned
+    assert shared <= data <= sum(n for w, n in dec.values() if w) + 4096 * len(dec)
+    m = json.loads((art / "manifest.json").read_text())
+    assert m["decode_step"]["weights"] == "decoder.onnx.data" and m["decode_step"]["own_bytes"] == inside
+    assert m["decode_step"]["shared_bytes"] == shared
+    assert "decoder.onnx.data" in m["sha256"]
+
+
+def _flip_a_byte(path):
+    data = bytearray(path.read_bytes())
+    data[len(data) // 2] ^= 0xFF
+    path.write_bytes(bytes(data))
+
+
+@pytest.mark.parametrize("breakage, message", [(_flip_a_byte, "does not match its sha256"),
+                                               (Path.unlink, "is missing")], ids=["modified", "missing"])
+def test_a_tampered_shared_weight_file_is_refused(tmp_path, breakage, message):
+    art = tmp_path / "art"
+    shutil.copytree(artifact("tiny-qwen2.5-vl"), art)
+    breakage(art / "decoder.onnx.data")
+    with pytest.raises(EdgevrError) as e:
+        DeployEngine(art, threads=1)
+    assert f"decoder.onnx.data {message}" in str(e.value) and "\n" not in str(e.value)
+
+
+def test_an_artifact_whose_graphs_hold_their_own_weights_still_loads(tmp_path):
+    """As exported before decoder.onnx.data: each graph's weights inside it (the step graph's a copy)."""
+    art = tmp_path / "art"
+    shutil.copytree(artifact("tiny-qwen2.5-vl"), art)
+    for graph in ("decoder.onnx", "decoder_step.onnx"):
+        onnx.save_model(onnx.load(str(art / graph)), str(art / graph))  # loaded with its data: saved inside
+    (art / "decoder.onnx.data").unlink()
+    m = json.loads((art / "manifest.json").read_text())
+    for key in ("weights", "shared_bytes", "own_bytes"):
+        del m["decode_step"][key]
+    seal(art, m)  # the files' sha256 again
+    assert all(w is None for w, _ in _initializers(art / "decoder_step.onnx").values())
+    new, old = engines(art)
+    same_answers(new, old, random_image(0, (120, 90)))

@@ -181,6 +181,7 @@ def test_large_graphs_use_one_external_data_file(tmp_path, monkeypatch):
     names = {p.name for p in (tmp_path / "a").iterdir()}
     assert {"decoder.onnx.data", "vision.onnx.data"} <= names and not any(n.endswith(".scratch") for n in names)
     assert {"decoder.onnx.data", "vision.onnx.data"} <= set(m["sha256"])
+    assert m["decode_step"]["weights"] == "decoder.onnx.data" and "decoder_step.onnx.data" not in names
     assert m["validation"]["passed"] and m["quantization"]["bytes"]["decoder"]["quantized_ops"] == 15
 
 

@@ -12,7 +12,7 @@ import onnxruntime as ort
 from edgevr import index
 from edgevr.deploy.artifact import artifact_layout, load_manifest
 from edgevr.deploy.preprocess import Pixels, build_processor
-from edgevr.deploy.step import KvBuffers, as_dict, open_step
+from edgevr.deploy.step import KvBuffers, as_dict, open_step, session_options
 from edgevr.deploy.text import Text
 from edgevr.driver import Driver
 from edgevr.errors import EdgevrError
@@ -39,15 +39,8 @@ class Graph:
     `device_outputs` (the KV cache) stay on the GPU as OrtValues between calls."""
 
     def __init__(self, path: Path, providers: list[str], threads: int = 0):
-        opts = ort.SessionOptions()
-        opts.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
-        # masked softmax scores underflow to denormals, which this class of CPU handles ~6x slower; flushing
-        # them changes attention weights of ~1e-45 only (the export gate's logits/tokens are unaffected)
-        opts.add_session_config_entry("session.set_denormal_as_zero", "1")
-        if threads:
-            opts.intra_op_num_threads = threads
         try:
-            self.sess = ort.InferenceSession(str(path), opts, providers=providers)
+            self.sess = ort.InferenceSession(str(path), session_options(threads), providers=providers)
         except Exception as e:  # onnxruntime raises its own exception types for invalid graphs
             raise EdgevrError(f"{path.name} could not be loaded by onnxruntime: {str(e).splitlines()[0]}") from None
         self.inputs = {i.name: i for i in self.sess.get_inputs()}

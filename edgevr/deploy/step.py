@@ -102,14 +102,22 @@ class StepGraph:
 
 
 def open_step(root: Path, manifest: dict, providers: list[str], threads: int = 0) -> StepGraph | None:
-    """The artifact's step graph on a CPU session (the options of engine.Graph), or None: no decoder_step.onnx,
-    or CUDA (the old path)."""
+    """The artifact's step graph on a CPU session, or None: no decoder_step.onnx, or CUDA (the old path). Its
+    weights are read from decoder.onnx.data, which decoder.onnx reads too (or, exported before that, from the
+    graph itself); each session still holds its own prepacked copy (benchmarks/bench_decode_step.py --sharing)."""
     name = (manifest.get("decode_step") or {}).get("file")
     if not name or Path(name).name != name or providers[0] != "CPUExecutionProvider":
         return None
+    return StepGraph(Path(root) / name, session_options(threads), providers)
+
+
+def session_options(threads: int = 0) -> ort.SessionOptions:
+    """The runtime's session options (both decoder graphs, the vision graph)."""
     opts = ort.SessionOptions()
     opts.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
+    # masked softmax scores underflow to denormals, which this class of CPU handles ~6x slower; flushing
+    # them changes attention weights of ~1e-45 only (the export gate's logits/tokens are unaffected)
     opts.add_session_config_entry("session.set_denormal_as_zero", "1")
     if threads:
         opts.intra_op_num_threads = threads
-    return StepGraph(Path(root) / name, opts, providers)
+    return opts

@@ -6,7 +6,8 @@ vision.onnx   pixels (+ host-computed index tensors for Qwen's dynamic resolutio
 decoder.onnx  inputs_embeds, position ids ((3, 1, T) for M-RoPE), bool attention mask(s), past KV -> last-token
               logits, final hidden states, present KV (the fast loop's pass-1 cache reuse, on ORT).
 decoder_step.onnx  the decode step (T=1) on GroupQueryAttention writing the KV in place (edgevr.export.step),
-              where it reproduces decoder.onnx; manifest.decode_step says which (file null: the old path).
+              where it reproduces decoder.onnx; manifest.decode_step says which (file null: the old path). Both
+              graphs then read their common weights (quantised too) from one file, decoder.onnx.data.
 embed_tokens.npy, reasoner.npz (the fused kernel's weights), tokenizer.json, chat_template.jinja,
 preprocessor_config.json and manifest.json (dims, sequence strings, quantisation, sha256 of every file and the
 validation report of the artifact against the torch loop).
@@ -50,7 +51,7 @@ def export_artifact(cfg: ExportConfig, bb=None, reasoner=None, progress: bool = 
     from edgevr.export.graphs import export_decoder, export_vision
     from edgevr.export.manifest import manifest, write_tables
     from edgevr.export.quantize import byte_report, quantize_graph, weight_bytes
-    from edgevr.export.step import export_step_graph
+    from edgevr.export.step import export_step_graph, share_weights
 
     if cfg.quant not in QUANTS:
         raise EdgevrError(f"unknown --quant {cfg.quant!r} for export; use one of {', '.join(QUANTS)}")
@@ -103,6 +104,8 @@ def export_artifact(cfg: ExportConfig, bb=None, reasoner=None, progress: bool = 
         if cfg.quant != "none":
             for graph in ["decoder.onnx"] + ([step["file"]] if step["file"] else []):
                 quantize_graph(tmp / graph, 8 if cfg.quant == "int8" else 4, cfg)
+        if step["file"]:
+            step.update(share_weights(tmp))
         if cfg.vision_quant == "int8":
             quantize_graph(tmp / "vision.onnx", 8, cfg)
         sizes = byte_report(tmp, fp32)

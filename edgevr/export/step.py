@@ -115,7 +115,7 @@ def step_inexact(bb) -> str | None:
 def export_step(bb, path: Path, decoder: Path) -> None:
     """Trace StepDecoder (legacy exporter: the custom op is an autograd.Function's symbolic), then give every
     initializer that equals one of decoder.onnx's that one's name: the same exported weights, by name, through
-    quantisation too (ORT still holds one copy per session: see benchmarks/bench_decode_step.py's rss_mib)."""
+    quantisation too (share_weights then stores them once)."""
     import warnings
 
     tc = bb.text_config
@@ -168,6 +168,66 @@ def share_names(path: Path, decoder: Path, out: Path, large: bool) -> None:
         node.input[:] = [rename.get(i, i) for i in node.input]
     onnx.save_model(m, str(out), save_as_external_data=large, all_tensors_to_one_file=True,
                     location=out.name + ".data")
+
+
+SHARED_DATA = "decoder.onnx.data"  # decoder.onnx's external data (a large graph's PATH.data), read by both graphs
+MIN_SHARED = 64  # bytes: smaller initializers (scalars, shapes) stay inside each graph
+ALIGN = 4096  # onnxruntime maps a tensor at a page-aligned offset into memory instead of reading it
+
+
+def _key(t) -> tuple:
+    return t.data_type, tuple(t.dims), hashlib.sha256(t.raw_data).digest()
+
+
+def _point(t, offset: int, length: int) -> None:
+    from onnx.external_data_helper import set_external_data
+
+    set_external_data(t, SHARED_DATA, offset, length)
+    t.ClearField("raw_data")
+
+
+def _write_shared(root: Path) -> dict:
+    """decoder.onnx's initializers of MIN_SHARED bytes or more into decoder.onnx.data (equal tensors once, those
+    of a page or more page-aligned); returns {_key: (offset, length)}."""
+    import onnx
+
+    path, at = root / "decoder.onnx", {}
+    model = onnx.load(str(path))
+    tmp = root / f".{SHARED_DATA}.tmp"
+    with open(tmp, "wb") as f:
+        for t in model.graph.initializer:
+            if len(t.raw_data) < MIN_SHARED:
+                continue
+            k = _key(t)
+            if k not in at:
+                f.seek(-f.tell() % (ALIGN if len(t.raw_data) >= ALIGN else 64), 1)
+                at[k] = f.tell(), f.write(t.raw_data)
+            _point(t, *at[k])
+    tmp.replace(root / SHARED_DATA)
+    onnx.save_model(model, str(path))
+    return at
+
+
+def share_weights(root: Path) -> dict:
+    """One copy on disk of what decoder.onnx and decoder_step.onnx both hold, after quantisation (so the quantised
+    weights, scales and zero points): each step-graph initializer with the type, shape and bytes of one in
+    decoder.onnx.data points at it there; the others stay in decoder_step.onnx. Returns the manifest's account."""
+    import onnx
+
+    at = _write_shared(root)
+    path = root / STEP_FILE
+    model = onnx.load(str(path))
+    shared = own = 0
+    for t in model.graph.initializer:
+        hit = at.get(_key(t)) if len(t.raw_data) >= MIN_SHARED else None
+        if hit:
+            _point(t, *hit)
+            shared += hit[1]
+        else:
+            own += len(t.raw_data)
+    onnx.save_model(model, str(path))
+    path.with_name(path.name + ".data").unlink(missing_ok=True)  # a large step graph's own copy
+    return dict(weights=SHARED_DATA, shared_bytes=shared, own_bytes=own)
 
 
 def export_step_graph(bb, root: Path, cfg) -> dict:
