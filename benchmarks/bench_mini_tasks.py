@@ -2,13 +2,19 @@
 order-dependent synthetic sequences (edgevr.synth_seq) and the navigation simulator (edgevr.navsim).
 
     python benchmarks/bench_mini_tasks.py --out runs/mini-tasks --json benchmarks/results/mini_tasks.json
+    python benchmarks/bench_mini_tasks.py --model runs/tasks/model --reasoner edgevr/models/mini-social/reasoner \
+        --max-steps 30 --out runs/tasks-bench --json benchmarks/results/mini_tasks_continued.json
+        # training/mini/tasks_continue.py's model; the loop rows with the shipped reasoner
 
-  mementos    `edgevr ablate --task mementos --data synthetic-order` rows plain / duplicated image / loop: the
-              text overlap (ROUGE-L F1) with the reference; no judge model runs offline, so the judge column is n/a
+  mementos    `edgevr ablate --task mementos --data synthetic-order` rows plain / duplicated image / loop: the score
+              of the rule judge (`--judge-model rules`, edgevr.judge.RuleJudge: deterministic rules reading the
+              order of synth_seq's events, not an LLM judge) and the text overlap (ROUGE-L F1) with the reference;
+              --max-new-tokens 48 by default (mini-social's tokenizer spends up to 35 tokens on a reference)
   navigation  `edgevr ablate --task navigation` rows plain / loop: mean start and final distance to the goal,
-              the share of replies that were no action, successes
-Writes the JSON (both tables, the machine) and a markdown table beside it. The recipe trains neither task, so
-these rows measure what the intention-trained model does out of its training distribution.
+              the share of replies that were no action, successes; and the expert (edgevr.navsim.Expert, the
+              simulator's true state, no model) on the same episodes and steps, for reference
+Writes the JSON (both tables, the machine) and a markdown table beside it. The shipped recipe trains neither task,
+so its rows measure what the intention-trained model does out of its training distribution.
 """
 
 from __future__ import annotations
@@ -30,6 +36,25 @@ def task_rows(table: list[dict], keys: list[str]) -> list[dict]:
             for t in table]
 
 
+def expert_row(episodes: int, max_steps: int, seed: int) -> dict:
+    """edgevr.navsim.Expert on the navigation rows' episodes, run as the eval runs a model (ending at "stay")."""
+    from edgevr.navsim import Expert, NavSim, make_episodes
+
+    sim, start, final, success = NavSim(size=(8, 8)), [], [], []  # the expert never looks at the view
+    for ep in make_episodes(episodes, seed):
+        sim.reset(ep)
+        expert, d0 = Expert(sim.room, ep.goal_name), sim.distance_to_goal()
+        for _ in range(max_steps):
+            if not sim.step(expert.act(*sim.pose)):
+                break
+        start.append(d0)
+        final.append(sim.distance_to_goal())
+        success.append(float(sim.success()))
+    return {"row": "expert", "name": "expert (simulator state, no model)", "n": episodes,
+            "mean_start_distance": sum(start) / episodes, "mean_final_distance": sum(final) / episodes,
+            "malformed_rate": 0.0, "success_rate": sum(success) / episodes}
+
+
 def markdown(report: dict) -> str:
     def fmt(v, pattern):
         return "n/a" if v is None else pattern.format(v)
@@ -38,6 +63,7 @@ def markdown(report: dict) -> str:
     lines = [f"# {report['model']} on Mementos-style sequences and navigation", "",
              f"Machine: {m.get('processor', '?')} ({m.get('cpus', '?')} CPUs), {m.get('threads', '?')} torch thread(s). Command: `{report['command']}`", "",
              f"## Mementos ({report['mementos']['sequences']} synthetic-order sequences, frames as one grid image)", "",
+             f"Judge: {report['mementos'].get('judge') or 'none'}.", "",
              "| row | n | judge score (1-5) | text overlap (ROUGE-L F1) |", "|---|---|---|---|"]
     lines += [f"| {r['name']} | {r['n']} | {fmt(r.get('mean_judge_score'), '{:.2f}')} | "
               f"{fmt(r.get('mean_overlap'), '{:.3f}')} |" for r in report["mementos"]["rows"]]
@@ -53,7 +79,11 @@ def markdown(report: dict) -> str:
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--model", default="mini-social")
+    ap.add_argument("--model", default="mini-social", help="a preset, shipped model or checkpoint directory")
+    ap.add_argument("--reasoner", default="auto", help="the loop rows' reasoner (auto: a shipped model's own; a "
+                    "checkpoint needs a directory, e.g. edgevr/models/mini-social/reasoner)")
+    ap.add_argument("--judge", default="rules", choices=("rules", "none"), help="mementos judge: the rule judge")
+    ap.add_argument("--max-new-tokens", type=int, default=48, help="mementos replies")
     ap.add_argument("--sequences", type=int, default=100)
     ap.add_argument("--episodes", type=int, default=20)
     ap.add_argument("--max-steps", type=int, default=10)
@@ -66,22 +96,27 @@ def main(argv=None) -> int:
     from edgevr.ablate import pick_rows, run_ablation
     from edgevr.benchlib.env import machine_info
     from edgevr.eval import EvalConfig
+    from edgevr.eval.mementos import judge_label
 
     torch.set_num_threads(args.threads)
     t0, out, progress = time.time(), Path(args.out), sys.stderr.isatty()
-    mem = EvalConfig(task="mementos", model=args.model, data="synthetic-order", synthetic_n=args.sequences,
+    judge = None if args.judge == "none" else args.judge
+    mem = EvalConfig(task="mementos", model=args.model, reasoner=args.reasoner, data="synthetic-order",
+                     synthetic_n=args.sequences, judge_model=judge, max_new_tokens=args.max_new_tokens,
                      out=str(out / "mementos"))
     _, mem_table = run_ablation(mem, pick_rows(MEMENTOS_ROWS), resume=True, progress=progress)
-    nav = EvalConfig(task="navigation", model=args.model, episodes=args.episodes, max_steps=args.max_steps,
-                     out=str(out / "navigation"))
+    nav = EvalConfig(task="navigation", model=args.model, reasoner=args.reasoner, episodes=args.episodes,
+                     max_steps=args.max_steps, out=str(out / "navigation"))
     _, nav_table = run_ablation(nav, pick_rows(NAVIGATION_ROWS), resume=True, progress=progress)
+    nav_rows = task_rows(nav_table, ["mean_start_distance", "mean_final_distance", "malformed_rate", "success_rate"])
     report = {"model": args.model, "command": " ".join(["python", "benchmarks/bench_mini_tasks.py", *(
               argv if argv is not None else sys.argv[1:])]),
-              "mementos": {"sequences": args.sequences, "data": "synthetic-order",
+              "reasoner": args.reasoner,
+              "mementos": {"sequences": args.sequences, "data": "synthetic-order", "judge": judge_label(mem),
+                           "max_new_tokens": args.max_new_tokens,
                            "rows": task_rows(mem_table, ["mean_judge_score", "mean_overlap"])},
               "navigation": {"episodes": args.episodes, "max_steps": args.max_steps,
-                             "rows": task_rows(nav_table, ["mean_start_distance", "mean_final_distance",
-                                                           "malformed_rate", "success_rate"])},
+                             "rows": nav_rows + [expert_row(args.episodes, args.max_steps, nav.data_seed)]},
               "machine": machine_info("cpu") | {"threads": args.threads}, "wall_s": round(time.time() - t0, 1)}
     write_results(args.json, report, markdown(report))
     return 0

@@ -242,6 +242,85 @@ class History:
         return len(self.views) == self.k and all(m == self.moves for m, _ in self.views)
 
 
+STOP_DISTANCE = 0.7  # the expert says "stay" within this distance of the goal's centre (success: SUCCESS_DISTANCE)
+
+
+def free_mask(room: Room, xs: np.ndarray, ys: np.ndarray, radius: float = AGENT_RADIUS) -> np.ndarray:
+    """Room.free at every point of the arrays xs, ys (same shape), vectorised."""
+    ok = (xs >= radius) & (xs <= room.width - radius) & (ys >= radius) & (ys <= room.depth - radius)
+    for t in room.things:
+        for p in t.parts:
+            cx, cy = t.x + p.dx, t.y + p.dy
+            if p.shape == "box":
+                qx = np.maximum(np.abs(xs - cx) - p.hx, 0.0)
+                qy = np.maximum(np.abs(ys - cy) - p.hy, 0.0)
+                ok &= qx * qx + qy * qy >= radius * radius
+            else:
+                ok &= np.hypot(xs - cx, ys - cy) >= p.hx + radius
+    return ok
+
+
+class Expert:
+    """A shortest-path policy on the simulator's true state (no image): the geodesic distance to the goal region
+    (free floor within `stop` - `cell` m of the goal's centre) over free grid cells of `cell` m, 8-connected; at
+    each pose, of the 360 / TURN_DEG headings the agent can turn to, the one whose forward step lands lowest on that
+    field (steps that Room.free refuses are never taken). "stay" within `stop` m of the goal's centre; "forward"
+    when the current heading's step is within `tol` m of the best and gets nearer; otherwise a turn toward the best
+    heading, the shorter way (left when both are as short)."""
+
+    def __init__(self, room: Room, goal_name: str, stop: float = STOP_DISTANCE, cell: float = 0.05,
+                 tol: float = 0.02):
+        self.room, self.stop, self.cell, self.tol = room, stop, cell, tol
+        g = room.goal(goal_name)
+        self.gx, self.gy = g.x, g.y
+        nx, ny = int(round(room.width / cell)), int(round(room.depth / cell))
+        xs, ys = np.meshgrid((np.arange(nx) + 0.5) * cell, (np.arange(ny) + 0.5) * cell, indexing="ij")
+        free = free_mask(room, xs, ys)
+        # the field's region a cell inside the stop radius: the field's low end is then always past "stay"
+        d = np.where(free & (np.hypot(xs - g.x, ys - g.y) <= stop - cell), 0.0, np.inf)
+        if not np.isfinite(d).any():
+            raise EdgevrError(f"navsim: no free floor within {stop} m of the {goal_name}")
+        pad = np.full((nx + 2, ny + 2), np.inf)
+        moves = [(di, dj, cell * math.hypot(di, dj)) for di in (-1, 0, 1) for dj in (-1, 0, 1) if di or dj]
+        while True:  # Bellman-Ford sweeps of the 8 neighbours until nothing shortens: exact on this grid graph
+            pad[1:-1, 1:-1] = d
+            best = d.copy()
+            for di, dj, w in moves:
+                best = np.minimum(best, pad[1 + di:nx + 1 + di, 1 + dj:ny + 1 + dj] + w)
+            best = np.where(free, best, np.inf)
+            if np.array_equal(best, d):
+                break
+            d = best
+        self.field = d
+
+    def value(self, x: float, y: float) -> float:
+        """The field at a point: the least, over the 3 x 3 cells around it, of the cell's value plus the way to it."""
+        i, j, c = int(x / self.cell), int(y / self.cell), self.cell
+        best = math.inf
+        for a in range(max(i - 1, 0), min(i + 2, self.field.shape[0])):
+            for b in range(max(j - 1, 0), min(j + 2, self.field.shape[1])):
+                best = min(best, self.field[a, b] + math.hypot(x - (a + 0.5) * c, y - (b + 0.5) * c))
+        return best
+
+    def act(self, x: float, y: float, yaw_deg: float) -> str:
+        if math.hypot(x - self.gx, y - self.gy) <= self.stop:
+            return "stay"
+        turns = int(round(360 / TURN_DEG))
+        ahead = []  # (field after the step, turns to reach that heading: + left, - right)
+        for k in range(turns):
+            a = math.radians(yaw_deg + k * TURN_DEG)
+            nx, ny = x + STEP_M * math.cos(a), y + STEP_M * math.sin(a)
+            if self.room.free(nx, ny):
+                ahead.append((self.value(nx, ny), k if k <= turns // 2 else k - turns))
+        if not ahead:
+            return "left"
+        best, turn = min(ahead, key=lambda v: (v[0], abs(v[1]), -v[1]))
+        here = next((v for v, t in ahead if t == 0), math.inf)
+        if here <= best + self.tol and here < self.value(x, y):
+            return "forward"
+        return "left" if turn > 0 or (turn == 0 and best >= self.value(x, y)) else "right"
+
+
 def _fog(perp: np.ndarray) -> np.ndarray:
     return np.clip(1.12 - 0.07 * perp, 0.45, 1.0)
 

@@ -263,9 +263,15 @@ def test_bench_mini_tasks_writes_both_tables(tmp_path):
     assert [r["row"] for r in report["mementos"]["rows"]] == ["plain-image_first", "duplicate_image",
                                                             "loop-image_first"]
     assert all(r["n"] == 2 and 0 <= r["mean_overlap"] <= 1 for r in report["mementos"]["rows"])
-    assert [r["row"] for r in report["navigation"]["rows"]] == ["plain-image_first", "loop-image_first"]
+    # the rule judge fills the judge column (a random tiny model's reply states no event: 1)
+    assert all(1 <= r["mean_judge_score"] <= 5 for r in report["mementos"]["rows"])
+    assert "not an LLM judge" in report["mementos"]["judge"]
+    assert [r["row"] for r in report["navigation"]["rows"]] == ["plain-image_first", "loop-image_first", "expert"]
     assert all(r["n"] == 1 and r["mean_final_distance"] >= 0 for r in report["navigation"]["rows"])
-    assert "| loop, image first |" in out.with_suffix(".md").read_text()
+    expert = report["navigation"]["rows"][-1]  # the simulator-state expert on the same episode and steps
+    assert expert["mean_final_distance"] <= expert["mean_start_distance"] and expert["malformed_rate"] == 0
+    md = out.with_suffix(".md").read_text()
+    assert "| loop, image first |" in md and "| expert (simulator state, no model) |" in md
 
 
 def test_bench_mini_heldout_loss_is_paired_per_row(tmp_path):

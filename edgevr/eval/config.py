@@ -35,7 +35,9 @@ class EvalConfig(ModelArgs):  # model, reasoner, order, ablation, dtype, quant, 
     max_frames: int | None = field(default=None, metadata=arg(
         "mementos --frames multi: at most N frames per item, subsampled evenly (first and last kept)",
         type=Range(int, 1, 10 ** 6)))
-    judge_model: str | None = field(default=None, metadata=arg("mementos: a preset or checkpoint run as the judge"))
+    judge_model: str | None = field(default=None, metadata=arg(
+        "mementos: a preset or checkpoint run as the judge, or rules (deterministic rules for synthetic-order "
+        "references, edgevr.judge.RuleJudge: not an LLM judge)"))
     judge_url: str | None = field(default=None, metadata=arg(
         "mementos: an OpenAI-compatible server (API key from $EDGEVR_JUDGE_API_KEY)"))
     judge_name: str = field(default="default", metadata=arg("the model name sent to --judge-url"))

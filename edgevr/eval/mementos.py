@@ -1,5 +1,6 @@
 """mementos: a sequence of frames -> an open description, scored 1-5 by a judge (`--judge-model`: a local model
-run through edgevr; `--judge-url`: an OpenAI-compatible server) and always by a deterministic text overlap
+run through edgevr, or `rules`: edgevr.judge.RuleJudge, deterministic rules for synthetic-order references, not an
+LLM judge; `--judge-url`: an OpenAI-compatible server) and always by a deterministic text overlap
 (ROUGE-L F1, labelled as not the paper's metric). The frames are composed into one grid image, or with --frames
 multi given as one k-image prompt.
 
@@ -18,7 +19,7 @@ from edgevr.eval.config import EvalConfig
 from edgevr.eval.synthetic import synthetic_mementos
 from edgevr.eval.task import (BadSample, Context, Item, line_id, mean, per_sample_latency, result_fields, sample_image,
                               timed_answer)
-from edgevr.judge import OVERLAP_METRIC, HttpJudge, LocalJudge, build_judge_prompt, overlap_score
+from edgevr.judge import OVERLAP_METRIC, RULES_JUDGE, HttpJudge, LocalJudge, RuleJudge, overlap_score
 
 PROMPT = ("These are {n} frames from a robot's camera, in order from left to right and top to bottom. "
           "Describe what happens in the sequence.")
@@ -49,6 +50,8 @@ def compose_grid(frames, gap: int = 4):
 
 
 def load_judge(cfg: EvalConfig):
+    if cfg.judge_model == RULES_JUDGE:
+        return RuleJudge()
     if cfg.judge_model:
         return LocalJudge.load(cfg.judge_model, dtype=cfg.dtype)
     if cfg.judge_url:
@@ -57,6 +60,8 @@ def load_judge(cfg: EvalConfig):
 
 
 def judge_label(cfg: EvalConfig) -> str | None:
+    if cfg.judge_model == RULES_JUDGE:
+        return "rules: synth_seq event order (edgevr.judge.RuleJudge, not an LLM judge)"
     if cfg.judge_model:
         return f"local:{cfg.judge_model}"
     if cfg.judge_url:
@@ -108,7 +113,7 @@ class Mementos:
                "raw": res.answer, "label": r.description, "overlap": overlap_score(res.answer, r.description),
                "judge_reply": None, "judge_score": None, **result_fields(res, ms)}
         if ctx.judge is not None:
-            rec["judge_reply"] = ctx.judge.complete(build_judge_prompt(res.answer, r.description))
+            rec["judge_reply"] = ctx.judge.reply(res.answer, r.description)
             rec["judge_score"] = parse_judge_score(rec["judge_reply"])
         return rec
 
