@@ -20,12 +20,13 @@ so its rows measure what the intention-trained model does out of its training di
 from __future__ import annotations
 
 import argparse
+import json
 import sys
 import time
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from bench_mini import write_results  # noqa: E402
+from bench_mini import paired_diff, write_results  # noqa: E402
 
 MEMENTOS_ROWS = "plain-image_first,duplicate_image,loop-image_first"
 NAVIGATION_ROWS = "plain-image_first,loop-image_first"
@@ -55,6 +56,23 @@ def expert_row(episodes: int, max_steps: int, seed: int) -> dict:
             "malformed_rate": 0.0, "success_rate": sum(success) / episodes}
 
 
+def paired(base: Path, table: list[dict], metric: str, pairs: list[tuple[str, str]]) -> dict:
+    """b - a per item (sequence or episode, matched by id) over the items both rows ran, with a percentile-bootstrap
+    95% interval (items resampled); None scores (unparsed judge replies) drop the item."""
+    import numpy as np
+
+    recs = {t["row"]: {r["id"]: r.get(metric) for r in (json.loads(x) for x in
+                                                      (base / t["row"] / "records.jsonl").read_text().splitlines())}
+            for t in table}
+    out = {}
+    for a, b in pairs:
+        if a in recs and b in recs:
+            ids = [i for i in recs[a] if i in recs[b] and recs[a][i] is not None and recs[b][i] is not None]
+            va, vb = (np.array([float(recs[x][i]) for i in ids]) for x in (a, b))
+            out[f"{b} - {a}"] = dict(n=len(ids), **paired_diff(va, vb))
+    return out
+
+
 def markdown(report: dict) -> str:
     def fmt(v, pattern):
         return "n/a" if v is None else pattern.format(v)
@@ -67,6 +85,7 @@ def markdown(report: dict) -> str:
              "| row | n | judge score (1-5) | text overlap (ROUGE-L F1) |", "|---|---|---|---|"]
     lines += [f"| {r['name']} | {r['n']} | {fmt(r.get('mean_judge_score'), '{:.2f}')} | "
               f"{fmt(r.get('mean_overlap'), '{:.3f}')} |" for r in report["mementos"]["rows"]]
+    lines += _paired_lines(report["mementos"].get("paired", {}), "judge score")
     nav = report["navigation"]
     lines += ["", f"## Navigation ({nav['episodes']} episodes x {nav['max_steps']} steps, navsim)", "",
               "| row | episodes | mean start distance (m) | mean final distance (m) | replies not an action | success |",
@@ -74,7 +93,15 @@ def markdown(report: dict) -> str:
     lines += [f"| {r['name']} | {r['n']} | {fmt(r.get('mean_start_distance'), '{:.2f}')} | "
               f"{fmt(r.get('mean_final_distance'), '{:.2f}')} | {fmt(r.get('malformed_rate'), '{:.3f}')} | "
               f"{fmt(r.get('success_rate'), '{:.2f}')} |" for r in nav["rows"]]
+    lines += _paired_lines(nav.get("paired", {}), "final distance (m)")
     return "\n".join(lines) + "\n"
+
+
+def _paired_lines(pairs: dict, what: str) -> list[str]:
+    if not pairs:
+        return []
+    return ["", f"| paired (items resampled) | n | {what} diff [95% CI] |", "|---|---|---|"] + [
+        f"| {k} | {v['n']} | {v['diff']:+.3f} [{v['ci'][0]:+.3f}, {v['ci'][1]:+.3f}] |" for k, v in pairs.items()]
 
 
 def main(argv=None) -> int:
@@ -104,19 +131,23 @@ def main(argv=None) -> int:
     mem = EvalConfig(task="mementos", model=args.model, reasoner=args.reasoner, data="synthetic-order",
                      synthetic_n=args.sequences, judge_model=judge, max_new_tokens=args.max_new_tokens,
                      out=str(out / "mementos"))
-    _, mem_table = run_ablation(mem, pick_rows(MEMENTOS_ROWS), resume=True, progress=progress)
+    mem_dir, mem_table = run_ablation(mem, pick_rows(MEMENTOS_ROWS), resume=True, progress=progress)
     nav = EvalConfig(task="navigation", model=args.model, reasoner=args.reasoner, episodes=args.episodes,
                      max_steps=args.max_steps, out=str(out / "navigation"))
-    _, nav_table = run_ablation(nav, pick_rows(NAVIGATION_ROWS), resume=True, progress=progress)
+    nav_dir, nav_table = run_ablation(nav, pick_rows(NAVIGATION_ROWS), resume=True, progress=progress)
     nav_rows = task_rows(nav_table, ["mean_start_distance", "mean_final_distance", "malformed_rate", "success_rate"])
     report = {"model": args.model, "command": " ".join(["python", "benchmarks/bench_mini_tasks.py", *(
               argv if argv is not None else sys.argv[1:])]),
               "reasoner": args.reasoner,
               "mementos": {"sequences": args.sequences, "data": "synthetic-order", "judge": judge_label(mem),
                            "max_new_tokens": args.max_new_tokens,
-                           "rows": task_rows(mem_table, ["mean_judge_score", "mean_overlap"])},
+                           "rows": task_rows(mem_table, ["mean_judge_score", "mean_overlap"]),
+                           "paired": paired(mem_dir, mem_table, "judge_score", [("plain-image_first", "loop-image_first"),
+                                                                       ("duplicate_image", "loop-image_first"),
+                                                                       ("plain-image_first", "duplicate_image")])},
               "navigation": {"episodes": args.episodes, "max_steps": args.max_steps,
-                             "rows": nav_rows + [expert_row(args.episodes, args.max_steps, nav.data_seed)]},
+                             "rows": nav_rows + [expert_row(args.episodes, args.max_steps, nav.data_seed)],
+                             "paired": paired(nav_dir, nav_table, "final_distance", [("plain-image_first", "loop-image_first")])},
               "machine": machine_info("cpu") | {"threads": args.threads}, "wall_s": round(time.time() - t0, 1)}
     write_results(args.json, report, markdown(report))
     return 0

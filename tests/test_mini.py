@@ -268,6 +268,11 @@ def test_bench_mini_tasks_writes_both_tables(tmp_path):
     assert "not an LLM judge" in report["mementos"]["judge"]
     assert [r["row"] for r in report["navigation"]["rows"]] == ["plain-image_first", "loop-image_first", "expert"]
     assert all(r["n"] == 1 and r["mean_final_distance"] >= 0 for r in report["navigation"]["rows"])
+    by = {r["row"]: r for r in report["mementos"]["rows"]}  # paired over the same sequences
+    pair = report["mementos"]["paired"]["loop-image_first - plain-image_first"]
+    assert pair["n"] == 2 and pair["diff"] == pytest.approx(by["loop-image_first"]["mean_judge_score"]
+                                                            - by["plain-image_first"]["mean_judge_score"])
+    assert report["navigation"]["paired"]["loop-image_first - plain-image_first"]["n"] == 1
     expert = report["navigation"]["rows"][-1]  # the simulator-state expert on the same episode and steps
     assert expert["mean_final_distance"] <= expert["mean_start_distance"] and expert["malformed_rate"] == 0
     md = out.with_suffix(".md").read_text()
