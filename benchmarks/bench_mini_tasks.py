@@ -23,6 +23,7 @@ import argparse
 import json
 import sys
 import time
+from dataclasses import replace
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
@@ -115,6 +116,8 @@ def main(argv=None) -> int:
     ap.add_argument("--episodes", type=int, default=20)
     ap.add_argument("--max-steps", type=int, default=10)
     ap.add_argument("--threads", type=int, default=1)
+    ap.add_argument("--plain-adapter", default=None, help="a plain + adapter control's merged model (edgevr train "
+                    "--plain-adapter's OUT/model): its plain rows, paired against plain and the loop")
     ap.add_argument("--out", default="runs/mini-tasks")
     ap.add_argument("--json", required=True)
     args = ap.parse_args(argv)
@@ -122,7 +125,7 @@ def main(argv=None) -> int:
 
     from edgevr.ablate import pick_rows, run_ablation
     from edgevr.benchlib.env import machine_info
-    from edgevr.eval import EvalConfig
+    from edgevr.eval import EvalConfig, run_eval
     from edgevr.eval.mementos import judge_label
 
     torch.set_num_threads(args.threads)
@@ -135,19 +138,26 @@ def main(argv=None) -> int:
     nav = EvalConfig(task="navigation", model=args.model, reasoner=args.reasoner, episodes=args.episodes,
                      max_steps=args.max_steps, out=str(out / "navigation"))
     nav_dir, nav_table = run_ablation(nav, pick_rows(NAVIGATION_ROWS), resume=True, progress=progress)
+    pairs = {"mementos": [("plain-image_first", "loop-image_first"), ("duplicate_image", "loop-image_first"),
+                          ("plain-image_first", "duplicate_image")],
+             "navigation": [("plain-image_first", "loop-image_first")]}
+    if args.plain_adapter:
+        for cfg, d, table in ((mem, mem_dir, mem_table), (nav, nav_dir, nav_table)):
+            rc = replace(cfg, model=args.plain_adapter, mode="baseline", reasoner=None, out=str(d / "plain_adapter"))
+            table.append({"row": "plain_adapter", "name": "plain + adapter (LoRA at the reasoner's size, merged)",
+                          "summary": run_eval(rc, resume=True, progress=progress)})
+            pairs[cfg.task] += [("plain-image_first", "plain_adapter"), ("plain_adapter", "loop-image_first")]
     nav_rows = task_rows(nav_table, ["mean_start_distance", "mean_final_distance", "malformed_rate", "success_rate"])
-    report = {"model": args.model, "command": " ".join(["python", "benchmarks/bench_mini_tasks.py", *(
+    report = {"model": args.model, "plain_adapter": args.plain_adapter, "command": " ".join(["python", "benchmarks/bench_mini_tasks.py", *(
               argv if argv is not None else sys.argv[1:])]),
               "reasoner": args.reasoner,
               "mementos": {"sequences": args.sequences, "data": "synthetic-order", "judge": judge_label(mem),
                            "max_new_tokens": args.max_new_tokens,
                            "rows": task_rows(mem_table, ["mean_judge_score", "mean_overlap"]),
-                           "paired": paired(mem_dir, mem_table, "judge_score", [("plain-image_first", "loop-image_first"),
-                                                                       ("duplicate_image", "loop-image_first"),
-                                                                       ("plain-image_first", "duplicate_image")])},
+                           "paired": paired(mem_dir, mem_table, "judge_score", pairs["mementos"])},
               "navigation": {"episodes": args.episodes, "max_steps": args.max_steps,
                              "rows": nav_rows + [expert_row(args.episodes, args.max_steps, nav.data_seed)],
-                             "paired": paired(nav_dir, nav_table, "final_distance", [("plain-image_first", "loop-image_first")])},
+                             "paired": paired(nav_dir, nav_table, "final_distance", pairs["navigation"])},
               "machine": machine_info("cpu") | {"threads": args.threads}, "wall_s": round(time.time() - t0, 1)}
     write_results(args.json, report, markdown(report))
     return 0

@@ -258,15 +258,18 @@ def test_bench_mini_tasks_writes_both_tables(tmp_path):
     spec.loader.exec_module(mod)
     out = tmp_path / "results" / "tasks.json"
     assert mod.main(["--model", "tiny-qwen2.5-vl", "--sequences", "2", "--episodes", "1", "--max-steps", "2",
-                     "--out", str(tmp_path / "runs"), "--json", str(out)]) == 0
+                     "--plain-adapter", "tiny-qwen2.5-vl", "--out", str(tmp_path / "runs"), "--json", str(out)]) == 0
     report = json.loads(out.read_text())
     assert [r["row"] for r in report["mementos"]["rows"]] == ["plain-image_first", "duplicate_image",
-                                                            "loop-image_first"]
+                                                            "loop-image_first", "plain_adapter"]
+    same = report["mementos"]["paired"]["plain_adapter - plain-image_first"]  # here the "adapted" model is plain
+    assert same["n"] == 2 and same["diff"] == 0
     assert all(r["n"] == 2 and 0 <= r["mean_overlap"] <= 1 for r in report["mementos"]["rows"])
     # the rule judge fills the judge column (a random tiny model's reply states no event: 1)
     assert all(1 <= r["mean_judge_score"] <= 5 for r in report["mementos"]["rows"])
     assert "not an LLM judge" in report["mementos"]["judge"]
-    assert [r["row"] for r in report["navigation"]["rows"]] == ["plain-image_first", "loop-image_first", "expert"]
+    assert [r["row"] for r in report["navigation"]["rows"]] == ["plain-image_first", "loop-image_first",
+                                                              "plain_adapter", "expert"]
     assert all(r["n"] == 1 and r["mean_final_distance"] >= 0 for r in report["navigation"]["rows"])
     by = {r["row"]: r for r in report["mementos"]["rows"]}  # paired over the same sequences
     pair = report["mementos"]["paired"]["loop-image_first - plain-image_first"]
