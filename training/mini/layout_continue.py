@@ -27,6 +27,27 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 import train as recipe  # noqa: E402  (the mini recipe: its rows, plans and RandomHint)
 
 
+def continued_backbone(model: str):
+    """(backbone, its trained parameters): the recipe's stage 0 continued — LLM and merger, the tower's blocks frozen."""
+    from edgevr.backbones.load import load_backbone
+
+    bb = load_backbone(model)
+    bb.model.float().train()
+    for name, p in bb.model.named_parameters():
+        p.requires_grad_(not name.startswith("model.visual.") or name.startswith("model.visual.merger."))
+    return bb, [p for p in bb.model.parameters() if p.requires_grad]
+
+
+def optimizer(params, lr: float, steps: int):
+    """AdamW with 5 % linear warm-up, then cosine to 0 over `steps`."""
+    import torch
+
+    opt = torch.optim.AdamW(params, lr=lr, betas=(0.9, 0.95), weight_decay=0.01)
+    warm = max(1, steps // 20)
+    return opt, torch.optim.lr_scheduler.LambdaLR(opt, lambda s: min(1.0, (s + 1) / warm) * 0.5 * (
+        1 + math.cos(math.pi * min(1.0, s / max(1, steps)))))
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--model", default="mini-social")
@@ -43,7 +64,6 @@ def main(argv=None) -> int:
     args = ap.parse_args(argv)
     import torch
 
-    from edgevr.backbones.load import load_backbone
     from edgevr.datasets import read_train_files
     from edgevr.files import write_json
     from edgevr.loop import two_pass_loss
@@ -56,20 +76,13 @@ def main(argv=None) -> int:
     data = Path(args.data) if args.data else out / "data"
     if not args.data:
         recipe.make_data(data, recipe.BUDGETS["full"], 0)  # the shipped model's own scenes (seed 0; done once)
-    bb = load_backbone(args.model)
-    bb.model.float().train()
-    for name, p in bb.model.named_parameters():  # the recipe's stage 0: LLM + merger, the tower's blocks frozen
-        p.requires_grad_(not name.startswith("model.visual.") or name.startswith("model.visual.merger."))
-    params = [p for p in bb.model.parameters() if p.requires_grad]
+    bb, params = continued_backbone(args.model)
     records = read_train_files([data / "mcqtext_train.jsonl", data / "text_train.jsonl"]).records
     n_mcq = len((data / "mcqtext_train.jsonl").read_text().splitlines())  # the MCQ rows come first
     keep = [i for i, r in enumerate(records) if args.people or not any(Path(x).name.startswith("p") for x in r.image_paths)]
     pools = [[i for i in keep if i < n_mcq], [i for i in keep if i >= n_mcq]]  # half MCQ, half free text (L3's mix)
     exs = {o: Examples(bb, records, recipe.train_config(order=o), cache=64) for o in ("image_first", "prompt_first")}
-    opt = torch.optim.AdamW(params, lr=args.lr, betas=(0.9, 0.95), weight_decay=0.01)
-    warm = max(1, args.steps // 20)
-    sched = torch.optim.lr_scheduler.LambdaLR(opt, lambda s: min(1.0, (s + 1) / warm) * 0.5 * (
-        1 + math.cos(math.pi * min(1.0, s / max(1, args.steps)))))
+    opt, sched = optimizer(params, args.lr, args.steps)
     norm, log = {}, []
     for step in range(args.steps):
         rng = random.Random(f"edgevr-layout:{args.seed}:{step}")

@@ -22,7 +22,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import math
 import random
 import sys
 import time
@@ -31,6 +30,7 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 import tasks  # noqa: E402  (the navigation and sequence rows)
+from layout_continue import continued_backbone, optimizer  # noqa: E402  (the continuation's backbone and schedule)
 import train as recipe  # noqa: E402  (the mini recipe: its rows, layouts and RandomHint)
 
 POOLS = ("nav", "seq", "mcq", "text")
@@ -94,7 +94,7 @@ def main(argv=None) -> int:
     s = parse(argv)
     import torch
 
-    from edgevr.backbones import load_backbone, save_backbone
+    from edgevr.backbones import save_backbone
     from edgevr.benchlib.env import machine_info
     from edgevr.datasets import read_train_files
     from edgevr.files import write_json
@@ -121,11 +121,7 @@ def main(argv=None) -> int:
         pools[k] = list(range(len(records), len(records) + len(got)))
         records += got
 
-    bb = load_backbone(s.model)
-    bb.model.float().train()
-    for name, p in bb.model.named_parameters():  # the recipe's stage 0: LLM + merger, the tower's blocks frozen
-        p.requires_grad_(not name.startswith("model.visual.") or name.startswith("model.visual.merger."))
-    params = [p for p in bb.model.parameters() if p.requires_grad]
+    bb, params = continued_backbone(s.model)
     exs = {o: Examples(bb, records, recipe.train_config(order=o), cache=256) for o in ("image_first", "prompt_first")}
     val_files = {"navigation": task_data / "nav_val.jsonl", "sequences": task_data / "seq_val.jsonl",
                  "intentions": data / "mcqtext_val.jsonl"}
@@ -136,10 +132,7 @@ def main(argv=None) -> int:
     walls["val_before_s"] = round(time.time() - t, 1)
     recipe.log(f"tasks: validation loss before {before}")
 
-    opt = torch.optim.AdamW(params, lr=s.lr, betas=(0.9, 0.95), weight_decay=0.01)
-    warm = max(1, s.steps // 20)
-    sched = torch.optim.lr_scheduler.LambdaLR(opt, lambda k: min(1.0, (k + 1) / warm) * 0.5 * (
-        1 + math.cos(math.pi * min(1.0, k / max(1, s.steps)))))
+    opt, sched = optimizer(params, s.lr, s.steps)
     norm, log, t = {}, [], time.time()
     for step in range(s.steps):
         rng = random.Random(f"edgevr-tasks:{s.seed}:{step}")
