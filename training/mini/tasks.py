@@ -40,28 +40,32 @@ def write_rows(path: Path, rows: list[dict]) -> None:
 
 
 def rollout(sim, episode, history: int = 1, max_steps: int = 100, save=None) -> tuple[list[dict], bool]:
-    """One expert episode as the navigation eval runs it (Navigation.run's loop and History's window of views):
-    rows of (view paths, prompt, answer) and whether it ended in "stay" within the success radius. save(image,
-    step) stores a view and returns its path (default: the PIL image itself)."""
+    """One expert episode as the navigation eval runs it (Navigation.run's loop over navsim.History's window of
+    views): rows of (view paths, prompt, answer) and whether it ended in "stay" within the success radius.
+    save(image, n) stores the n-th distinct view and returns its path (default: the PIL image itself)."""
     from edgevr.eval.navigation import prompt_for
-    from edgevr.navsim import Expert
+    from edgevr.navsim import Expert, History
 
-    save = save or (lambda im, step: im)
+    save = save or (lambda im, n: im)
     sim.reset(episode)
-    expert = Expert(sim.room, episode.goal_name)
-    window, moves = [(0, save(sim.render(), 0))], 0  # History: (moves before the view, view), oldest first
+    expert, hist, saved = Expert(sim.room, episode.goal_name), History(history), {}
+    hist.observe(sim)
+
+    def stored(im):  # each rendered view once (the dict keeps the image alive, so its id stays its own)
+        if id(im) not in saved:
+            saved[id(im)] = (im, save(im, len(saved)))
+        return saved[id(im)][1]
+
     rows = []
     for k in range(max_steps):
         action = expert.act(*sim.pose)
-        views = [v for _, v in window]
+        views = [stored(im) for im in hist.frames]
         rows.append({"images": views, "question": prompt_for(episode.goal_text, len(views)),
                      "answer": action_json(action), "action": action, "step": k})
         moved = sim.step(action)
-        if not moved and len(window) == history and all(m == moves for m, _ in window):
+        if not moved and hist.settled:
             return rows, action == "stay" and sim.success()
-        moves += bool(moved)
-        view = window[-1] if not moved else (moves, save(sim.render(), k + 1))
-        window = (window + [view])[-history:]
+        hist.observe(sim, moved)
     return rows, False
 
 
