@@ -126,9 +126,8 @@ def check_pass1_prompts(call: Call, n: int) -> None:
 
 def suffix_spans(plan: Plan, image_token: int) -> int:
     """Image spans of pass 2 past its shared prefix with pass 1 (the k new ones, or all 2k)."""
-    ids = np.asarray(plan.pass2_ids[plan.reuse:])
-    starts = (ids == image_token) & np.concatenate([[True], ids[:-1] != image_token])
-    return int(starts.sum())
+    blocks = index.image_blocks(plan.pass2_ids, image_token)  # a shared prefix never ends inside a span
+    return int(blocks.max(initial=0) - blocks[:plan.reuse].max(initial=0))
 
 
 def pad_left(rows: list[list[int]], pad: int) -> tuple[np.ndarray, np.ndarray]:
