@@ -19,7 +19,7 @@ else()
   set(EDGEVR_OUT_DIR ${CMAKE_CURRENT_BINARY_DIR})
 endif()
 
-pybind11_add_module(_C csrc/reasoner_api.cpp csrc/reasoner_cpu.cpp)
+pybind11_add_module(_C csrc/reasoner_api.cpp csrc/reasoner_cpu.cpp csrc/decode_api.cpp csrc/decode_cpu.cpp)
 target_compile_definitions(_C PRIVATE EDGEVR_MODULE=_C)
 # OpenBLAS (scipy-openblas32) is dlopen()ed at import time, so nothing BLAS is needed to build.
 target_link_libraries(_C PRIVATE OpenMP::OpenMP_CXX ${CMAKE_DL_LIBS})

@@ -352,6 +352,10 @@ py::object fused_out(const py::object &z, WEIGHT_ARGS, const py::object &tok, co
 
 }  // namespace
 
+#ifndef EDGEVR_WITH_CUDA
+void register_decode(py::module_ &m);  // csrc/decode_api.cpp: the hand-fused decode step (CPU only)
+#endif
+
 PYBIND11_MODULE(EDGEVR_MODULE, m) {
   m.doc() = "edgevr fused visual-reasoner kernel: gated MLP -> unmerger -> scatter-add onto patch embeddings";
   py::class_<Pack>(m, "ReasonerPack",
@@ -409,6 +413,7 @@ PYBIND11_MODULE(EDGEVR_MODULE, m) {
         "Load OpenBLAS (scipy-openblas32's libscipy_openblas.so) for the CPU kernel; '' on success, else why not.");
   m.def("blas_config", &cpu_blas_config, "OpenBLAS's build string ('' when not loaded).");
   m.def("blas_ready", &cpu_blas_ready);
+  register_decode(m);
 #endif
 #ifdef EDGEVR_WITH_CUDA
   m.def("device_count", &cuda_device_count, "Number of visible CUDA devices (0 when there is no usable driver/GPU).");

@@ -22,6 +22,7 @@
 #include <type_traits>
 #include <vector>
 
+#include "fastmath.h"
 #include "reasoner.h"
 
 namespace {
@@ -38,8 +39,6 @@ std::mutex g_load;
 
 using bf16 = uint16_t;
 
-inline float bits_f(uint32_t u) { return __builtin_bit_cast(float, u); }
-inline uint32_t f_bits(float f) { return __builtin_bit_cast(uint32_t, f); }
 inline float to_f32(float x) { return x; }
 inline float to_f32(bf16 x) { return bits_f(uint32_t(x) << 16); }
 inline float to_f32(int8_t x) { return float(x); }
@@ -54,23 +53,6 @@ template <> inline float round_io<bf16>(float v) { return bits_f(bf16_hi(v)); }
 inline void store(float *o, float v) { *o = v; }
 inline void store(bf16 *o, float v) { *o = bf16(bf16_hi(v) >> 16); }
 
-// exp for x in float range: 2^n * p(r), |r| <= ln2/2, Cephes' degree-6 polynomial (relative error ~1e-7).
-inline float exp_f(float x) {
-  x = x < -87.0f ? -87.0f : x;
-  x = x > 88.0f ? 88.0f : x;
-  const float t = x * 1.44269504088896341f + 12582912.0f;  // 1.5 * 2^23: round to nearest integer
-  const float n = t - 12582912.0f;
-  const int32_t i = int32_t(f_bits(t)) - 0x4B400000;
-  const float r = x - n * 0.693359375f + n * 2.12194440e-4f;
-  float p = 1.9875691500e-4f;
-  p = p * r + 1.3981999507e-3f;
-  p = p * r + 8.3334519073e-3f;
-  p = p * r + 4.1665795894e-2f;
-  p = p * r + 1.6666665459e-1f;
-  p = p * r + 5.0000001201e-1f;
-  p = p * r * r + r + 1.0f;
-  return p * bits_f(uint32_t(i + 127) << 23);
-}
 inline float erf_f(float x) {  // Abramowitz-Stegun 7.1.26, |error| <= 1.5e-7
   const float a = std::fabs(x), t = 1.0f / (1.0f + 0.3275911f * a);
   const float poly = ((((1.061405429f * t - 1.453152027f) * t + 1.421413741f) * t - 0.284496736f) * t +

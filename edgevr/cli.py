@@ -12,7 +12,7 @@ import sys
 import warnings
 from pathlib import Path
 
-from edgevr.cliargs import TOKENS, UNIT, Parser, add_compile_decode, add_max_pixels, add_model_args
+from edgevr.cliargs import TOKENS, UNIT, Parser, add_decode, add_max_pixels, add_model_args
 from edgevr.constants import DEFAULT_MODEL, SHIPPED_ARTIFACT
 from edgevr.errors import EdgevrError
 
@@ -27,7 +27,7 @@ COMMANDS = {"bench": "edgevr.bench", "train": "edgevr.train.cli", "sweep": "edge
 def add_run_parser(sub) -> None:
     p = sub.add_parser("run", help="answer one question about one image")
     add_model_args(p)
-    add_compile_decode(p)
+    add_decode(p)
     p.add_argument("--image", action="append", default=[],
                    help="an image file; repeat it for several images in one prompt (their order is kept)")
     p.add_argument("--video", action="append", default=[],
@@ -105,7 +105,7 @@ def cmd_run(args) -> int:
         backend=args.backend, model=args.model, artifact=args.artifact,
         reasoner=None if baseline and args.backend == "torch" else args.reasoner, order=args.order,
         ablation=args.ablation, pass2_layout=args.pass2_layout, dtype=args.dtype, quant=args.quant, seed=args.seed,
-        device="auto" if args.backend == "onnx" else "cpu", compile_decode=args.compile_decode))
+        device="auto" if args.backend == "onnx" else "cpu", decode=args.decode))
     check_new_tokens(eng, req.max_new_tokens)
     res = eng.answer_request(image, req)
     if args.json:

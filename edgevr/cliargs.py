@@ -40,7 +40,7 @@ import typing
 from dataclasses import MISSING, dataclass, field, fields
 from pathlib import Path
 
-from edgevr.constants import ABLATIONS, DEFAULT_MODEL, DTYPES, ORDERS, PASS2_LAYOUTS, TORCH_QUANTS
+from edgevr.constants import ABLATIONS, DECODES, DEFAULT_MODEL, DTYPES, ORDERS, PASS2_LAYOUTS, TORCH_QUANTS
 from edgevr.errors import EdgevrError
 
 
@@ -296,11 +296,12 @@ def add_model_args(p: argparse.ArgumentParser, only=None) -> None:
     add_fields(p, ModelArgs, only=only)
 
 
-def add_compile_decode(p: argparse.ArgumentParser) -> None:
-    """--compile-decode: EngineSpec.compile_decode (edgevr.compiled; torch only, off by default)."""
-    p.add_argument("--compile-decode", action="store_true",
-                   help="torch: run the decode step as one torch.compile'd graph (compiled once per machine, cached "
-                        "under ~/.cache/edgevr/inductor or $EDGEVR_INDUCTOR_CACHE; CUDA graphs on a GPU)")
+def add_decode(p: argparse.ArgumentParser) -> None:
+    """--decode: EngineSpec.decode (torch only; eager by default)."""
+    p.add_argument("--decode", default="eager", choices=DECODES,
+                   help="torch: the decode step; eager = transformers' forward; native = one fused kernel call over "
+                        "the fp32 weights (CPU; edgevr.nativestep); compiled = one torch.compile'd graph (compiled "
+                        "once per machine, cached under ~/.cache/edgevr/inductor; CUDA graphs on a GPU)")
 
 
 def add_max_pixels(p: argparse.ArgumentParser, default=None) -> None:

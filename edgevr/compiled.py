@@ -1,4 +1,4 @@
-"""The opt-in compiled decode step (EngineSpec(compile_decode=True), `--compile-decode`): TorchBackend.step as one
+"""The opt-in compiled decode step (EngineSpec(decode="compiled"), `--decode compiled`): TorchBackend.step as one
 torch.compile'd graph (inductor) over the KV cache's preallocated buffers (runtime.KVCache). Prefill stays eager.
 
 Shapes: the graph takes each layer's whole buffer (capacity C) and writes the new K/V column at `at` in place
@@ -7,7 +7,7 @@ Shapes: the graph takes each layer's whole buffer (capacity C) and writes the ne
 mask kind), and the masks are the eager step's own (none for unpadded Qwen / LLaVA rows: SDPA's GQA path).
 shape="capacity" instead attends over all C columns with the mask hiding the unfilled ones (fixed shapes between
 reallocations; columns never written are zeroed once per buffer, since empty memory may hold NaN); measured slower
-(a mask makes transformers repeat K/V per KV head group every step), kept for benchmarks/bench_compiled_step.py.
+(a mask makes transformers repeat K/V per KV head group every step), kept for benchmarks/bench_torch_step.py.
 
 On CPU the graph is compiled with inductor's freezing: the weights become constants, prepacked for oneDNN (most
 of the gain; it holds a second copy of the LLM's weights, and weights changed in place after the compile are not
@@ -91,18 +91,6 @@ class StaticView:
         return k[:, :, :self.cols], v[:, :, :self.cols]
 
 
-def make_room(layer, need: int, headroom: int, zero_tail: bool) -> None:
-    """Grow a runtime._GrowingLayer to `need` columns (its own doubling rule); zero its never-written tail once."""
-    k = layer._k
-    if k.shape[-2] < need:
-        cap = max(need + headroom, 2 * k.shape[-2])
-        layer._k, layer._v = layer._grown(layer._k, layer._k, cap), layer._grown(layer._v, layer._v, cap)
-    if zero_tail and getattr(layer, "_zeroed", None) is not layer._k:  # a new buffer (deepcopy maps identity)
-        layer._k[..., layer._n:, :].zero_()
-        layer._v[..., layer._n:, :].zero_()
-        layer._zeroed = layer._k
-
-
 def step_masks(bb, mask: np.ndarray, columns: int) -> dict:
     """The step's mask per layer type over `columns` keys, (B, 1, 1, columns): the eager step's keys
     (index.decode_masks: padding, the sliding window where the backbone has one), False beyond them; None for
@@ -128,8 +116,8 @@ def tolerance(dtype: torch.dtype) -> float:
 class CompiledStep:
     """TorchBackend.step(seq, tokens, cache) -> (logits, cache), compiled; `eager` is the backend's own step."""
 
-    def __init__(self, bb, eager, headroom: int, cfg: CompileConfig | None = None):
-        self.bb, self.eager, self.headroom = bb, eager, headroom
+    def __init__(self, bb, eager, cfg: CompileConfig | None = None):
+        self.bb, self.eager = bb, eager
         self.cfg = cfg or CompileConfig.for_device(bb.device)
         self.failed: str | None = None  # why it decodes eagerly, once it does
         self.calls = 0  # steps the compiled graph answered
@@ -151,7 +139,7 @@ class CompiledStep:
             return self.eager(seq, tokens, cache)
         bb, n, filled = self.bb, cache.get_seq_length(), self.cfg.shape == "filled"
         for la in layers:
-            make_room(la, n + 1, self.headroom, zero_tail=not filled)
+            la.reserve(n + 1, zero_tail=not filled)
         ks, vs = [la._k for la in layers], [la._v for la in layers]
         cols = torch.empty(n + 1, device=bb.device) if filled else None
         masks = step_masks(bb, seq.mask, n + 1 if filled else ks[0].shape[-2])
@@ -185,4 +173,4 @@ class CompiledStep:
 
     def _give_up(self, why: str) -> None:
         self.failed = why
-        log.warning(f"edgevr: --compile-decode is off for {self.bb.name or self.bb.kind}: {why}; decoding eagerly")
+        log.warning(f"edgevr: --decode compiled is off for {self.bb.name or self.bb.kind}: {why}; decoding eagerly")

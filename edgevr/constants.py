@@ -19,6 +19,7 @@ DEFAULT_CACHE_MB = 256
 BACKENDS = ("torch", "onnx")
 # quantised LLM weights for the torch backend: bitsandbytes, or torch's dynamic int8 (CPU); see edgevr.quant
 TORCH_QUANTS = ("none", "bnb-int8", "bnb-nf4", "torch-int8")
+DECODES = ("eager", "compiled", "native")  # the torch decode step: transformers' forward, torch.compile, the fused kernel
 
 ACTIONS = ("stay", "forward", "left", "right")  # navigation: the simulator's steps and the replies we parse
 
@@ -27,4 +28,4 @@ TASK_METRICS = {"intentions": "accuracy", "mementos": "mean_judge_score", "navig
 TASKS = tuple(TASK_METRICS)
 
 __all__ = ["ABLATIONS", "ACTIONS", "BACKENDS", "DEFAULT_CACHE_MB", "DEFAULT_MODEL", "DTYPES", "MODES", "ORDERS", "PASS2_LAYOUTS", "TASKS",
-           "TASK_METRICS", "TORCH_QUANTS"]
+           "TASK_METRICS", "TORCH_QUANTS", "DECODES"]

@@ -10,7 +10,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-from edgevr.constants import BACKENDS, DEFAULT_MODEL, DTYPES, TORCH_QUANTS
+from edgevr.constants import BACKENDS, DECODES, DEFAULT_MODEL, DTYPES, TORCH_QUANTS
 from edgevr.errors import EdgevrError
 from edgevr.sequence import ABLATIONS, ORDERS, PASS2_LAYOUTS
 
@@ -36,7 +36,7 @@ class EngineSpec:
     cache_mb: float = 0  # the exact frame cache (edgevr.framecache); 0 = none
     keep_logits: bool = False
     check_hashes: bool = True  # onnx: verify every file's sha256 at load
-    compile_decode: bool = False  # torch: the decode step as one torch.compile'd graph (edgevr.compiled)
+    decode: str = "eager"  # torch: the decode step; compiled (edgevr.compiled), native (edgevr.nativestep)
 
     def __post_init__(self):
         def one_of(name, value, allowed, null=False):
@@ -49,6 +49,7 @@ class EngineSpec:
         one_of("pass-2 layout", self.pass2_layout, PASS2_LAYOUTS, null=True)
         one_of("dtype", self.dtype, DTYPES)
         one_of("quant", self.quant, TORCH_QUANTS)
+        one_of("decode step", self.decode, DECODES)
         if self.threads < 0 or self.cache_mb < 0:
             raise EdgevrError("threads and cache_mb must be >= 0")
         if self.backend == "onnx" and self.artifact is None:
@@ -67,9 +68,9 @@ def open_engine(spec: EngineSpec, bb=None, reasoner=None, frame_cache=None):
         from edgevr.deploy import DeployEngine, load_manifest
         from edgevr.deploy.artifact import refuse_torch_flags
 
-        if spec.compile_decode:
-            raise EdgevrError("--backend onnx runs the artifact as it was exported: --compile-decode cannot apply "
-                              "to it (use --backend torch; the artifact's decoder_step.onnx is its fast step)")
+        if spec.decode != "eager":
+            raise EdgevrError(f"--backend onnx runs the artifact as it was exported: --decode {spec.decode} cannot "
+                              "apply to it (use --backend torch; the artifact's decoder_step.onnx is its fast step)")
         refuse_torch_flags(load_manifest(spec.artifact, check_hashes=False), model=spec.model,
                            reasoner=spec.reasoner, dtype=spec.dtype, quant=spec.quant, seed=spec.seed,
                            order=spec.order, ablation=spec.ablation)
@@ -93,10 +94,10 @@ def open_engine(spec: EngineSpec, bb=None, reasoner=None, frame_cache=None):
         return Engine.load(spec.model, reasoner=spec.reasoner, dtype=spec.dtype, order=spec.order,
                            ablation=spec.ablation, quant=spec.quant, seed=spec.seed, device=spec.device,
                            frame_cache=cache, pass2_layout=layout, keep_logits=spec.keep_logits,
-                           compile_decode=spec.compile_decode)
+                           decode=spec.decode)
     if reasoner is None and spec.reasoner is not None and spec.ablation != "duplicate_image":
         from edgevr.reasoner import resolve_reasoner
 
         reasoner = resolve_reasoner(spec.reasoner, bb, no_mlp=spec.ablation == "no_mlp", order=spec.order)
     return Engine(bb, reasoner, spec.order, spec.ablation, keep_logits=spec.keep_logits, frame_cache=cache,
-                  pass2_layout=layout, compile_decode=spec.compile_decode)
+                  pass2_layout=layout, decode=spec.decode)

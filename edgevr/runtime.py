@@ -61,6 +61,17 @@ class _GrowingLayer(DynamicLayer):
             buf[..., :self._n, :].copy_(old[..., :self._n, :])
         return buf
 
+    def reserve(self, need: int, zero_tail: bool = False) -> None:
+        """Room for `need` columns (the doubling rule, KV_HEADROOM spare); zero_tail: zero the never-written
+        columns once per buffer (empty memory may hold NaN, which a mask does not hide from a matmul)."""
+        if self._k.shape[-2] < need:
+            cap = max(need + KV_HEADROOM, 2 * self._k.shape[-2])
+            self._k, self._v = self._grown(self._k, self._k, cap), self._grown(self._v, self._v, cap)
+        if zero_tail and getattr(self, "_zeroed", None) is not self._k:  # a new buffer (deepcopy maps identity)
+            self._k[..., self._n:, :].zero_()
+            self._v[..., self._n:, :].zero_()
+            self._zeroed = self._k
+
     def get_seq_length(self) -> int:
         return self._n
 
@@ -98,17 +109,21 @@ class _Text:
 
 
 class TorchBackend:
-    def __init__(self, bb, reasoner=None, compile_decode: bool = False):
+    def __init__(self, bb, reasoner=None, decode: str = "eager"):
         self.bb, self.reasoner = bb, reasoner
         self.text = _Text(bb)
         self.eos_ids, self.pad_id, self.image_token_id = bb.eos_ids, bb.pad_id, bb.image_token_id
         self.lora = bb.lora
         self.cuda = bb.device.type == "cuda"
-        self.compiled = None  # edgevr.compiled.CompiledStep: step through one compiled graph
-        if compile_decode:
+        self.fast = None  # the step's fast path: edgevr.compiled.CompiledStep or edgevr.nativestep.NativeStep
+        if decode == "compiled":
             from edgevr.compiled import CompiledStep
 
-            self.compiled = CompiledStep(bb, self.eager_step, KV_HEADROOM)
+            self.fast = CompiledStep(bb, self.eager_step)
+        elif decode == "native":
+            from edgevr.nativestep import NativeStep
+
+            self.fast = NativeStep(bb, self.eager_step)
 
     @property
     def has_lora(self) -> bool:
@@ -166,8 +181,8 @@ class TorchBackend:
         return logits.masked_fill(~torch.from_numpy(allowed).to(logits.device), float("-inf"))
 
     def step(self, seq, tokens, cache):
-        if self.compiled is not None:
-            return self.compiled(seq, tokens, cache)
+        if self.fast is not None:
+            return self.fast(seq, tokens, cache)
         return self.eager_step(seq, tokens, cache)
 
     def eager_step(self, seq, tokens, cache):
@@ -201,10 +216,10 @@ class Engine(LoopEngine):
 
     def __init__(self, bb, reasoner=None, order: str = "image_first", ablation: str | None = None,
                  keep_logits: bool = False, frame_cache: FrameCache | None = None, pass2_layout: str = "user_turn",
-                 compile_decode: bool = False):
+                 decode: str = "eager"):
         self.bb, self.reasoner, self.order, self.ablation = bb, reasoner, order, ablation
-        self.keep_logits, self.pass2_layout = keep_logits, pass2_layout
-        self.backend = TorchBackend(bb, reasoner, compile_decode)
+        self.keep_logits, self.pass2_layout, self.decode = keep_logits, pass2_layout, decode
+        self.backend = TorchBackend(bb, reasoner, decode)
         scope = Scope(instance_token(bb), None if reasoner is None else weights_digest(reasoner))
         self.driver = Driver(self.backend, order, ablation, frame_cache, pass2_layout, scope)
 
@@ -214,17 +229,17 @@ class Engine(LoopEngine):
                       reasoner=sum(p.numel() for p in self.reasoner.parameters()) if self.reasoner else 0)
         return dict(backend="torch", model=getattr(self, "model", None) or self.bb.name,
                     reasoner=getattr(self.reasoner, "source", None), order=self.order, ablation=self.ablation,
-                    pass2_layout=self.pass2_layout, params=params, notes=self._notes())
+                    pass2_layout=self.pass2_layout, decode=self.decode, params=params, notes=self._notes())
 
     def _notes(self) -> list:
-        c = self.backend.compiled
-        return [] if c is None or not c.failed else [f"--compile-decode is off: {c.failed}"]
+        f = self.backend.fast
+        return [] if f is None or not f.failed else [f"--decode {self.decode} is off: {f.failed}"]
 
     @classmethod
     def load(cls, model: str, reasoner: str | None = "auto", dtype: str = "fp32", order="image_first",
              ablation=None, quant: str = "none", seed: int = 0, device: str = "cpu",
              frame_cache: FrameCache | None = None, pass2_layout: str = "user_turn",
-             keep_logits: bool = False, compile_decode: bool = False) -> "Engine":
+             keep_logits: bool = False, decode: str = "eager") -> "Engine":
         from edgevr.backbones import load_backbone
         from edgevr.reasoner import resolve_reasoner
 
@@ -232,7 +247,7 @@ class Engine(LoopEngine):
         spec = None if ablation == "duplicate_image" else reasoner
         r = resolve_reasoner(spec, bb, no_mlp=ablation == "no_mlp", order=order)
         eng = cls(bb, r.to(bb.device) if r is not None else None, order, ablation, keep_logits=keep_logits,
-                  frame_cache=frame_cache, pass2_layout=pass2_layout, compile_decode=compile_decode)
+                  frame_cache=frame_cache, pass2_layout=pass2_layout, decode=decode)
         eng.model = model
         return eng
 

@@ -1,4 +1,4 @@
-"""EngineSpec(compile_decode=True): the decode step as one torch.compile'd graph over the KV buffers (edgevr.compiled).
+"""EngineSpec(decode="compiled"): the decode step as one torch.compile'd graph over the KV buffers (edgevr.compiled).
 It answers what the eager step answers (tokens, logits within 1e-4 in fp32) on every backbone, through the frame
 cache's forks and the loop's cropped pass-1 prefix, compiles one graph for every cache capacity, and where its
 first step is not the eager step's it says so in one line and decodes eagerly. One compiled engine per backbone
@@ -23,16 +23,16 @@ MODES = ["baseline", "loop", "adaptive"]
 def engines(request):
     """(eager, compiled) engines of one tiny backbone, on the same weights."""
     eager = open_engine(EngineSpec(model=request.param, keep_logits=True))
-    fast = open_engine(EngineSpec(model=request.param, keep_logits=True, compile_decode=True), bb=eager.bb,
+    fast = open_engine(EngineSpec(model=request.param, keep_logits=True, decode="compiled"), bb=eager.bb,
                        reasoner=eager.reasoner)
     return eager, fast
 
 
 def same_answers(eager, fast, images, prompts, mode, **kw):
     want = eager.answer_batch(images, prompts, mode, max_new_tokens=12, **kw)
-    calls = fast.backend.compiled.calls
+    calls = fast.backend.fast.calls
     got = fast.answer_batch(images, prompts, mode, max_new_tokens=12, **kw)
-    assert fast.backend.compiled.calls > calls, "the compiled step did not run"
+    assert fast.backend.fast.calls > calls, "the compiled step did not run"
     for w, g in zip(want, got):
         assert g.tokens == w.tokens
         assert len(g.logits) == len(w.logits)
@@ -41,14 +41,16 @@ def same_answers(eager, fast, images, prompts, mode, **kw):
 
 
 def test_default_is_eager():
-    assert EngineSpec().compile_decode is False
+    assert EngineSpec().decode == "eager"
+    with pytest.raises(EdgevrError, match="unknown decode step 'fast'"):
+        EngineSpec(decode="fast")
 
 
 @pytest.mark.parametrize("mode", MODES)
 def test_compiled_step_answers_as_the_eager_step(engines, mode):
     eager, fast = engines
     same_answers(eager, fast, [random_image(1)], ["What is in the picture?"], mode)
-    assert fast.backend.compiled.failed is None and fast.describe()["notes"] == []
+    assert fast.backend.fast.failed is None and fast.describe()["notes"] == []
 
 
 def test_batches_prompts_and_capacities_share_one_graph(engines):
@@ -67,7 +69,7 @@ def test_batches_prompts_and_capacities_share_one_graph(engines):
 def test_frame_cache_forks_and_crops_stay_exact(engines):
     """The frame cache hands out forks of its cached pass-1 prefix; decoding on one must not touch the entry."""
     eager, fast = engines
-    cached = open_engine(EngineSpec(model=fast.bb.name, keep_logits=True, compile_decode=True, cache_mb=64),
+    cached = open_engine(EngineSpec(model=fast.bb.name, keep_logits=True, decode="compiled", cache_mb=64),
                          bb=fast.bb, reasoner=fast.reasoner)
     img = random_image(6)
     for prompt in ["What is it?", "What is it?", "Where is it?"]:  # a miss, a hit, a hit on the image only
@@ -77,21 +79,21 @@ def test_frame_cache_forks_and_crops_stay_exact(engines):
 
 def test_a_step_that_differs_turns_itself_off_in_one_line(engines, monkeypatch, caplog):
     eager, fast = engines
-    broken = open_engine(EngineSpec(model=fast.bb.name, keep_logits=True, compile_decode=True), bb=fast.bb,
+    broken = open_engine(EngineSpec(model=fast.bb.name, keep_logits=True, decode="compiled"), bb=fast.bb,
                          reasoner=fast.reasoner)
     monkeypatch.setattr(compiled, "tolerance", lambda dtype: -1.0)  # every difference is too big
     img, prompt = [random_image(7)], ["What is it?"]
     with caplog.at_level(logging.WARNING, logger="edgevr"):
         got = broken.answer_batch(img, prompt, "loop", max_new_tokens=12)
-    lines = [r.getMessage() for r in caplog.records if "--compile-decode is off" in r.getMessage()]
+    lines = [r.getMessage() for r in caplog.records if "--decode compiled is off" in r.getMessage()]
     assert len(lines) == 1 and "eagerly" in lines[0]
-    assert broken.describe()["notes"] and broken.backend.compiled.failed
+    assert broken.describe()["notes"] and broken.backend.fast.failed
     assert got[0].tokens == eager.answer_batch(img, prompt, "loop", max_new_tokens=12)[0].tokens
 
 
 def test_onnx_refuses_compile_decode():
-    with pytest.raises(EdgevrError, match="--compile-decode"):
-        open_engine(EngineSpec(backend="onnx", artifact="no-such-artifact", compile_decode=True))
+    with pytest.raises(EdgevrError, match="--decode compiled"):
+        open_engine(EngineSpec(backend="onnx", artifact="no-such-artifact", decode="compiled"))
 
 
 def test_the_inductor_cache_is_per_user_and_overridable(monkeypatch, tmp_path):
@@ -110,5 +112,5 @@ def test_cli_flag_reaches_the_spec():
 
     p = Parser(prog="edgevr")
     add_run_parser(p.add_subparsers(dest="cmd"))
-    assert p.parse_args(["run", "--prompt", "x", "--compile-decode"]).compile_decode is True
-    assert p.parse_args(["run", "--prompt", "x"]).compile_decode is False
+    assert p.parse_args(["run", "--prompt", "x", "--decode", "compiled"]).decode == "compiled"
+    assert p.parse_args(["run", "--prompt", "x"]).decode == "eager"

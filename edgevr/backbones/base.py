@@ -219,6 +219,15 @@ class Backbone:
             logits = torch.tanh(logits / cap) * cap
         return logits
 
+    # --- the hand-fused decode step (edgevr.nativestep): how this LLM's decoder layers read -------------------
+    decode_norms = dict(attn_in="input_layernorm", mlp_in="post_attention_layernorm")  # kernel slot -> layer attr
+    norm_offset = 0.0  # an RMSNorm multiplies by norm_offset + weight (Gemma: 1 + weight)
+
+    def decode_rope(self, x: torch.Tensor, positions: torch.Tensor) -> dict:
+        """(cos, sin), each (B, 1, head_dim), of one new token per row, per layer type."""
+        cos_sin = self.lm.rotary_emb(x, positions.to(self.device))
+        return {"full_attention": cos_sin, "sliding_attention": cos_sin}
+
     def hf_inputs(self, ids: torch.Tensor, images: list[ImageInput]) -> dict:
         """Keyword arguments for the transformers model's own forward / generate (the reference path)."""
         raise NotImplementedError

@@ -112,6 +112,14 @@ class Gemma3Backbone(Backbone):
         return dict(input_ids=ids, pixel_values=pv, token_type_ids=(ids == self.image_token_id).long(),
                     attention_mask=torch.ones_like(ids))
 
+    decode_norms = dict(attn_in="input_layernorm", attn_out="post_attention_layernorm",
+                        mlp_in="pre_feedforward_layernorm", mlp_out="post_feedforward_layernorm")
+    norm_offset = 1.0
+
+    def decode_rope(self, x, positions):
+        positions = positions.to(self.device)
+        return {t: self.lm.rotary_emb(x, positions, t) for t in set(self.text_config.layer_types)}
+
     def attention(self, ids, mask, q_len):
         """Always our full-sequence masks (bidirectional image blocks, sliding window, padding)."""
         full, sliding = index.gemma_masks(ids, mask, q_len, self.image_token_id, self.window)

@@ -1,20 +1,23 @@
-"""Decode ms/token of the torch backend's eager step vs the compiled step (EngineSpec(compile_decode=True),
-edgevr.compiled) at several KV lengths, against the bandwidth floor; and the compile's cold and warm cost.
+"""Decode ms/token of the torch backend's steps -- eager (transformers' forward), native (the hand-fused kernel,
+EngineSpec(decode="native"), edgevr.nativestep) and compiled (EngineSpec(decode="compiled"), edgevr.compiled) --
+at several KV lengths, against the bandwidth floor; and the compile's cold and warm cost.
 
-    python benchmarks/bench_compiled_step.py [--model small-qwen2.5-vl] [--kv-lengths 100,744,3000] [--reps 5]
-                                             [--threads 1] [--variants no_freezing,capacity] [--note TEXT]
-                                             [--tag cpu]
+    python benchmarks/bench_torch_step.py [--model small-qwen2.5-vl] [--kv-lengths 100,744,3000] [--reps 5]
+                                          [--threads 1] [--variants no_freezing,capacity] [--no-compile]
+                                          [--note TEXT] [--tag cpu]
 
 Step: one token (batch 1) on a KVCache of L columns of random keys/values, cropped back to L after each step, so
-every step reads L columns; ms/step is the median of --reps rounds of 10 steps, eager and compiled interleaved.
-floor = (the LLM weights a step reads + the KV bytes of L columns) / the triad bandwidth at --threads, both as
-benchmarks/bench_bandwidth.py computes them. Driver: the fast loop with 16 teacher-forced decode steps, ms/token
-from the driver's "decode" stage, eager vs compiled. Compile: the first compiled step's latency in a fresh process
+every step reads L columns; ms/step is the median of --reps rounds of 10 steps, the steps interleaved in each
+round. floor = (the LLM weights a step reads + the KV bytes of L columns) / the triad bandwidth at --threads, both
+as benchmarks/bench_bandwidth.py computes them; the triad is measured before and after the sweep and the floor
+takes the higher of the two (the lower floor). Driver: the fast loop with 16 teacher-forced decode steps, ms/token
+from the driver's "decode" stage, per step kind. --no-compile leaves the compiled step (and its fresh-process
+probes) out. Compile: the first compiled step's latency in a fresh process
 on an empty inductor cache (cold) and again in a second fresh process on the cache the first one filled (warm),
 with and without freezing, next to a fresh process's first eager step, with each process's peak RSS. --variants
 also times other CompileConfigs: no_freezing (the weights stay parameters, no prepacked copy), capacity (attend
-over the whole buffer under a mask), capacity_static (that, one graph per capacity). Writes
-compiled_step_<tag>.json into --out.
+over the whole buffer under a mask), capacity_static (that, one graph per capacity). Writes torch_step_<tag>.json
+into --out.
 """
 
 from __future__ import annotations
@@ -69,10 +72,10 @@ def time_step(step, be, cache, seq, L: int, n: int = 10) -> float:
     return (time.perf_counter() - t) / n * 1e3
 
 
-def step_sweep(eng, lengths, weight_bytes: int, gbs: float, reps: int, variants: dict) -> list[dict]:
+def step_sweep(be, lengths, weight_bytes: int, gbs: float, reps: int, variants: dict) -> list[dict]:
     import torch
 
-    be, rows = eng.backend, []
+    rows = []
     for L in lengths:
         steps = {"eager": be.eager_step, **variants}
         # a cache each: a tensor keeps the dynamic mark one variant puts on it, which another must not see
@@ -92,30 +95,32 @@ def step_sweep(eng, lengths, weight_bytes: int, gbs: float, reps: int, variants:
         for k, ts in times.items():
             ms = statistics.median(ts)
             row[k] = dict(ms_per_step=ms, ms_runs=ts, x_floor=ms / floor)
-        row["speedup"] = row["eager"]["ms_per_step"] / row["compiled"]["ms_per_step"]
+        row["speedup"] = {k: row["eager"]["ms_per_step"] / row[k]["ms_per_step"] for k in variants}
         rows.append(row)
-        print(f"KV {L}: eager {row['eager']['ms_per_step']:.2f} ms ({row['eager']['x_floor']:.2f}x floor), "
-              f"compiled {row['compiled']['ms_per_step']:.2f} ms ({row['compiled']['x_floor']:.2f}x), "
-              f"floor {floor:.2f} ms", file=sys.stderr)
+        print(f"KV {L}: floor {floor:.2f} ms; " + ", ".join(
+            f"{k} {row[k]['ms_per_step']:.2f} ms ({row[k]['x_floor']:.2f}x)" for k in steps), file=sys.stderr)
     return rows
 
 
-def driver_decode(eng_eager, eng_fast, reps: int, steps: int = 16) -> dict:
+def driver_decode(engines: dict, reps: int, steps: int = 16) -> dict:
+    """engines: name -> engine ("eager" first); the loop's decode ms/token on one frame, and whether each engine's
+    greedy tokens are the eager engine's."""
     from edgevr.export import fixture_image
 
     frame = fixture_image((640, 360), seed=11)
-    first = eng_eager.answer(frame, PROMPT, mode="loop", max_new_tokens=4)
+    first = engines["eager"].answer(frame, PROMPT, mode="loop", max_new_tokens=4)
     forced = (first.tokens * (steps + 1))[: steps + 1]
     out = {}
-    for name, e in (("eager", eng_eager), ("compiled", eng_fast)):
+    for name, e in engines.items():
         out[name] = dict(tokens=e.answer(frame, PROMPT, mode="loop", force_tokens=forced).tokens, ms_runs=[])
     for _ in range(reps):
-        for name, e in (("eager", eng_eager), ("compiled", eng_fast)):
+        for name, e in engines.items():
             out[name]["ms_runs"].append(e.answer(frame, PROMPT, mode="loop", force_tokens=forced)
                                         .timings_ms["decode"] / steps)
     for v in out.values():
         v["ms_per_token"] = statistics.median(v["ms_runs"])
-    out["same_tokens"] = out["eager"].pop("tokens") == out["compiled"].pop("tokens")
+    want = out["eager"]["tokens"]
+    out["same_tokens"] = {k: out[k].pop("tokens") == want for k in list(out)}
     return out
 
 
@@ -135,13 +140,12 @@ def first_step(model: str, threads: int, compiled: bool, freezing: bool = True, 
     torch.set_num_threads(threads)
     from edgevr.compiled import CompileConfig, CompiledStep
     from edgevr.engine import EngineSpec, open_engine
-    from edgevr.runtime import KV_HEADROOM
 
     t = time.perf_counter()
-    eng = open_engine(EngineSpec(model=model, reasoner=None, compile_decode=compiled))
+    eng = open_engine(EngineSpec(model=model, reasoner=None, decode="compiled" if compiled else "eager"))
     if compiled and not freezing:
         be = eng.backend
-        be.compiled = CompiledStep(be.bb, be.eager_step, KV_HEADROOM, CompileConfig(freezing=False))
+        be.fast = CompiledStep(be.bb, be.eager_step, CompileConfig(freezing=False))
     load = time.perf_counter() - t
     cache, seq = random_cache(eng.backend, L)
     t = time.perf_counter()
@@ -151,7 +155,7 @@ def first_step(model: str, threads: int, compiled: bool, freezing: bool = True, 
 
     rss = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
     return dict(load_s=load, first_step_s=first, kv_len=L, peak_rss_mib=rss,
-                compiled_ok=None if not compiled else eng.backend.compiled.failed is None)
+                compiled_ok=None if not compiled else eng.backend.fast.failed is None)
 
 
 def fresh_process(args, compiled: bool, cache_dir: str, freezing: bool = True) -> dict:
@@ -175,6 +179,7 @@ def main(argv=None) -> int:
     p.add_argument("--threads", type=int, default=0)
     p.add_argument("--mib", type=int, default=256, help="triad array size")
     p.add_argument("--variants", default="no_freezing,capacity", help="other CompileConfigs to time (see above)")
+    p.add_argument("--no-compile", action="store_true", help="time eager and native only")
     p.add_argument("--note", default="", help="a line about the machine kept in the JSON")
     p.add_argument("--tag", default="cpu")
     p.add_argument("--out", default=str(Path(__file__).resolve().parent / "results"))
@@ -193,38 +198,48 @@ def main(argv=None) -> int:
     from edgevr.benchlib.env import cpu_features, machine_info
     from edgevr.compiled import CompileConfig, CompiledStep
     from edgevr.engine import EngineSpec, open_engine
-    from edgevr.runtime import KV_HEADROOM
 
     compile_rows = {}
-    for freezing, tail in ((True, ""), (False, "_no_freezing")):  # cold, then warm: fresh processes, a new cache
-        with tempfile.TemporaryDirectory() as tmp:
-            compile_rows["cold" + tail] = fresh_process(args, True, tmp, freezing)
-            compile_rows["warm" + tail] = fresh_process(args, True, tmp, freezing)
-    compile_rows["eager"] = fresh_process(args, False, tempfile.gettempdir())
+    if not args.no_compile:
+        for freezing, tail in ((True, ""), (False, "_no_freezing")):  # cold, then warm: fresh processes, a new cache
+            with tempfile.TemporaryDirectory() as tmp:
+                compile_rows["cold" + tail] = fresh_process(args, True, tmp, freezing)
+                compile_rows["warm" + tail] = fresh_process(args, True, tmp, freezing)
+        compile_rows["eager"] = fresh_process(args, False, tempfile.gettempdir())
     for k, r in compile_rows.items():
         print(f"first step, {k}: {r['first_step_s']:.2f} s (process {r['process_s']:.1f} s)", file=sys.stderr)
-    bw = stream(args.mib, reps=3, threads=threads)
-    gbs = bw[f"triad_{threads}t_gbs"]
+    bw = [stream(args.mib, reps=3, threads=threads)]
     eager = open_engine(EngineSpec(model=args.model, reasoner="random:0"))
-    fast = open_engine(EngineSpec(model=args.model, compile_decode=True), bb=eager.bb, reasoner=eager.reasoner)
+    engines = {"eager": eager}
+    for kind in ("native",) + (() if args.no_compile else ("compiled",)):
+        engines[kind] = open_engine(EngineSpec(model=args.model, decode=kind), bb=eager.bb, reasoner=eager.reasoner)
     configs = dict(no_freezing=CompileConfig(freezing=False), capacity=CompileConfig(shape="capacity"),
                    capacity_static=CompileConfig(shape="capacity", dynamic=False))
-    variants = {"compiled": fast.backend.compiled}
-    for name in filter(None, args.variants.split(",")):
-        variants[name] = own_code(CompiledStep, name)(eager.bb, eager.backend.eager_step, KV_HEADROOM, configs[name])
+    variants = {k: e.backend.fast for k, e in engines.items() if k != "eager"}
+    for name in filter(None, "" if args.no_compile else args.variants.split(",")):
+        variants[name] = own_code(CompiledStep, name)(eager.bb, eager.backend.eager_step, configs[name])
     wb = _llm_weight_bytes_torch(eager.bb)
     lengths = [int(x) for x in args.kv_lengths.split(",")]
-    sweep = step_sweep(fast, lengths, wb, gbs, args.reps, variants)
-    drive = driver_decode(eager, fast, args.reps)
-    print(f"driver decode: eager {drive['eager']['ms_per_token']:.2f}, compiled {drive['compiled']['ms_per_token']:.2f}"
+    bw.append(stream(args.mib, reps=3, threads=threads))
+    gbs = max(b[f"triad_{threads}t_gbs"] for b in bw)
+    sweep = step_sweep(eager.backend, lengths, wb, gbs, args.reps, variants)
+    bw.append(stream(args.mib, reps=3, threads=threads))
+    if max(b[f"triad_{threads}t_gbs"] for b in bw) > gbs:  # a faster box after the sweep: redo the ratios
+        gbs = max(b[f"triad_{threads}t_gbs"] for b in bw)
+        for row in sweep:
+            row["floor_ms"] = (wb + row["kv_bytes"]) / (gbs * 1e9) * 1e3
+            for k in ["eager", *variants]:
+                row[k]["x_floor"] = row[k]["ms_per_step"] / row["floor_ms"]
+    drive = driver_decode(engines, args.reps)
+    print("driver decode: " + ", ".join(f"{k} {drive[k]['ms_per_token']:.2f}" for k in engines) +
           f" ms/token, same tokens {drive['same_tokens']}", file=sys.stderr)
     res = dict(model=args.model, threads=threads, note=args.note, machine=machine_info("cpu"),
                cpu_features=cpu_features(), bandwidth=bw, floor_gbs=gbs, weight_bytes=wb, first_step=compile_rows,
                kv_sweep=sweep, driver_decode=drive,
-               configs={k: str(v.cfg) for k, v in variants.items()},
-               compiled_failed={k: v.failed for k, v in variants.items()},
+               configs={k: str(getattr(v, "cfg", "native")) for k, v in variants.items()},
+               fast_failed={k: v.failed for k, v in variants.items()},
                graphs=torch._dynamo.utils.counters["stats"]["unique_graphs"])
-    out = Path(args.out) / f"compiled_step_{args.tag}.json"
+    out = Path(args.out) / f"torch_step_{args.tag}.json"
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text(json.dumps(res, indent=1))
     print(out, file=sys.stderr)

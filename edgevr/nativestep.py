@@ -1,0 +1,186 @@
+"""The hand-fused decode step (EngineSpec(decode="native"), `--decode native`): TorchBackend.step as one native
+call (edgevr._C.DecodePack, csrc/decode.h) over the LLM's own fp32 weights and the KV cache's preallocated
+buffers (runtime.KVCache), like gpt-fast's decode but without a compiler: every decoder layer, the final norm and
+lm_head run in one OpenMP region, the GEMVs streaming each weight row once; K/V are written in place at column n.
+Prefill stays eager (transformers' forward).
+
+What it reads is the adapter's (edgevr.backbones): decode_norms (which RMSNorm sits where: Gemma 3's sandwich
+norms), norm_offset (Gemma's 1 + weight) and decode_rope (cos/sin per layer type); the masks are the eager step's
+own (index.decode_masks: padding, the sliding window). The pack borrows the weights by address as they are when
+the engine is made (Gemma's 1 + weight norms are copies): weights replaced or edited afterwards are not seen.
+
+Any LLM it cannot run exactly (not fp32 on CPU, LoRA or quantised modules, biases the kernel has no slot for,
+attention soft-capping, another activation) is refused in one line when the engine is made, and the engine
+decodes eagerly. The first step is checked against the eager step on the same cache; a mismatch logs one line and
+the engine decodes eagerly from then on."""
+
+from __future__ import annotations
+
+import logging
+
+import numpy as np
+import torch
+from torch import nn
+
+from edgevr import index
+from edgevr.kernels_np import _C, HAVE_C
+
+log = logging.getLogger("edgevr")
+TOLERANCE = 1e-4  # the first step's largest logit difference from the eager step, relative to max(1, max |logit|)
+ACTS = {"silu": "silu", "gelu_pytorch_tanh": "gelu_tanh"}  # config's hidden_act -> the kernel's activation
+
+
+class Unsupported(Exception):
+    """Why an LLM cannot take the native step (one line)."""
+
+
+def _f32(t: torch.Tensor, name: str, shape: tuple) -> torch.Tensor:
+    if tuple(t.shape) != shape:
+        raise Unsupported(f"{name} has shape {tuple(t.shape)}, not {shape}")
+    if t.dtype != torch.float32 or t.device.type != "cpu":
+        raise Unsupported(f"{name} is {t.dtype} on {t.device.type}: the native step is fp32 on CPU")
+    return t.detach().contiguous()
+
+
+def _linear(m, name: str, out: int, inp: int, bias_ok: bool) -> tuple:
+    if type(m) is not nn.Linear:
+        raise Unsupported(f"{name} is a {type(m).__name__}, not a torch Linear (LoRA or quantised modules)")
+    if m.bias is not None and not bias_ok:
+        raise Unsupported(f"{name} has a bias the kernel has no slot for")
+    b = None if m.bias is None else _f32(m.bias, f"{name}.bias", (out,))
+    return _f32(m.weight, f"{name}.weight", (out, inp)), b
+
+
+def _eps(m) -> float:
+    e = getattr(m, "variance_epsilon", None)
+    return float(getattr(m, "eps", None) if e is None else e)
+
+
+class NativeModel:
+    """One LLM's decoder as DecodePack borrows it: the tensors (kept alive here) and the pack."""
+
+    def __init__(self, bb):
+        if not HAVE_C or not hasattr(_C, "DecodePack"):
+            raise Unsupported("edgevr._C is not built (pip install -e .)")
+        if bb.model.dtype != torch.float32 or bb.device.type != "cpu":
+            raise Unsupported(f"the LLM is {bb.model.dtype} on {bb.device.type}: the native step is fp32 on CPU")
+        tc, lm = bb.text_config, bb.lm
+        act = getattr(tc, "hidden_act", None) or getattr(tc, "hidden_activation", None)
+        if act not in ACTS:
+            raise Unsupported(f"its activation {act!r} is not one of {', '.join(ACTS)}")
+        layer_types = list(getattr(tc, "layer_types", None) or ["full_attention"] * tc.num_hidden_layers)
+        if "sliding_attention" in layer_types and getattr(bb, "window", None) is None:
+            raise Unsupported("its sliding-window layers have no window mask of the backbone's own")
+        d, H, Hkv = int(tc.hidden_size), int(tc.num_attention_heads), int(tc.num_key_value_heads)
+        D = int(getattr(tc, "head_dim", None) or d // H)
+        I, V = int(tc.intermediate_size), int(bb.model.lm_head.weight.shape[0])
+        self.keep, self.eps = [], None
+        layers, scaling = [], []
+        for i, ly in enumerate(lm.layers):
+            at, mlp, w = ly.self_attn, ly.mlp, {}
+            if getattr(at, "attn_logit_softcapping", None):
+                raise Unsupported("attention logit soft-capping is not in the kernel")
+            for key, mod, out, inp, bias in (("q", at.q_proj, H * D, d, True), ("k", at.k_proj, Hkv * D, d, True),
+                                             ("v", at.v_proj, Hkv * D, d, True), ("o", at.o_proj, d, H * D, True),
+                                             ("g", mlp.gate_proj, I, d, False), ("u", mlp.up_proj, I, d, False),
+                                             ("d", mlp.down_proj, d, I, False)):
+                w["w" + key], b = _linear(mod, f"layer {i} {key}_proj", out, inp, bias)
+                if b is not None:
+                    w["b" + key] = b
+            for slot, attr in bb.decode_norms.items():
+                w[slot] = self._norm(getattr(ly, attr), f"layer {i} {attr}", d, bb.norm_offset)
+            if hasattr(at, "q_norm"):
+                w["q_norm"] = self._norm(at.q_norm, f"layer {i} q_norm", D, bb.norm_offset)
+                w["k_norm"] = self._norm(at.k_norm, f"layer {i} k_norm", D, bb.norm_offset)
+            self.keep += list(w.values())
+            layers.append({k: t.data_ptr() for k, t in w.items()})
+            scaling.append(float(at.scaling))
+        final = self._norm(lm.norm, "the final norm", d, bb.norm_offset)
+        head, hb = _linear(bb.model.lm_head, "lm_head", V, d, False)
+        self.keep += [final, head]
+        self.sliding = [t == "sliding_attention" for t in layer_types]
+        self.pack = _C.DecodePack.from_ptrs(d=d, H=H, Hkv=Hkv, D=D, I=I, vocab=V, eps=self.eps, act=ACTS[act],
+                                            layers=layers, sliding=self.sliding, scaling=scaling,
+                                            final_norm=final.data_ptr(), lm_head=head.data_ptr())
+        self.d, self.Hkv, self.D, self.vocab = d, Hkv, D, V
+
+    def _norm(self, m, name: str, n: int, offset: float) -> torch.Tensor:
+        e = _eps(m)
+        if self.eps is None:
+            self.eps = e
+        elif e != self.eps:
+            raise Unsupported(f"{name} has eps {e}, the others {self.eps}: the kernel takes one")
+        w = _f32(m.weight, f"{name}.weight", (n,))
+        return (w + offset).contiguous() if offset else w
+
+
+def _rows(t: torch.Tensor, B: int, n: int) -> torch.Tensor:
+    return t.reshape(B, n).float().contiguous()
+
+
+class NativeStep:
+    """TorchBackend.step(seq, tokens, cache) -> (logits, cache) as one native call; `eager` is the backend's own."""
+
+    def __init__(self, bb, eager, check: bool = True):
+        self.bb, self.eager = bb, eager
+        self.failed: str | None = None
+        self.calls = 0
+        self.checked = not check
+        try:
+            self.model = NativeModel(bb)
+        except Unsupported as e:
+            self.model = None
+            self._give_up(str(e))
+
+    def __call__(self, seq, tokens, cache):
+        layers = getattr(cache, "layers", None)
+        if self.failed or not layers or any(getattr(la, "_k", None) is None for la in layers):
+            return self.eager(seq, tokens, cache)
+        bb, nm, n, B = self.bb, self.model, cache.get_seq_length(), len(tokens)
+        if seq.mask.shape != (B, n + 1) or len(layers) != len(nm.sliding):
+            self._give_up(f"a step of mask {seq.mask.shape} on a cache of {len(layers)} layers x {n} columns")
+            return self.eager(seq, tokens, cache)
+        for la in layers:
+            la.reserve(n + 1)
+            k = la._k
+            if (k.shape[0], k.shape[1], k.shape[3]) != (B, nm.Hkv, nm.D) or not (k.is_contiguous() and
+                                                                               la._v.is_contiguous()):
+                self._give_up(f"a K/V buffer of shape {tuple(k.shape)} for {B} rows")
+                return self.eager(seq, tokens, cache)
+        x = bb.embed(torch.tensor(tokens)[:, None], None)
+        pos = torch.from_numpy(np.ascontiguousarray(seq.positions[..., -1:]))
+        rope = {t: tuple(_rows(c, B, nm.D) for c in cs) for t, cs in bb.decode_rope(x, pos).items()}
+        full, sliding = rope["full_attention"], rope.get("sliding_attention", rope["full_attention"])
+        masks = [None, None]
+        if not seq.mask.all() or any(nm.sliding):
+            masks = [np.ascontiguousarray(m.reshape(B, n + 1), dtype=np.uint8)
+                     for m in index.decode_masks(seq.mask, getattr(bb, "window", None))]
+        x = _rows(x, B, nm.d)
+        logits = torch.empty(B, nm.vocab)
+        nm.pack.step_ptr(x=x.data_ptr(), logits=logits.data_ptr(), B=B, n=n,
+                         k=[la._k.data_ptr() for la in layers], v=[la._v.data_ptr() for la in layers],
+                         cap=[la._k.shape[2] for la in layers], cos_full=full[0].data_ptr(),
+                         sin_full=full[1].data_ptr(), cos_sliding=sliding[0].data_ptr(),
+                         sin_sliding=sliding[1].data_ptr(),
+                         mask_full=0 if masks[0] is None else masks[0].ctypes.data,
+                         mask_sliding=0 if masks[1] is None else masks[1].ctypes.data,
+                         num_threads=torch.get_num_threads())
+        cap = getattr(bb.text_config, "final_logit_softcapping", None)
+        if cap:
+            logits = torch.tanh(logits / cap) * cap
+        self.calls += 1
+        if not self.checked:  # the eager step on the same cache rewrites column n and advances it
+            ref, cache = self.eager(seq, tokens, cache)
+            self.checked = True
+            dev = float((logits - ref).abs().max()) / max(1.0, float(ref.abs().max()))
+            if not dev <= TOLERANCE:
+                self._give_up(f"its first step differs from the eager step by {dev:.2e} (relative)")
+                return ref, cache
+            return logits, cache
+        for la in layers:
+            la._n = n + 1
+        return logits, cache
+
+    def _give_up(self, why: str) -> None:
+        self.failed = why
+        log.warning(f"edgevr: --decode native is off for {self.bb.name or self.bb.kind}: {why}; decoding eagerly")
