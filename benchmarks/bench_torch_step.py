@@ -4,13 +4,13 @@ at several KV lengths, against the bandwidth floor; and the compile's cold and w
 
     python benchmarks/bench_torch_step.py [--model small-qwen2.5-vl] [--kv-lengths 100,744,3000] [--reps 5]
                                           [--threads 1] [--variants no_freezing,capacity] [--no-compile]
-                                          [--note TEXT] [--tag cpu]
+                                          [--no-first-step] [--note TEXT] [--tag cpu]
 
 Step: one token (batch 1) on a KVCache of L columns of random keys/values, cropped back to L after each step, so
 every step reads L columns; ms/step is the median of --reps rounds of 10 steps, the steps interleaved in each
 round. floor = (the LLM weights a step reads + the KV bytes of L columns) / the triad bandwidth at --threads, both
-as benchmarks/bench_bandwidth.py computes them; the triad is measured before and after the sweep and the floor
-takes the higher of the two (the lower floor). Driver: the fast loop with 16 teacher-forced decode steps, ms/token
+as benchmarks/bench_bandwidth.py computes them; the triad is read again in every round, right before its steps
+(this box's bandwidth drifts over minutes), and x_floor is the median of the rounds' ratios. Driver: the fast loop with 16 teacher-forced decode steps, ms/token
 from the driver's "decode" stage, per step kind. --no-compile leaves the compiled step (and its fresh-process
 probes) out. Compile: the first compiled step's latency in a fresh process
 on an empty inductor cache (cold) and again in a second fresh process on the cache the first one filled (warm),
@@ -72,7 +72,31 @@ def time_step(step, be, cache, seq, L: int, n: int = 10) -> float:
     return (time.perf_counter() - t) / n * 1e3
 
 
-def step_sweep(be, lengths, weight_bytes: int, gbs: float, reps: int, variants: dict) -> list[dict]:
+class TriadProbe:
+    """torch's triad on --mib arrays (the floor's bandwidth, as bench_bandwidth.stream measures it), one best-of-2
+    reading per call: the box's bandwidth drifts by tens of percent over minutes, so each round gets its own."""
+
+    def __init__(self, mib: int):
+        import torch
+
+        n = mib * 2**20 // 8
+        self.n, self.add = n, torch.add
+        self.a, self.b, self.c = torch.zeros(n, dtype=torch.float64), torch.ones(n, dtype=torch.float64), \
+            torch.full((n,), 2.0, dtype=torch.float64)
+        self()
+
+    def __call__(self) -> float:
+        ts = []
+        for _ in range(2):
+            t = time.perf_counter()
+            self.add(self.b, self.c, alpha=3.0, out=self.a)
+            ts.append(time.perf_counter() - t)
+        return 24 * self.n / min(ts) / 1e9
+
+
+def step_sweep(be, lengths, weight_bytes: int, probe: TriadProbe, reps: int, variants: dict) -> list[dict]:
+    """Per length: each round times every step (10 steps each) and reads the triad right before them; x_floor is
+    the median over rounds of (the step's ms / that round's floor)."""
     import torch
 
     rows = []
@@ -82,22 +106,24 @@ def step_sweep(be, lengths, weight_bytes: int, gbs: float, reps: int, variants: 
         caches = {k: random_cache(be, L) for k in steps}
         for k, fn in steps.items():  # compile (or load) and warm up at this capacity
             time_step(fn, be, *caches[k], L, n=2)
-        times = {k: [] for k in steps}
+        times, floors = {k: [] for k in steps}, []
+        kv = _kv_bytes(*kv_geometry(be.bb), L)
         graphs = torch._dynamo.utils.counters["stats"]["unique_graphs"]
         for _ in range(reps):
+            floors.append((weight_bytes + kv) / (probe() * 1e9) * 1e3)
             for k, fn in steps.items():
                 times[k].append(time_step(fn, be, *caches[k], L))
         cache = caches["eager"][0]
-        kv = _kv_bytes(*kv_geometry(be.bb), L)
-        floor = (weight_bytes + kv) / (gbs * 1e9) * 1e3
-        row = dict(kv_len=L, capacity=cache.layers[0]._k.shape[-2], kv_bytes=kv, floor_ms=floor,
+        row = dict(kv_len=L, capacity=cache.layers[0]._k.shape[-2], kv_bytes=kv,
+                   floor_ms=statistics.median(floors), floor_ms_runs=floors,
                    graphs_while_timing=torch._dynamo.utils.counters["stats"]["unique_graphs"] - graphs)
         for k, ts in times.items():
-            ms = statistics.median(ts)
-            row[k] = dict(ms_per_step=ms, ms_runs=ts, x_floor=ms / floor)
-        row["speedup"] = {k: row["eager"]["ms_per_step"] / row[k]["ms_per_step"] for k in variants}
+            ratios = [t / f for t, f in zip(ts, floors)]
+            row[k] = dict(ms_per_step=statistics.median(ts), ms_runs=ts, x_floor=statistics.median(ratios),
+                          x_floor_runs=ratios)
+        row["speedup"] = {k: statistics.median([e / t for e, t in zip(times["eager"], times[k])]) for k in variants}
         rows.append(row)
-        print(f"KV {L}: floor {floor:.2f} ms; " + ", ".join(
+        print(f"KV {L}: floor {row['floor_ms']:.2f} ms; " + ", ".join(
             f"{k} {row[k]['ms_per_step']:.2f} ms ({row[k]['x_floor']:.2f}x)" for k in steps), file=sys.stderr)
     return rows
 
@@ -180,6 +206,7 @@ def main(argv=None) -> int:
     p.add_argument("--mib", type=int, default=256, help="triad array size")
     p.add_argument("--variants", default="no_freezing,capacity", help="other CompileConfigs to time (see above)")
     p.add_argument("--no-compile", action="store_true", help="time eager and native only")
+    p.add_argument("--no-first-step", action="store_true", help="skip the fresh-process first-step probes")
     p.add_argument("--note", default="", help="a line about the machine kept in the JSON")
     p.add_argument("--tag", default="cpu")
     p.add_argument("--out", default=str(Path(__file__).resolve().parent / "results"))
@@ -200,7 +227,7 @@ def main(argv=None) -> int:
     from edgevr.engine import EngineSpec, open_engine
 
     compile_rows = {}
-    if not args.no_compile:
+    if not (args.no_compile or args.no_first_step):
         for freezing, tail in ((True, ""), (False, "_no_freezing")):  # cold, then warm: fresh processes, a new cache
             with tempfile.TemporaryDirectory() as tmp:
                 compile_rows["cold" + tail] = fresh_process(args, True, tmp, freezing)
@@ -220,21 +247,13 @@ def main(argv=None) -> int:
         variants[name] = own_code(CompiledStep, name)(eager.bb, eager.backend.eager_step, configs[name])
     wb = _llm_weight_bytes_torch(eager.bb)
     lengths = [int(x) for x in args.kv_lengths.split(",")]
+    sweep = step_sweep(eager.backend, lengths, wb, TriadProbe(args.mib), args.reps, variants)
     bw.append(stream(args.mib, reps=3, threads=threads))
-    gbs = max(b[f"triad_{threads}t_gbs"] for b in bw)
-    sweep = step_sweep(eager.backend, lengths, wb, gbs, args.reps, variants)
-    bw.append(stream(args.mib, reps=3, threads=threads))
-    if max(b[f"triad_{threads}t_gbs"] for b in bw) > gbs:  # a faster box after the sweep: redo the ratios
-        gbs = max(b[f"triad_{threads}t_gbs"] for b in bw)
-        for row in sweep:
-            row["floor_ms"] = (wb + row["kv_bytes"]) / (gbs * 1e9) * 1e3
-            for k in ["eager", *variants]:
-                row[k]["x_floor"] = row[k]["ms_per_step"] / row["floor_ms"]
     drive = driver_decode(engines, args.reps)
     print("driver decode: " + ", ".join(f"{k} {drive[k]['ms_per_token']:.2f}" for k in engines) +
           f" ms/token, same tokens {drive['same_tokens']}", file=sys.stderr)
     res = dict(model=args.model, threads=threads, note=args.note, machine=machine_info("cpu"),
-               cpu_features=cpu_features(), bandwidth=bw, floor_gbs=gbs, weight_bytes=wb, first_step=compile_rows,
+               cpu_features=cpu_features(), bandwidth=bw, weight_bytes=wb, first_step=compile_rows,
                kv_sweep=sweep, driver_decode=drive,
                configs={k: str(getattr(v, "cfg", "native")) for k, v in variants.items()},
                fast_failed={k: v.failed for k, v in variants.items()},
