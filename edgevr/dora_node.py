@@ -28,7 +28,8 @@ import numpy as np
 from PIL import Image
 
 from edgevr.cliargs import NONNEG, SEED, TOKENS, UNIT, Range, add_max_pixels
-from edgevr.constants import ABLATIONS, BACKENDS, DEFAULT_CACHE_MB, DEFAULT_MODEL, DTYPES, MODES, ORDERS, PASS2_LAYOUTS, TORCH_QUANTS
+from edgevr.constants import (ABLATIONS, BACKENDS, DECODES, DEFAULT_CACHE_MB, DEFAULT_MODEL, DTYPES, MODES, ORDERS,
+                              PASS2_LAYOUTS, TORCH_QUANTS)
 from edgevr.errors import EdgevrError
 from edgevr.latest import LatestFrame
 
@@ -60,6 +61,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--backend", default=_env("BACKEND", "torch"), choices=BACKENDS)
     p.add_argument("--artifact", default=_env("ARTIFACT"))
     p.add_argument("--device", default=_env("DEVICE", "cpu"))
+    p.add_argument("--decode", default=_env("DECODE", "eager"), choices=DECODES,
+                   help="torch: the decode step (eager, native: the fused CPU kernel, compiled)")
     p.add_argument("--mode", default=_env("MODE", "loop"), choices=MODES)
     p.add_argument("--tau", type=UNIT, default=_env("TAU", "0.9"))
     p.add_argument("--max-new-tokens", type=TOKENS, default=_env("MAX_NEW_TOKENS", "32"))
@@ -205,7 +208,7 @@ def run(args) -> int:
     session = Session.load(args.model, reasoner=args.reasoner, backend=args.backend, artifact=args.artifact,
                            dtype=args.dtype, order=args.order, ablation=args.ablation, quant=args.quant, seed=args.seed,
                            pass2_layout=args.pass2_layout,
-                           device=args.device, cache_mb=args.cache_mb, threads=args.threads)
+                           device=args.device, cache_mb=args.cache_mb, threads=args.threads, decode=args.decode)
     try:
         node = Node()
     except Exception as e:  # dora's own error types: outside a dataflow there is no daemon to register with

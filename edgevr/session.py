@@ -248,7 +248,7 @@ class Session:
              batch_wait_ms: float = 5.0, max_queue: int = 64, warmup: bool = True, threads: int = 0,
              pass2_layout: str | None = None, max_prompt_bytes: int = MAX_PROMPT_BYTES,
              max_prompt_tokens: int | None = None, model_id: str | None = None, engine=None,
-             engine_lock=None) -> "Session":
+             engine_lock=None, decode: str = "eager") -> "Session":
         """Load a preset / checkpoint (torch) or an export artifact (onnx) once, and warm it up.
         threads > 0: the engine's intra-op threads (torch: process-wide torch.set_num_threads). engine (torch):
         an already loaded one whose backbone and frame cache this session's engine shares (another reasoner on the
@@ -257,7 +257,7 @@ class Session:
 
         spec = EngineSpec(backend=backend, model=model, artifact=artifact, reasoner=reasoner, order=order,
                           ablation=ablation, pass2_layout=pass2_layout, dtype=dtype, quant=quant, seed=seed,
-                          device=device, threads=threads, cache_mb=cache_mb)
+                          device=device, threads=threads, cache_mb=cache_mb, decode=decode)
         if engine is None:
             engine = open_engine(spec)
         else:

@@ -207,10 +207,22 @@ def test_sliding_layers_need_their_rope():
         pack.step_ptr(x=1, logits=1, B=1, n=0, k=[1], v=[1], cap=[4], cos_full=1, sin_full=1)
 
 
-def test_cli_flag_reaches_the_spec():
-    from edgevr.cli import add_run_parser
-    from edgevr.cliargs import Parser
+@pytest.mark.parametrize("argv", [["run", "--prompt", "x"], ["bench"], ["serve"], ["dora-node"]])
+def test_every_front_end_takes_the_flag(argv):
+    from edgevr.cli import build_parser
 
-    p = Parser(prog="edgevr")
-    add_run_parser(p.add_subparsers(dest="cmd"))
-    assert p.parse_args(["run", "--prompt", "x", "--decode", "native"]).decode == "native"
+    assert build_parser(argv).parse_args(argv + ["--decode", "native"]).decode == "native"
+    assert build_parser(argv).parse_args(argv).decode == "eager"
+    with pytest.raises(EdgevrError, match="invalid choice: 'fast'"):
+        build_parser(argv).parse_args(argv + ["--decode", "fast"])
+
+
+def test_the_service_decodes_natively():
+    from edgevr.session import Session
+
+    s = Session.load("tiny-qwen2.5-vl", reasoner="random:0", decode="native", warmup=False)
+    try:
+        assert s.engine.describe()["decode"] == "native"
+        assert s.engine.backend.fast.failed is None
+    finally:
+        s.close()

@@ -5,7 +5,8 @@ from __future__ import annotations
 import json
 
 from edgevr.benchlib.common import STAGES, BenchConfig
-from edgevr.cliargs import NONNEG, NONNEG_INT, POSITIVE, POSITIVE_INT, TOKENS, UNIT, Range, out_file, size_text
+from edgevr.cliargs import (NONNEG, NONNEG_INT, POSITIVE, POSITIVE_INT, TOKENS, UNIT, Range, add_decode, out_file,
+                            size_text)
 from edgevr.constants import BACKENDS, DTYPES, MODES, PASS2_LAYOUTS
 from edgevr.errors import EdgevrError
 
@@ -190,6 +191,7 @@ def add_parser(sub) -> None:
                    help="also run every mode constrained to this JSON schema (mode+schema, interleaved) and report "
                         "the constraint's cost per token against a decode step")
     p.add_argument("--tau", type=UNIT, default=0.5)
+    add_decode(p)
     p.add_argument("--backend", default="torch", choices=BACKENDS)
     p.add_argument("--artifact", default=None)
     p.add_argument("--memory", default="auto", choices=["auto", "subprocess", "inprocess", "off"],
@@ -262,7 +264,8 @@ def cmd_bench(args) -> int:
                       max_new_tokens=args.max_new_tokens, tau=args.tau, backend=args.backend, artifact=args.artifact,
                       memory=args.memory, noise_window_s=args.noise_window, threads=args.threads,
                       flops=args.flops and not args.no_flops, pass2_layout=args.pass2_layout,
-                      hf_generate=args.hf_generate and not args.no_hf_generate, json_schema=args.json_schema)
+                      hf_generate=args.hf_generate and not args.no_hf_generate, json_schema=args.json_schema,
+                      decode=args.decode)
     command = getattr(args, "command_line", "edgevr bench")
     if args.flops_only:
         from edgevr.benchlib import flops

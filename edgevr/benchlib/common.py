@@ -46,6 +46,7 @@ class BenchConfig:
     images: int = 1  # images per prompt
     pass2_layout: str | None = None  # None: user_turn (torch), the artifact's own (onnx)
     json_schema: str | None = None  # a JSON schema file: each mode is also run constrained to it (mode+schema)
+    decode: str = "eager"  # torch: the decode step (EngineSpec.decode)
 
 
 def engine_mode(mode: str) -> str:

@@ -33,7 +33,7 @@ def make_runners(cfg, modes: list[str]):
     kw = dict(tau=cfg.tau, max_new_tokens=cfg.max_new_tokens)
     eng = open_engine(EngineSpec(backend=cfg.backend, artifact=cfg.artifact, model=cfg.model, reasoner=cfg.reasoner,
                                  dtype=cfg.dtype, device=cfg.device, threads=cfg.threads,
-                                 pass2_layout=cfg.pass2_layout))
+                                 pass2_layout=cfg.pass2_layout, decode=cfg.decode))
     if eng.batch_rows is not None and cfg.batch_size > eng.batch_rows:
         raise EdgevrError(f"--backend {cfg.backend} benchmarks {eng.batch_rows} sample(s) at a time: use "
                           f"--batch-size {eng.batch_rows}")

@@ -18,7 +18,8 @@ import threading
 
 
 def add_parser(sub) -> None:
-    from edgevr.cliargs import NONNEG, POSITIVE_INT, TOKENS, UNIT, ModelArgs, Range, add_fields, add_max_pixels
+    from edgevr.cliargs import (NONNEG, POSITIVE_INT, TOKENS, UNIT, ModelArgs, Range, add_decode, add_fields,
+                                add_max_pixels)
     from edgevr.constants import DEFAULT_CACHE_MB
 
     p = sub.add_parser("serve", help="an OpenAI-compatible HTTP server (POST /v1/chat/completions)",
@@ -33,6 +34,7 @@ def add_parser(sub) -> None:
     p.add_argument("--backend", default="torch", choices=["torch", "onnx"])
     p.add_argument("--artifact", default=None, help="artifact directory for --backend onnx")
     p.add_argument("--device", default="cpu", help="cpu or cuda (onnx: auto, cpu or cuda)")
+    add_decode(p)
     p.add_argument("--host", default="127.0.0.1", help="interface to bind (default 127.0.0.1: this machine only)")
     p.add_argument("--port", type=Range(int, 0, 65535), default=8000, help="port (0: any free port, printed at start)")
     p.add_argument("--max-queue", type=POSITIVE_INT, default=16,
@@ -154,7 +156,7 @@ def cmd_serve(args) -> int:
                             batch_wait_ms=args.batch_wait_ms, max_queue=args.max_queue, warmup=not args.no_warmup,
                             threads=args.threads, max_prompt_bytes=args.max_prompt_bytes,
                             max_prompt_tokens=args.max_prompt_tokens, model_id=name,
-                            engine=None if first is None else first.engine, engine_lock=lock)
+                            engine=None if first is None else first.engine, engine_lock=lock, decode=args.decode)
 
     failed: list[str] = []
     server_box: list = []
