@@ -23,6 +23,7 @@ import torch
 from torch import nn
 
 from edgevr import index
+from edgevr.decodepack import Decoder, DecoderSpec
 from edgevr.kernels_np import _C, HAVE_C
 
 log = logging.getLogger("edgevr")
@@ -56,62 +57,67 @@ def _eps(m) -> float:
     return float(getattr(m, "eps", None) if e is None else e)
 
 
+def decoder_tensors(bb) -> tuple[DecoderSpec, dict]:
+    """The LLM's decoder as edgevr.decodepack reads it: its spec and its fp32 tensors by name (the tensors the model
+    holds, detached, no copy). Unsupported (one line) for what the kernel cannot run exactly."""
+    if bb.model.dtype != torch.float32 or bb.device.type != "cpu":
+        raise Unsupported(f"the LLM is {bb.model.dtype} on {bb.device.type}: the native step is fp32 on CPU")
+    tc, lm = bb.text_config, bb.lm
+    act = getattr(tc, "hidden_act", None) or getattr(tc, "hidden_activation", None)
+    if act not in ACTS:
+        raise Unsupported(f"its activation {act!r} is not one of {', '.join(ACTS)}")
+    layer_types = list(getattr(tc, "layer_types", None) or ["full_attention"] * tc.num_hidden_layers)
+    if "sliding_attention" in layer_types and getattr(bb, "window", None) is None:
+        raise Unsupported("its sliding-window layers have no window mask of the backbone's own")
+    d, H, Hkv = int(tc.hidden_size), int(tc.num_attention_heads), int(tc.num_key_value_heads)
+    D = int(getattr(tc, "head_dim", None) or d // H)
+    I, V = int(tc.intermediate_size), int(bb.model.lm_head.weight.shape[0])
+    tensors, scaling, eps, slots = {}, [], set(), None
+    for i, ly in enumerate(lm.layers):
+        at, mlp, w = ly.self_attn, ly.mlp, {}
+        if getattr(at, "attn_logit_softcapping", None):
+            raise Unsupported("attention logit soft-capping is not in the kernel")
+        for key, mod, out, inp, bias in (("q", at.q_proj, H * D, d, True), ("k", at.k_proj, Hkv * D, d, True),
+                                         ("v", at.v_proj, Hkv * D, d, True), ("o", at.o_proj, d, H * D, True),
+                                         ("g", mlp.gate_proj, I, d, False), ("u", mlp.up_proj, I, d, False),
+                                         ("d", mlp.down_proj, d, I, False)):
+            w["w" + key], b = _linear(mod, f"layer {i} {key}_proj", out, inp, bias)
+            if b is not None:
+                w["b" + key] = b
+        norms = dict(bb.decode_norms, **({"q_norm": "self_attn.q_norm", "k_norm": "self_attn.k_norm"}
+                                         if hasattr(at, "q_norm") else {}))
+        for slot, attr in norms.items():
+            m = ly.get_submodule(attr)
+            eps.add(_eps(m))
+            w[slot] = _f32(m.weight, f"layer {i} {attr}.weight", (D if slot in ("q_norm", "k_norm") else d,))
+        if slots is not None and set(w) != set(slots):
+            raise Unsupported(f"layer {i} has other weights ({', '.join(sorted(w))}) than layer 0")
+        slots = tuple(w)
+        tensors.update({f"layers.{i}.{k}": t for k, t in w.items()})
+        scaling.append(float(at.scaling))
+    eps.add(_eps(lm.norm))
+    if len(eps) != 1:
+        raise Unsupported(f"its norms have several eps ({sorted(eps)}): the kernel takes one")
+    tensors["final_norm"] = _f32(lm.norm.weight, "the final norm.weight", (d,))
+    tensors["lm_head"] = _linear(bb.model.lm_head, "lm_head", V, d, False)[0]
+    spec = DecoderSpec(d=d, H=H, Hkv=Hkv, D=D, I=I, vocab=V, eps=eps.pop(), act=ACTS[act],
+                       sliding=tuple(t == "sliding_attention" for t in layer_types), scaling=tuple(scaling),
+                       slots=slots, norm_offset=float(bb.norm_offset),
+                       softcap=getattr(tc, "final_logit_softcapping", None) or None)
+    return spec, tensors
+
+
 class NativeModel:
-    """One LLM's decoder as DecodePack borrows it: the tensors (kept alive here) and the pack."""
+    """One LLM's decoder as a decodepack.Decoder over the model's own tensors (numpy views, no copy)."""
 
     def __init__(self, bb):
         if not HAVE_C or not hasattr(_C, "DecodePack"):
             raise Unsupported("edgevr._C is not built (pip install -e .)")
-        if bb.model.dtype != torch.float32 or bb.device.type != "cpu":
-            raise Unsupported(f"the LLM is {bb.model.dtype} on {bb.device.type}: the native step is fp32 on CPU")
-        tc, lm = bb.text_config, bb.lm
-        act = getattr(tc, "hidden_act", None) or getattr(tc, "hidden_activation", None)
-        if act not in ACTS:
-            raise Unsupported(f"its activation {act!r} is not one of {', '.join(ACTS)}")
-        layer_types = list(getattr(tc, "layer_types", None) or ["full_attention"] * tc.num_hidden_layers)
-        if "sliding_attention" in layer_types and getattr(bb, "window", None) is None:
-            raise Unsupported("its sliding-window layers have no window mask of the backbone's own")
-        d, H, Hkv = int(tc.hidden_size), int(tc.num_attention_heads), int(tc.num_key_value_heads)
-        D = int(getattr(tc, "head_dim", None) or d // H)
-        I, V = int(tc.intermediate_size), int(bb.model.lm_head.weight.shape[0])
-        self.keep, self.eps = [], None
-        layers, scaling = [], []
-        for i, ly in enumerate(lm.layers):
-            at, mlp, w = ly.self_attn, ly.mlp, {}
-            if getattr(at, "attn_logit_softcapping", None):
-                raise Unsupported("attention logit soft-capping is not in the kernel")
-            for key, mod, out, inp, bias in (("q", at.q_proj, H * D, d, True), ("k", at.k_proj, Hkv * D, d, True),
-                                             ("v", at.v_proj, Hkv * D, d, True), ("o", at.o_proj, d, H * D, True),
-                                             ("g", mlp.gate_proj, I, d, False), ("u", mlp.up_proj, I, d, False),
-                                             ("d", mlp.down_proj, d, I, False)):
-                w["w" + key], b = _linear(mod, f"layer {i} {key}_proj", out, inp, bias)
-                if b is not None:
-                    w["b" + key] = b
-            for slot, attr in bb.decode_norms.items():
-                w[slot] = self._norm(getattr(ly, attr), f"layer {i} {attr}", d, bb.norm_offset)
-            if hasattr(at, "q_norm"):
-                w["q_norm"] = self._norm(at.q_norm, f"layer {i} q_norm", D, bb.norm_offset)
-                w["k_norm"] = self._norm(at.k_norm, f"layer {i} k_norm", D, bb.norm_offset)
-            self.keep += list(w.values())
-            layers.append({k: t.data_ptr() for k, t in w.items()})
-            scaling.append(float(at.scaling))
-        final = self._norm(lm.norm, "the final norm", d, bb.norm_offset)
-        head, hb = _linear(bb.model.lm_head, "lm_head", V, d, False)
-        self.keep += [final, head]
-        self.sliding = [t == "sliding_attention" for t in layer_types]
-        self.pack = _C.DecodePack.from_ptrs(d=d, H=H, Hkv=Hkv, D=D, I=I, vocab=V, eps=self.eps, act=ACTS[act],
-                                            layers=layers, sliding=self.sliding, scaling=scaling,
-                                            final_norm=final.data_ptr(), lm_head=head.data_ptr())
-        self.d, self.Hkv, self.D, self.vocab = d, Hkv, D, V
-
-    def _norm(self, m, name: str, n: int, offset: float) -> torch.Tensor:
-        e = _eps(m)
-        if self.eps is None:
-            self.eps = e
-        elif e != self.eps:
-            raise Unsupported(f"{name} has eps {e}, the others {self.eps}: the kernel takes one")
-        w = _f32(m.weight, f"{name}.weight", (n,))
-        return (w + offset).contiguous() if offset else w
+        self.spec, tensors = decoder_tensors(bb)
+        self.decoder = Decoder(self.spec, {k: t.numpy() for k, t in tensors.items()})
+        self.tensors = tensors  # the storage the pack reads
+        self.d, self.Hkv, self.D, self.vocab = self.spec.d, self.spec.Hkv, self.spec.D, self.spec.vocab
+        self.sliding = self.spec.sliding
 
 
 def _rows(t: torch.Tensor, B: int, n: int) -> torch.Tensor:
@@ -150,24 +156,19 @@ class NativeStep:
         x = bb.embed(torch.tensor(tokens)[:, None], None)
         pos = torch.from_numpy(np.ascontiguousarray(seq.positions[..., -1:]))
         rope = {t: tuple(_rows(c, B, nm.D) for c in cs) for t, cs in bb.decode_rope(x, pos).items()}
-        full, sliding = rope["full_attention"], rope.get("sliding_attention", rope["full_attention"])
         masks = [None, None]
         if not seq.mask.all() or any(nm.sliding):
             masks = [np.ascontiguousarray(m.reshape(B, n + 1), dtype=np.uint8)
                      for m in index.decode_masks(seq.mask, getattr(bb, "window", None))]
         x = _rows(x, B, nm.d)
         logits = torch.empty(B, nm.vocab)
-        nm.pack.step_ptr(x=x.data_ptr(), logits=logits.data_ptr(), B=B, n=n,
-                         k=[la._k.data_ptr() for la in layers], v=[la._v.data_ptr() for la in layers],
-                         cap=[la._k.shape[2] for la in layers], cos_full=full[0].data_ptr(),
-                         sin_full=full[1].data_ptr(), cos_sliding=sliding[0].data_ptr(),
-                         sin_sliding=sliding[1].data_ptr(),
-                         mask_full=0 if masks[0] is None else masks[0].ctypes.data,
-                         mask_sliding=0 if masks[1] is None else masks[1].ctypes.data,
-                         num_threads=torch.get_num_threads())
-        cap = getattr(bb.text_config, "final_logit_softcapping", None)
-        if cap:
-            logits = torch.tanh(logits / cap) * cap
+        nm.decoder.step_ptr(x.data_ptr(), logits.data_ptr(), B, n, [la._k.data_ptr() for la in layers],
+                            [la._v.data_ptr() for la in layers], [la._k.shape[2] for la in layers],
+                            {t: (c.data_ptr(), s.data_ptr()) for t, (c, s) in rope.items()},
+                            None if masks[0] is None else (masks[0].ctypes.data, masks[1].ctypes.data),
+                            torch.get_num_threads())
+        if nm.spec.softcap:
+            logits = torch.tanh(logits / nm.spec.softcap) * nm.spec.softcap
         self.calls += 1
         if not self.checked:  # the eager step on the same cache rewrites column n and advances it
             ref, cache = self.eager(seq, tokens, cache)

@@ -26,12 +26,27 @@ PROMPT = "What is in front of the robot?"
 
 
 def engines(art, **kw):
-    """(the engine on the step graph, the same artifact with every step on decoder.onnx)."""
+    """(the engine on the step graph, the same artifact with every step on decoder.onnx); neither on the native
+    kernel an fp32 artifact decodes on by default (tests/test_deploy_native.py)."""
     new = open_engine(EngineSpec(backend="onnx", artifact=str(art), threads=1, keep_logits=True, **kw))
     old = open_engine(EngineSpec(backend="onnx", artifact=str(art), threads=1, keep_logits=True, **kw))
+    new.backend.drop_native()
+    old.backend.drop_native()
     assert new.backend.step_graph is not None, "the artifact has no step graph"
     old.backend.step_graph = None
     return new, old
+
+
+def step_graph_backend(art):
+    be = DeployEngine(art, threads=1).backend
+    be.drop_native()
+    return be
+
+
+def decoder_backend(art):
+    be = step_graph_backend(art)
+    be.step_graph = None
+    return be
 
 
 def counted(be):
@@ -101,7 +116,7 @@ def _decode(be, seq, cache, tokens):
 
 @pytest.mark.parametrize("name", TINY)
 def test_the_kv_buffers_are_written_in_place(name):
-    be = DeployEngine(artifact(name), threads=1).backend
+    be = step_graph_backend(artifact(name))
     seq, cache = _prefilled(be)
     before = {k: v.copy() for k, v in cache.items()}
     n = seq.ids.shape[1]
@@ -114,8 +129,7 @@ def test_the_kv_buffers_are_written_in_place(name):
     for k, v in cache.items():  # the prefill's cache (a frame-cache entry may hold it) is untouched
         np.testing.assert_array_equal(v, before[k])
     # the columns written are the old path's present KV
-    be_old = DeployEngine(artifact(name), threads=1).backend
-    be_old.step_graph = None
+    be_old = decoder_backend(artifact(name))
     _, ref = _decode(be_old, seq, cache, [5, 7, 9])
     for k, v in ref.items():
         assert v.shape[2] == n + 3
@@ -123,9 +137,8 @@ def test_the_kv_buffers_are_written_in_place(name):
 
 
 def test_the_buffers_grow_past_their_capacity():
-    be = DeployEngine(artifact("tiny-qwen2.5-vl"), threads=1).backend
-    old = DeployEngine(artifact("tiny-qwen2.5-vl"), threads=1).backend
-    old.step_graph = None
+    be = step_graph_backend(artifact("tiny-qwen2.5-vl"))
+    old = decoder_backend(artifact("tiny-qwen2.5-vl"))
     seq, cache = _prefilled(be)
     kv = KvBuffers.of(cache, seq.ids.shape[1] + 2)  # room for two steps, then it doubles
     tokens = [5, 6, 7, 8, 9]
@@ -138,9 +151,8 @@ def test_the_buffers_grow_past_their_capacity():
 
 @pytest.mark.parametrize("name", TINY)
 def test_forked_caches_decode_independently(name):
-    be = DeployEngine(artifact(name), threads=1).backend
-    old = DeployEngine(artifact(name), threads=1).backend
-    old.step_graph = None
+    be = step_graph_backend(artifact(name))
+    old = decoder_backend(artifact(name))
     seq, cache = _prefilled(be)
     _, kv = _decode(be, seq, cache, [5])
     fork = be.fork(kv)
@@ -265,6 +277,7 @@ def test_an_artifact_whose_graphs_hold_their_own_weights_still_loads(tmp_path):
     m = json.loads((art / "manifest.json").read_text())
     for key in ("weights", "shared_bytes", "own_bytes"):
         del m["decode_step"][key]
+    del m["native_decode"]  # exported before that too
     seal(art, m)  # the files' sha256 again
     assert all(w is None for w, _ in _initializers(art / "decoder_step.onnx").values())
     new, old = engines(art)

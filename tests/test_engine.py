@@ -42,7 +42,7 @@ def test_both_backends_answer_alike_and_say_what_they_resolved():
     assert t == dict(backend="torch", model="tiny-qwen2.5-vl", reasoner="random:0", order="image_first",
                      ablation=None, pass2_layout="user_turn", decode="eager", notes=[])
     assert o == dict(backend="onnx", model=str(art), reasoner="artifact", order="image_first", ablation=None,
-                     pass2_layout="user_turn", notes=[text for text, _ in artifact_notes(onnx_eng.manifest)])
+                     pass2_layout="user_turn", decode="native", notes=[text for text, _ in artifact_notes(onnx_eng.manifest)])
     assert torch_eng.frame_cache is not None and onnx_eng.frame_cache is not None  # cache_mb made one each
 
 

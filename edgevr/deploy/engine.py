@@ -11,6 +11,7 @@ import onnxruntime as ort
 
 from edgevr import index
 from edgevr.deploy.artifact import artifact_layout, load_manifest
+from edgevr.deploy.native import open_native
 from edgevr.deploy.preprocess import Pixels, build_processor
 from edgevr.deploy.step import KvBuffers, as_dict, open_step, session_options
 from edgevr.deploy.text import Text
@@ -71,6 +72,7 @@ def softmax_max(logits: np.ndarray) -> float:
     return float(e.max() / e.sum())
 
 
+NATIVE_TOL = 1e-4  # the native step's first logits vs decoder.onnx's, relative to max(1, max |logit|)
 _ORT_ITEMSIZE = {"tensor(float)": 4, "tensor(float16)": 2, "tensor(bfloat16)": 2, "tensor(int64)": 8}
 
 
@@ -88,7 +90,12 @@ class OnnxBackend:
         self.providers = providers_for(device)
         self.vision = Graph(self.root / files["vision"], self.providers, threads)
         self.decoder = Graph(self.root / files["decoder"], self.providers, threads)
-        self.step_graph = open_step(self.root, m, self.providers, threads)  # None: every step on decoder.onnx
+        self.native = open_native(self.root, m, self.providers, kernel_threads or threads)  # the fused kernel
+        self.native_failed: str | None = None  # why it is off, once it is (its first step is checked)
+        self.native_checked = False
+        # None: every step on decoder.onnx (the native step, where the artifact has it, replaces the step graph)
+        self.step_graph = None if self.native else open_step(self.root, m, self.providers, threads)
+        self.threads = threads
         self.embed_table = np.load(self.root / files["embed"], mmap_mode="r")
         self.reasoner = None
         if "reasoner" in files:  # absent for the duplicate_image ablation
@@ -195,6 +202,8 @@ class OnnxBackend:
         return np.where(allowed, logits, -np.inf).astype(np.float32)
 
     def step(self, seq, tokens, cache):
+        if self.native is not None and not self.native_failed:
+            return self._native_step(seq, tokens, cache)
         if self.step_graph is not None and seq.mask.all():  # the step graph attends to every key (and the window)
             return self.step_graph.step(self.embed(np.asarray(tokens), None), seq.positions[..., -1:], cache)
         cache = as_dict(cache)
@@ -213,6 +222,43 @@ class OnnxBackend:
         if isinstance(x, KvBuffers):
             return x.nbytes()
         raise TypeError(f"OnnxBackend.nbytes: not one of this backend's values: {type(x).__name__}")
+
+    def drop_native(self) -> None:
+        """Decode on ORT's graphs (the step graph where the artifact has one) instead of the native kernel."""
+        if self.native is not None:
+            self.native = None
+            self.step_graph = open_step(self.root, self.manifest, self.providers, self.threads)
+
+    def decode_kind(self) -> str:
+        """What decodes: native (the fused kernel), step_graph (decoder_step.onnx) or decoder (decoder.onnx)."""
+        if self.native is not None and not self.native_failed:
+            return "native"
+        return "step_graph" if self.step_graph is not None else "decoder"
+
+    def _native_step(self, seq, tokens, cache):
+        kv = KvBuffers.of(cache)
+        kv.reserve(kv.n + 1)
+        x = self.embed(np.asarray(tokens), None)
+        masks = None
+        if not seq.mask.all() or self.attn.sliding_window:
+            masks = self.attn.decode_masks(seq.mask)
+        names = range(self.n_layers)
+        logits = self.native.step(x[0], seq.positions[..., -1:], [kv.bufs[f"past_key_{i}"] for i in names],
+                                  [kv.bufs[f"past_value_{i}"] for i in names], kv.n, masks)
+        if self.native_checked:
+            kv.n += 1
+            return logits, kv
+        self.native_checked = True  # the first step against decoder.onnx on the same cache (its first n columns)
+        ref, new = self._run(x, seq.positions[..., -1:], kv.view(), self.attn.decode_masks(seq.mask))[::2]
+        dev = float(np.abs(logits - ref).max()) / max(1.0, float(np.abs(ref).max()))
+        if not dev <= NATIVE_TOL:
+            self.native_failed = f"its first step differs from decoder.onnx by {dev:.2e} (relative)"
+            import logging
+
+            logging.getLogger("edgevr").warning(f"edgevr: the native decode step is off: {self.native_failed}")
+            return ref, new
+        kv.n += 1
+        return logits, kv
 
     # --- graphs -------------------------------------------------------------------------------------------------
     def _masks(self, seq, start: int, stop: int):
@@ -300,8 +346,11 @@ class DeployEngine(LoopEngine):
         params = dict(backbone=self.manifest["backbone"].get("params"),
                       reasoner=sum(int(v.size) for v in r.values()) if r is not None else 0)
         return dict(backend="onnx", model=str(self.backend.root), reasoner="artifact" if r is not None else None,
-                    order=self.order, ablation=self.ablation, pass2_layout=self.pass2_layout, params=params,
-                    notes=[text for text, _ in self.notes])
+                    order=self.order, ablation=self.ablation, pass2_layout=self.pass2_layout,
+                    decode=self.backend.decode_kind(), params=params,
+                    notes=[text for text, _ in self.notes] + ([f"the native decode step is off: "
+                                                                f"{self.backend.native_failed}"]
+                                                               if self.backend.native_failed else []))
 
 
 def artifact_notes(manifest: dict, cpu: dict | None = None) -> list[tuple[str, bool]]:

@@ -8,6 +8,8 @@ decoder.onnx  inputs_embeds, position ids ((3, 1, T) for M-RoPE), bool attention
 decoder_step.onnx  the decode step (T=1) on GroupQueryAttention writing the KV in place (edgevr.export.step),
               where it reproduces decoder.onnx; manifest.decode_step says which (file null: the old path). Both
               graphs then read their common weights (quantised too) from one file, decoder.onnx.data.
+manifest.native_decode  fp32: where in decoder.onnx.data the hand-fused decode kernel finds each decoder weight
+              (edgevr.export.native), checked against the torch step; the runtime then decodes on it, not on ORT.
 embed_tokens.npy, reasoner.npz (the fused kernel's weights), tokenizer.json, chat_template.jinja,
 preprocessor_config.json and manifest.json (dims, sequence strings, quantisation, sha256 of every file and the
 validation report of the artifact against the torch loop).
@@ -51,6 +53,7 @@ def export_artifact(cfg: ExportConfig, bb=None, reasoner=None, progress: bool = 
     from edgevr.export.graphs import export_decoder, export_vision
     from edgevr.export.manifest import manifest, write_tables
     from edgevr.export.quantize import byte_report, quantize_graph, weight_bytes
+    from edgevr.export.native import export_native
     from edgevr.export.step import export_step_graph, share_weights
 
     if cfg.quant not in QUANTS:
@@ -106,13 +109,14 @@ def export_artifact(cfg: ExportConfig, bb=None, reasoner=None, progress: bool = 
                 quantize_graph(tmp / graph, 8 if cfg.quant == "int8" else 4, cfg)
         if step["file"]:
             step.update(share_weights(tmp))
+        native = export_native(bb, tmp, cfg)
         if cfg.vision_quant == "int8":
             quantize_graph(tmp / "vision.onnx", 8, cfg)
         sizes = byte_report(tmp, fp32)
         bar.update(1)
         stage("validate")
         m = manifest(bb, reasoner, cfg, sizes)
-        m["decode_step"] = step
+        m["decode_step"], m["native_decode"] = step, native
         (tmp / "manifest.json").write_text(json.dumps(m, indent=2) + "\n")
         rep = validate(bb, reasoner, tmp, cfg)
         gate = cfg.gate()

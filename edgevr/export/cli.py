@@ -44,6 +44,9 @@ def add_parser(sub) -> None:
     p.add_argument("--min-agreement", type=UNIT, default=None, help="gate: min greedy-token agreement")
     p.add_argument("--max-image-rel", type=POSITIVE, default=None, help="gate: max image-embedding relative error")
     p.add_argument("--fixture-tokens", type=Range(int, 1, 4096), default=8, help="tokens decoded per validation fixture")
+    p.add_argument("--no-native-decode", dest="native_decode", action="store_false",
+                   help="fp32: no native_decode section (the runtime then decodes on ORT's graphs, not on the "
+                        "hand-fused kernel)")
     p.add_argument("--no-decode-step", dest="decode_step", action="store_false",
                    help="no decoder_step.onnx (the in-place decode step): decode on decoder.onnx, and hold the "
                         "decoder's weights once in RAM instead of twice (each ORT session keeps its own copy)")
@@ -60,7 +63,8 @@ def cmd_export(args) -> int:
                        ablation=args.ablation, seed=args.seed,
                        max_dlogits=args.max_dlogits, max_rel_dlogits=args.max_rel_dlogits,
                        min_agreement=args.min_agreement, max_image_rel=args.max_image_rel,
-                       fixture_tokens=args.fixture_tokens, decode_step=args.decode_step, force=args.force)
+                       fixture_tokens=args.fixture_tokens, decode_step=args.decode_step, force=args.force,
+                       native_decode=args.native_decode)
     if cfg.quant == "int8" and cfg.int8_weight_reason:
         print(f"edgevr export: int8 {cfg.int8_weight_reason} (--int8-weight-type to choose)", file=sys.stderr)
     from edgevr.export import export_artifact

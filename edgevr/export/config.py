@@ -89,6 +89,7 @@ class ExportConfig:
     max_image_rel: float | None = None
     fixture_tokens: int = 8
     decode_step: bool = True  # decoder_step.onnx beside decoder.onnx (edgevr.export.step), where it is exact
+    native_decode: bool = True  # fp32: the manifest's native_decode section (edgevr.export.native), where it is exact
     force: bool = False
 
     def __post_init__(self):
