@@ -7,7 +7,8 @@ memory-bandwidth floor (weights + KV bytes / benchmarks/bench_bandwidth.py's tri
 
 Per KV length L: one engine step (OnnxBackend.step: embedding, masks, the graph) on a random cache of L columns,
 repeated on the same L (the old path is handed the same dict each time; the step graph's KvBuffers is reset to L
-columns), median over --reps rounds of 10 steps, old and step interleaved. Also: the driver's decode stage on one
+columns), median over --reps rounds of 10 steps, old, step and -- where the artifact has it (fp32) -- the native
+step (the hand-fused kernel, manifest.native_decode) interleaved, the triad read again before each round. Also: the driver's decode stage on one
 frame (the fast loop, --steps teacher-forced tokens), the step session's extra RSS, and the node counts of both
 graphs after ORT's optimisations. --sharing: also the ways the two sessions could hold the weights of
 decoder.onnx.data (SHARING), each one's RSS (a fresh process each) and its step and prefill ms (interleaved, the
@@ -56,7 +57,9 @@ def _seq(be, L: int):
     return Seq(ids, np.ones_like(ids), pos, L)
 
 
-def sweep(be, step_graph, lengths, weight_bytes: int, gbs: float, reps: int) -> list[dict]:
+def sweep(be, step_graph, native, lengths, weight_bytes: int, probe, reps: int) -> list[dict]:
+    """old, step and (where the artifact has it) native interleaved in each round, the triad read right before the
+    round (this box's bandwidth drifts); x_floor is the median of the rounds' ratios."""
     from edgevr.deploy.step import KvBuffers
 
     rng, rows, token = np.random.default_rng(0), [], [be.bb["eos_ids"][0]]
@@ -74,39 +77,53 @@ def sweep(be, step_graph, lengths, weight_bytes: int, gbs: float, reps: int) -> 
             kv.n = L  # the same L columns every time: column L is rewritten
             be.step(seq, token, kv)
 
-        times = {"old": [], "step": []}
+        def nat():
+            be.native = native
+            kv.n = L
+            be.step(seq, token, kv)
+            be.native = None
+
+        paths = [("old", old), ("step", new)] + ([("native", nat)] if native is not None else [])
+        times, floors = {name: [] for name, _ in paths}, []
+        kvb = _kv_bytes(be.bb["n_layers"], be.bb["n_kv_heads"], be.bb["head_dim"], L)
         for _ in range(reps + 1):
-            for name, fn in (("old", old), ("step", new)):
+            floors.append((weight_bytes + kvb) / (probe() * 1e9) * 1e3)
+            for name, fn in paths:
                 t = time.perf_counter()
                 for _ in range(10):
                     fn()
                 times[name].append((time.perf_counter() - t) / 10 * 1e3)
-        kvb = _kv_bytes(be.bb["n_layers"], be.bb["n_kv_heads"], be.bb["head_dim"], L)
-        floor = (weight_bytes + kvb) / (gbs * 1e9) * 1e3
-        row = dict(kv_len=L, kv_bytes=kvb, floor_ms=floor)
+        floors = floors[1:]  # the first round warms up
+        row = dict(kv_len=L, kv_bytes=kvb, floor_ms=statistics.median(floors), floor_ms_runs=floors)
         for name, ts in times.items():
-            ms = statistics.median(ts[1:])  # the first round warms up
-            row[name] = dict(ms_per_token=ms, ms_runs=ts[1:], x_floor=ms / floor)
+            ts = ts[1:]
+            row[name] = dict(ms_per_token=statistics.median(ts), ms_runs=ts,
+                             x_floor=statistics.median([t / f for t, f in zip(ts, floors)]))
         row["speedup"] = row["old"]["ms_per_token"] / row["step"]["ms_per_token"]
+        if native is not None:
+            row["native_vs_step"] = row["step"]["ms_per_token"] / row["native"]["ms_per_token"]
         rows.append(row)
         be.step_graph = step_graph
     return rows
 
 
-def end_to_end(eng, frame, steps: int, reps: int) -> dict:
-    """The driver's decode stage per token on one frame (fast loop), step graph on vs off, interleaved."""
+def end_to_end(eng, frame, steps: int, reps: int, native=None) -> dict:
+    """The driver's decode stage per token on one frame (fast loop): decoder.onnx, the step graph and (given) the
+    native step, interleaved."""
     be, sg = eng.backend, eng.backend.step_graph
     first = eng.answer(frame, PROMPT, mode="loop", max_new_tokens=4)
     forced = (first.tokens * (steps + 1))[: steps + 1]
-    out, tokens = {"old": [], "step": []}, {}
+    paths = [("old", None, None), ("step", sg, None)] + ([("native", None, native)] if native is not None else [])
+    out, tokens = {name: [] for name, _, _ in paths}, {}
     for _ in range(reps + 1):
-        for name, graph in (("old", None), ("step", sg)):
-            be.step_graph = graph
+        for name, graph, nat in paths:
+            be.step_graph, be.native = graph, nat
             r = eng.answer(frame, PROMPT, mode="loop", force_tokens=forced)
             out[name].append(r.timings_ms["decode"] / steps)
             tokens[name] = r.tokens
-    be.step_graph = sg
+    be.step_graph, be.native = sg, None
     return dict(steps=steps, same_tokens=tokens["old"] == tokens["step"],
+                same_tokens_native=None if native is None else tokens["native"] == tokens["old"],
                 **{k: dict(ms_per_token=statistics.median(v[1:]), ms_runs=v[1:]) for k, v in out.items()})
 
 
@@ -284,6 +301,8 @@ def main(argv=None) -> int:
     r0 = rss_mib()
     eng = DeployEngine(art, device="cpu", threads=args.threads)
     be = eng.backend
+    native = be.native  # the artifact's native step (fp32): timed as a third path
+    be.drop_native()
     if be.step_graph is None:
         raise SystemExit(f"{art} has no decoder_step.onnx ({be.manifest.get('decode_step')})")
     r1 = rss_mib()
@@ -302,10 +321,13 @@ def main(argv=None) -> int:
                                                                                      args.threads))
     report["floor"] = dict(bandwidth=f"triad_{bw['threads']}t", gbs=gbs, bytes="decoder weights + 2*layers*kv_heads*"
                            "head_dim*L*4 (one embedding row left out)")
-    report["kv_sweep"] = sweep(be, be.step_graph, lengths, wb, gbs, args.reps)
+    from bench_torch_step import TriadProbe
+
+    report["kv_sweep"] = sweep(be, be.step_graph, native, lengths, wb, TriadProbe(args.mib), args.reps)
     if args.sharing:
         report["sharing"] = sharing(be, art, args.threads, lengths[0], args.reps)
-    report["end_to_end"] = end_to_end(eng, fixture_image((640, 360), seed=11), args.steps, max(args.reps // 2, 1))
+    report["end_to_end"] = end_to_end(eng, fixture_image((640, 360), seed=11), args.steps, max(args.reps // 2, 1),
+                                      native)
     report["load_average_after"] = os.getloadavg()
     if tmp is not None:
         tmp.cleanup()
@@ -324,10 +346,14 @@ def summary(r: dict) -> str:
         o, s = row["old"], row["step"]
         lines.append(f"KV {row['kv_len']:>5}: old {o['ms_per_token']:.2f} ms ({o['x_floor']:.2f}x floor), step "
                      f"{s['ms_per_token']:.2f} ms ({s['x_floor']:.2f}x), floor {row['floor_ms']:.2f} ms, "
-                     f"{row['speedup']:.2f}x faster")
+                     f"{row['speedup']:.2f}x faster" + (f"; native {row['native']['ms_per_token']:.2f} ms "
+                                                         f"({row['native']['x_floor']:.2f}x)" if "native" in row
+                                                         else ""))
     e = r["end_to_end"]
     lines.append(f"driver decode stage: old {e['old']['ms_per_token']:.2f} ms/token, step "
-                 f"{e['step']['ms_per_token']:.2f} ms/token, same tokens: {e['same_tokens']}")
+                 f"{e['step']['ms_per_token']:.2f} ms/token, same tokens: {e['same_tokens']}" +
+                 (f"; native {e['native']['ms_per_token']:.2f} ms/token, same tokens: {e['same_tokens_native']}"
+                  if "native" in e else ""))
     n = r["graph_nodes_after_ort_optimisation"]
     lines.append(f"nodes after ORT optimisation: old {n['old']['nodes']}, step {n['step']['nodes']}; "
                  f"step session RSS +{r['rss_mib']['step_session']:.0f} MiB")

@@ -27,7 +27,6 @@ in gpt-fast) and that the recompile limit (8 per code object) is not reached by 
 
 from __future__ import annotations
 
-import logging
 import os
 from dataclasses import dataclass
 from pathlib import Path
@@ -37,10 +36,10 @@ import torch
 import torch._inductor.config as inductor_config
 
 from edgevr import index
+from edgevr.faststep import FastStep
 
 CACHE_ENV = "EDGEVR_INDUCTOR_CACHE"
 _USER_INDUCTOR_DIR = os.environ.get("TORCHINDUCTOR_CACHE_DIR")  # read before inductor writes its /tmp default there
-log = logging.getLogger("edgevr")
 
 
 def cache_dir() -> Path:
@@ -113,18 +112,17 @@ def tolerance(dtype: torch.dtype) -> float:
     return 1e-4 if dtype == torch.float32 else 2e-2
 
 
-class CompiledStep:
+class CompiledStep(FastStep):
     """TorchBackend.step(seq, tokens, cache) -> (logits, cache), compiled; `eager` is the backend's own step."""
 
+    kind = "compiled"
+
     def __init__(self, bb, eager, cfg: CompileConfig | None = None):
-        self.bb, self.eager = bb, eager
         self.cfg = cfg or CompileConfig.for_device(bb.device)
-        self.failed: str | None = None  # why it decodes eagerly, once it does
-        self.calls = 0  # steps the compiled graph answered
-        self.checked = not self.cfg.check
+        super().__init__(bb, eager, self.cfg.check)
         use_disk_cache()
         if "sliding_attention" in (getattr(bb.lm.config, "layer_types", None) or []) and not hasattr(bb, "window"):
-            self._give_up("its sliding-window layers have no window mask of the backbone's own")
+            self.give_up("its sliding-window layers have no window mask of the backbone's own")
         self.fn = torch.compile(self.forward, mode=self.cfg.mode, dynamic=None if self.cfg.dynamic else False)
 
     def forward(self, x, pos, masks, ks, vs, at, cols):
@@ -156,21 +154,6 @@ class CompiledStep:
             with torch.no_grad(), inductor_config.patch(freezing=self.cfg.freezing):
                 logits = self.fn(x, pos, masks, ks, vs, torch.tensor([n], device=bb.device), cols)
         except Exception as e:  # noqa: BLE001 - any compile error: say so once, decode eagerly
-            self._give_up(f"the step did not compile ({type(e).__name__}: {(str(e).splitlines() or [''])[0]})")
+            self.give_up(f"the step did not compile ({type(e).__name__}: {(str(e).splitlines() or [''])[0]})")
             return self.eager(seq, tokens, cache)
-        self.calls += 1
-        if not self.checked:  # the eager step on the same cache rewrites column n and advances it
-            ref, cache = self.eager(seq, tokens, cache)
-            self.checked = True
-            d = float((logits - ref).abs().max()) / max(1.0, float(ref.abs().max()))
-            if not d <= tolerance(bb.model.dtype):
-                self._give_up(f"its first step differs from the eager step by {d:.2e} (relative)")
-                return ref, cache
-            return logits, cache
-        for la in layers:
-            la._n = n + 1
-        return logits, cache
-
-    def _give_up(self, why: str) -> None:
-        self.failed = why
-        log.warning(f"edgevr: --decode compiled is off for {self.bb.name or self.bb.kind}: {why}; decoding eagerly")
+        return self.finish(seq, tokens, cache, logits, n, tolerance(bb.model.dtype))

@@ -16,17 +16,15 @@ the engine decodes eagerly from then on."""
 
 from __future__ import annotations
 
-import logging
-
 import numpy as np
 import torch
 from torch import nn
 
 from edgevr import index
 from edgevr.decodepack import Decoder, DecoderSpec
+from edgevr.faststep import FastStep
 from edgevr.kernels_np import _C, HAVE_C
 
-log = logging.getLogger("edgevr")
 TOLERANCE = 1e-4  # the first step's largest logit difference from the eager step, relative to max(1, max |logit|)
 ACTS = {"silu": "silu", "gelu_pytorch_tanh": "gelu_tanh"}  # config's hidden_act -> the kernel's activation
 
@@ -124,19 +122,18 @@ def _rows(t: torch.Tensor, B: int, n: int) -> torch.Tensor:
     return t.reshape(B, n).float().contiguous()
 
 
-class NativeStep:
+class NativeStep(FastStep):
     """TorchBackend.step(seq, tokens, cache) -> (logits, cache) as one native call; `eager` is the backend's own."""
 
+    kind = "native"
+
     def __init__(self, bb, eager, check: bool = True):
-        self.bb, self.eager = bb, eager
-        self.failed: str | None = None
-        self.calls = 0
-        self.checked = not check
+        super().__init__(bb, eager, check)
         try:
             self.model = NativeModel(bb)
         except Unsupported as e:
             self.model = None
-            self._give_up(str(e))
+            self.give_up(str(e))
 
     def __call__(self, seq, tokens, cache):
         layers = getattr(cache, "layers", None)
@@ -144,14 +141,14 @@ class NativeStep:
             return self.eager(seq, tokens, cache)
         bb, nm, n, B = self.bb, self.model, cache.get_seq_length(), len(tokens)
         if seq.mask.shape != (B, n + 1) or len(layers) != len(nm.sliding):
-            self._give_up(f"a step of mask {seq.mask.shape} on a cache of {len(layers)} layers x {n} columns")
+            self.give_up(f"a step of mask {seq.mask.shape} on a cache of {len(layers)} layers x {n} columns")
             return self.eager(seq, tokens, cache)
         for la in layers:
             la.reserve(n + 1)
             k = la._k
             if (k.shape[0], k.shape[1], k.shape[3]) != (B, nm.Hkv, nm.D) or not (k.is_contiguous() and
                                                                                la._v.is_contiguous()):
-                self._give_up(f"a K/V buffer of shape {tuple(k.shape)} for {B} rows")
+                self.give_up(f"a K/V buffer of shape {tuple(k.shape)} for {B} rows")
                 return self.eager(seq, tokens, cache)
         x = bb.embed(torch.tensor(tokens)[:, None], None)
         pos = torch.from_numpy(np.ascontiguousarray(seq.positions[..., -1:]))
@@ -169,19 +166,4 @@ class NativeStep:
                             torch.get_num_threads())
         if nm.spec.softcap:
             logits = torch.tanh(logits / nm.spec.softcap) * nm.spec.softcap
-        self.calls += 1
-        if not self.checked:  # the eager step on the same cache rewrites column n and advances it
-            ref, cache = self.eager(seq, tokens, cache)
-            self.checked = True
-            dev = float((logits - ref).abs().max()) / max(1.0, float(ref.abs().max()))
-            if not dev <= TOLERANCE:
-                self._give_up(f"its first step differs from the eager step by {dev:.2e} (relative)")
-                return ref, cache
-            return logits, cache
-        for la in layers:
-            la._n = n + 1
-        return logits, cache
-
-    def _give_up(self, why: str) -> None:
-        self.failed = why
-        log.warning(f"edgevr: --decode native is off for {self.bb.name or self.bb.kind}: {why}; decoding eagerly")
+        return self.finish(seq, tokens, cache, logits, n, TOLERANCE)
