@@ -70,7 +70,8 @@ def open_engine(spec: EngineSpec, bb=None, reasoner=None, frame_cache=None):
 
         if spec.decode != "eager":
             raise EdgevrError(f"--backend onnx runs the artifact as it was exported: --decode {spec.decode} cannot "
-                              "apply to it (use --backend torch; the artifact's decoder_step.onnx is its fast step)")
+                              "apply to it (an fp32 artifact decodes on the native kernel by itself, a quantised one "
+                              "on its decoder_step.onnx; use --backend torch to choose)")
         refuse_torch_flags(load_manifest(spec.artifact, check_hashes=False), model=spec.model,
                            reasoner=spec.reasoner, dtype=spec.dtype, quant=spec.quant, seed=spec.seed,
                            order=spec.order, ablation=spec.ablation)
