@@ -7,7 +7,7 @@ at several KV lengths, against the bandwidth floor; and the compile's cold and w
                                           [--no-first-step] [--note TEXT] [--tag cpu]
 
 Step: one token (batch 1) on a KVCache of L columns of random keys/values, cropped back to L after each step, so
-every step reads L columns; ms/step is the median of --reps rounds of 10 steps, the steps interleaved in each
+every step reads L columns (--batch rows of them); ms/step is the median of --reps rounds of 10 steps, the steps interleaved in each
 round. floor = (the LLM weights a step reads + the KV bytes of L columns) / the triad bandwidth at --threads, both
 as benchmarks/bench_bandwidth.py computes them; the triad is read again in every round, right before its steps
 (this box's bandwidth drifts over minutes), and x_floor is the median of the rounds' ratios. Driver: the fast loop with 16 teacher-forced decode steps, ms/token
@@ -48,8 +48,8 @@ def kv_geometry(bb) -> tuple[int, int, int]:
             getattr(tc, "head_dim", None) or tc.hidden_size // tc.num_attention_heads)
 
 
-def random_cache(be, L: int, seed: int = 0):
-    """A KVCache of L columns of random keys/values, and the Seq of a text token after them (batch 1)."""
+def random_cache(be, L: int, seed: int = 0, batch: int = 1):
+    """A KVCache of L columns of random keys/values, and the Seq of a text token after them (`batch` rows)."""
     import torch
 
     from edgevr.driver import Seq
@@ -57,17 +57,17 @@ def random_cache(be, L: int, seed: int = 0):
     n_layers, heads, dim = kv_geometry(be.bb)
     g, cache = torch.Generator().manual_seed(seed), be.new_cache()
     for i in range(n_layers):
-        cache.update(*(torch.randn(1, heads, L, dim, generator=g) for _ in range(2)), i)
-    mask = np.ones((1, L + 1), dtype=np.int64)
-    pos = np.arange(L + 1, dtype=np.int64)[None]
-    pos = np.broadcast_to(pos, (3, 1, L + 1)).copy() if be.bb.mrope else pos
-    return cache, Seq(np.zeros((1, L + 1), dtype=np.int64), mask, pos, L)
+        cache.update(*(torch.randn(batch, heads, L, dim, generator=g) for _ in range(2)), i)
+    mask = np.ones((batch, L + 1), dtype=np.int64)
+    pos = np.broadcast_to(np.arange(L + 1, dtype=np.int64), (batch, L + 1)).copy()
+    pos = np.broadcast_to(pos, (3, batch, L + 1)).copy() if be.bb.mrope else pos
+    return cache, Seq(np.zeros((batch, L + 1), dtype=np.int64), mask, pos, L)
 
 
 def time_step(step, be, cache, seq, L: int, n: int = 10) -> float:
     t = time.perf_counter()
     for _ in range(n):
-        step(seq, [1], cache)
+        step(seq, [1] * seq.ids.shape[0], cache)
         be.crop(cache, L)
     return (time.perf_counter() - t) / n * 1e3
 
@@ -94,7 +94,8 @@ class TriadProbe:
         return 24 * self.n / min(ts) / 1e9
 
 
-def step_sweep(be, lengths, weight_bytes: int, probe: TriadProbe, reps: int, variants: dict) -> list[dict]:
+def step_sweep(be, lengths, weight_bytes: int, probe: TriadProbe, reps: int, variants: dict,
+               batch: int = 1) -> list[dict]:
     """Per length: each round times every step (10 steps each) and reads the triad right before them; x_floor is
     the median over rounds of (the step's ms / that round's floor)."""
     import torch
@@ -103,18 +104,18 @@ def step_sweep(be, lengths, weight_bytes: int, probe: TriadProbe, reps: int, var
     for L in lengths:
         steps = {"eager": be.eager_step, **variants}
         # a cache each: a tensor keeps the dynamic mark one variant puts on it, which another must not see
-        caches = {k: random_cache(be, L) for k in steps}
+        caches = {k: random_cache(be, L, batch=batch) for k in steps}
         for k, fn in steps.items():  # compile (or load) and warm up at this capacity
             time_step(fn, be, *caches[k], L, n=2)
         times, floors = {k: [] for k in steps}, []
-        kv = _kv_bytes(*kv_geometry(be.bb), L)
+        kv = _kv_bytes(*kv_geometry(be.bb), L) * batch
         graphs = torch._dynamo.utils.counters["stats"]["unique_graphs"]
         for _ in range(reps):
             floors.append((weight_bytes + kv) / (probe() * 1e9) * 1e3)
             for k, fn in steps.items():
                 times[k].append(time_step(fn, be, *caches[k], L))
         cache = caches["eager"][0]
-        row = dict(kv_len=L, capacity=cache.layers[0]._k.shape[-2], kv_bytes=kv,
+        row = dict(kv_len=L, batch=batch, capacity=cache.layers[0]._k.shape[-2], kv_bytes=kv,
                    floor_ms=statistics.median(floors), floor_ms_runs=floors,
                    graphs_while_timing=torch._dynamo.utils.counters["stats"]["unique_graphs"] - graphs)
         for k, ts in times.items():
@@ -207,6 +208,7 @@ def main(argv=None) -> int:
     p.add_argument("--variants", default="no_freezing,capacity", help="other CompileConfigs to time (see above)")
     p.add_argument("--no-compile", action="store_true", help="time eager and native only")
     p.add_argument("--no-first-step", action="store_true", help="skip the fresh-process first-step probes")
+    p.add_argument("--batch", type=int, default=1, help="rows per step (the floor counts every row's KV)")
     p.add_argument("--note", default="", help="a line about the machine kept in the JSON")
     p.add_argument("--tag", default="cpu")
     p.add_argument("--out", default=str(Path(__file__).resolve().parent / "results"))
@@ -247,7 +249,7 @@ def main(argv=None) -> int:
         variants[name] = own_code(CompiledStep, name)(eager.bb, eager.backend.eager_step, configs[name])
     wb = _llm_weight_bytes_torch(eager.bb)
     lengths = [int(x) for x in args.kv_lengths.split(",")]
-    sweep = step_sweep(eager.backend, lengths, wb, TriadProbe(args.mib), args.reps, variants)
+    sweep = step_sweep(eager.backend, lengths, wb, TriadProbe(args.mib), args.reps, variants, args.batch)
     bw.append(stream(args.mib, reps=3, threads=threads))
     drive = driver_decode(engines, args.reps)
     print("driver decode: " + ", ".join(f"{k} {drive[k]['ms_per_token']:.2f}" for k in engines) +
