@@ -9,8 +9,9 @@ norms), norm_offset (Gemma's 1 + weight) and decode_rope (cos/sin per layer type
 own (index.decode_masks: padding, the sliding window). The pack borrows the weights by address as they are when
 the engine is made (Gemma's 1 + weight norms are copies): weights replaced or edited afterwards are not seen.
 
-Any LLM it cannot run exactly (not fp32 on CPU, LoRA or quantised modules, biases the kernel has no slot for,
-attention soft-capping, another activation) is refused in one line when the engine is made, and the engine
+LoRA layers (peft) are read through their base weights: the driver decodes with the adapters off (they are on in
+pass 1 only). Any LLM it cannot run exactly (not fp32 on CPU, quantised modules, biases the kernel has no slot
+for, attention soft-capping, another activation) is refused in one line when the engine is made, and the engine
 decodes eagerly. The first step is checked against the eager step on the same cache; a mismatch logs one line and
 the engine decodes eagerly from then on."""
 
@@ -42,8 +43,10 @@ def _f32(t: torch.Tensor, name: str, shape: tuple) -> torch.Tensor:
 
 
 def _linear(m, name: str, out: int, inp: int, bias_ok: bool) -> tuple:
+    if type(m) is not nn.Linear and type(getattr(m, "base_layer", None)) is nn.Linear and hasattr(m, "lora_A"):
+        m = m.base_layer  # a peft LoRA layer: the driver decodes with the adapters off, i.e. on the base weights
     if type(m) is not nn.Linear:
-        raise Unsupported(f"{name} is a {type(m).__name__}, not a torch Linear (LoRA or quantised modules)")
+        raise Unsupported(f"{name} is a {type(m).__name__}, not a torch Linear (quantised modules)")
     if m.bias is not None and not bias_ok:
         raise Unsupported(f"{name} has a bias the kernel has no slot for")
     b = None if m.bias is None else _f32(m.bias, f"{name}.bias", (out,))

@@ -130,7 +130,22 @@ def test_what_it_cannot_run_it_refuses_in_one_line(caplog):
         eager.answer_batch(img, prompt, "loop", max_new_tokens=8)[0].tokens
 
 
-def test_lora_and_quantised_linears_are_refused():
+@pytest.mark.parametrize("name", ["tiny-qwen2.5-vl", "tiny-gemma3"])
+def test_lora_backbones_decode_on_the_base_weights(name):
+    """LoRA is on in pass 1 only: the native step decodes on the base weights, as the eager step does with the
+    adapters off (random non-zero adapters, so pass 1 differs)."""
+    from conftest import lora_backbone
+
+    bb = lora_backbone(name)
+    eager = open_engine(EngineSpec(model=name, reasoner="random:4", keep_logits=True), bb=bb)
+    fast = open_engine(EngineSpec(model=name, reasoner="random:4", keep_logits=True, decode="native"), bb=bb,
+                       reasoner=eager.reasoner)
+    assert fast.backend.fast.failed is None
+    same_answers(eager, fast, [random_image(9)], ["What is in the picture?"], "loop")
+    assert "pass1_no_lora" in fast.answer(random_image(9), "Who?", "loop", max_new_tokens=2).timings_ms
+
+
+def test_quantised_and_odd_linears_are_refused():
     eng = open_engine(EngineSpec(model="tiny-qwen2.5-vl"))
     bb = copy.copy(eng.bb)
     bb.model = copy.deepcopy(eng.bb.model)
