@@ -249,6 +249,15 @@ void attend(const DecodeModel &m, const DecodeLayer &ly, const DecodeCall &c, si
   weighted_sum(s.data(), V, L, D, G, a + (b * m.H + j * G) * D);
 }
 
+// h += rms(o, norm) (or h += o without a norm), row by row; o may be overwritten.
+void add_residual(float *h, float *o, const float *norm, int64_t B, int64_t d, float eps) {
+  for (int64_t b = 0; b < B; ++b) {
+    float *ob = o + b * d, *hb = h + b * d;
+    if (norm) rms(ob, norm, d, eps, ob);
+    for (int64_t i = 0; i < d; ++i) hb[i] += ob[i];
+  }
+}
+
 }  // namespace
 
 void decode_step_cpu(const DecodeModel &m, const DecodeCall &c, int num_threads) {
@@ -273,11 +282,9 @@ void decode_step_cpu(const DecodeModel &m, const DecodeCall &c, int num_threads)
       gemv(ly.wo, ly.bo, a.data(), B, HD, d, o.data(), d);
 #pragma omp barrier
 #pragma omp single
-      for (int64_t b = 0; b < B; ++b) {
-        float *ob = o.data() + b * d, *hb = h.data() + b * d;
-        if (ly.attn_out) rms(ob, ly.attn_out, d, m.eps, ob);
-        for (int64_t i = 0; i < d; ++i) hb[i] += ob[i];
-        rms(hb, ly.mlp_in, d, m.eps, t.data() + b * d);
+      {
+        add_residual(h.data(), o.data(), ly.attn_out, B, d, m.eps);
+        for (int64_t b = 0; b < B; ++b) rms(h.data() + b * d, ly.mlp_in, d, m.eps, t.data() + b * d);
       }
       gemv(ly.wg, nullptr, t.data(), B, d, I, g.data(), I);
       gemv(ly.wu, nullptr, t.data(), B, d, I, u.data(), I);
@@ -287,11 +294,7 @@ void decode_step_cpu(const DecodeModel &m, const DecodeCall &c, int num_threads)
       gemv(ly.wd, nullptr, g.data(), B, I, d, o.data(), d);
 #pragma omp barrier
 #pragma omp single
-      for (int64_t b = 0; b < B; ++b) {
-        float *ob = o.data() + b * d, *hb = h.data() + b * d;
-        if (ly.mlp_out) rms(ob, ly.mlp_out, d, m.eps, ob);
-        for (int64_t i = 0; i < d; ++i) hb[i] += ob[i];
-      }
+      add_residual(h.data(), o.data(), ly.mlp_out, B, d, m.eps);
     }
 #pragma omp single
     for (int64_t b = 0; b < B; ++b) {

@@ -18,6 +18,7 @@ try:
     from edgevr import _C
 except ImportError:
     _C = None
+HAVE_KERNEL = hasattr(_C, "DecodePack")  # edgevr._C is built, with the decode kernel
 
 MATRICES = ("wq", "wk", "wv", "wo", "wg", "wu", "wd")
 BIASES = ("bq", "bk", "bv", "bo")
@@ -97,7 +98,7 @@ class Decoder:
     offset_applied already hold norm_offset + weight (an exporter's constant folding)."""
 
     def __init__(self, spec: DecoderSpec, arrays: dict, offset_applied: frozenset = frozenset()):
-        if _C is None or not hasattr(_C, "DecodePack"):
+        if not HAVE_KERNEL:
             raise EdgevrError("edgevr._C is not built (pip install .): the native decode step needs it")
         self.spec, self.keep = spec, {}
         for name in spec.names():

@@ -22,9 +22,8 @@ import torch
 from torch import nn
 
 from edgevr import index
-from edgevr.decodepack import Decoder, DecoderSpec
+from edgevr.decodepack import HAVE_KERNEL, Decoder, DecoderSpec
 from edgevr.faststep import FastStep
-from edgevr.kernels_np import _C, HAVE_C
 
 TOLERANCE = 1e-4  # the first step's largest logit difference from the eager step, relative to max(1, max |logit|)
 ACTS = {"silu": "silu", "gelu_pytorch_tanh": "gelu_tanh"}  # config's hidden_act -> the kernel's activation
@@ -112,13 +111,11 @@ class NativeModel:
     """One LLM's decoder as a decodepack.Decoder over the model's own tensors (numpy views, no copy)."""
 
     def __init__(self, bb):
-        if not HAVE_C or not hasattr(_C, "DecodePack"):
+        if not HAVE_KERNEL:
             raise Unsupported("edgevr._C is not built (pip install -e .)")
         self.spec, tensors = decoder_tensors(bb)
         self.decoder = Decoder(self.spec, {k: t.numpy() for k, t in tensors.items()})
         self.tensors = tensors  # the storage the pack reads
-        self.d, self.Hkv, self.D, self.vocab = self.spec.d, self.spec.Hkv, self.spec.D, self.spec.vocab
-        self.sliding = self.spec.sliding
 
 
 def _rows(t: torch.Tensor, B: int, n: int) -> torch.Tensor:
@@ -143,30 +140,31 @@ class NativeStep(FastStep):
         if self.failed or not layers or any(getattr(la, "_k", None) is None for la in layers):
             return self.eager(seq, tokens, cache)
         bb, nm, n, B = self.bb, self.model, cache.get_seq_length(), len(tokens)
-        if seq.mask.shape != (B, n + 1) or len(layers) != len(nm.sliding):
+        sp = nm.spec
+        if seq.mask.shape != (B, n + 1) or len(layers) != len(sp.sliding):
             self.give_up(f"a step of mask {seq.mask.shape} on a cache of {len(layers)} layers x {n} columns")
             return self.eager(seq, tokens, cache)
         for la in layers:
             la.reserve(n + 1)
             k = la._k
-            if (k.shape[0], k.shape[1], k.shape[3]) != (B, nm.Hkv, nm.D) or not (k.is_contiguous() and
+            if (k.shape[0], k.shape[1], k.shape[3]) != (B, sp.Hkv, sp.D) or not (k.is_contiguous() and
                                                                                la._v.is_contiguous()):
                 self.give_up(f"a K/V buffer of shape {tuple(k.shape)} for {B} rows")
                 return self.eager(seq, tokens, cache)
         x = bb.embed(torch.tensor(tokens)[:, None], None)
         pos = torch.from_numpy(np.ascontiguousarray(seq.positions[..., -1:]))
-        rope = {t: tuple(_rows(c, B, nm.D) for c in cs) for t, cs in bb.decode_rope(x, pos).items()}
+        rope = {t: tuple(_rows(c, B, sp.D) for c in cs) for t, cs in bb.decode_rope(x, pos).items()}
         masks = [None, None]
-        if not seq.mask.all() or any(nm.sliding):
+        if not seq.mask.all() or any(sp.sliding):
             masks = [np.ascontiguousarray(m.reshape(B, n + 1), dtype=np.uint8)
                      for m in index.decode_masks(seq.mask, getattr(bb, "window", None))]
-        x = _rows(x, B, nm.d)
-        logits = torch.empty(B, nm.vocab)
+        x = _rows(x, B, sp.d)
+        logits = torch.empty(B, sp.vocab)
         nm.decoder.step_ptr(x.data_ptr(), logits.data_ptr(), B, n, [la._k.data_ptr() for la in layers],
                             [la._v.data_ptr() for la in layers], [la._k.shape[2] for la in layers],
                             {t: (c.data_ptr(), s.data_ptr()) for t, (c, s) in rope.items()},
                             None if masks[0] is None else (masks[0].ctypes.data, masks[1].ctypes.data),
                             torch.get_num_threads())
-        if nm.spec.softcap:
-            logits = torch.tanh(logits / nm.spec.softcap) * nm.spec.softcap
+        if sp.softcap:
+            logits = torch.tanh(logits / sp.softcap) * sp.softcap
         return self.finish(seq, tokens, cache, logits, n, TOLERANCE)

@@ -4,6 +4,7 @@ artifact's vision and decoder graphs, the token-embedding table and the fused re
 from __future__ import annotations
 
 import contextlib
+import logging
 from pathlib import Path
 
 import numpy as np
@@ -202,7 +203,7 @@ class OnnxBackend:
         return np.where(allowed, logits, -np.inf).astype(np.float32)
 
     def step(self, seq, tokens, cache):
-        if self.native is not None and not self.native_failed:
+        if self.native is not None:
             return self._native_step(seq, tokens, cache)
         if self.step_graph is not None and seq.mask.all():  # the step graph attends to every key (and the window)
             return self.step_graph.step(self.embed(np.asarray(tokens), None), seq.positions[..., -1:], cache)
@@ -223,15 +224,19 @@ class OnnxBackend:
             return x.nbytes()
         raise TypeError(f"OnnxBackend.nbytes: not one of this backend's values: {type(x).__name__}")
 
-    def drop_native(self) -> None:
-        """Decode on ORT's graphs (the step graph where the artifact has one) instead of the native kernel."""
+    def drop_native(self, why: str | None = None) -> None:
+        """Decode on ORT's graphs (the step graph where the artifact has one) instead of the native kernel; why:
+        the one line that says so (the note describe() carries)."""
         if self.native is not None:
             self.native = None
             self.step_graph = open_step(self.root, self.manifest, self.providers, self.threads)
+        if why:
+            self.native_failed = why
+            logging.getLogger("edgevr").warning(f"edgevr: the native decode step is off: {why}")
 
     def decode_kind(self) -> str:
         """What decodes: native (the fused kernel), step_graph (decoder_step.onnx) or decoder (decoder.onnx)."""
-        if self.native is not None and not self.native_failed:
+        if self.native is not None:
             return "native"
         return "step_graph" if self.step_graph is not None else "decoder"
 
@@ -252,10 +257,7 @@ class OnnxBackend:
         ref, new = self._run(x, seq.positions[..., -1:], kv.view(), self.attn.decode_masks(seq.mask))[::2]
         dev = float(np.abs(logits - ref).max()) / max(1.0, float(np.abs(ref).max()))
         if not dev <= NATIVE_TOL:
-            self.native_failed = f"its first step differs from decoder.onnx by {dev:.2e} (relative)"
-            import logging
-
-            logging.getLogger("edgevr").warning(f"edgevr: the native decode step is off: {self.native_failed}")
+            self.drop_native(f"its first step differs from decoder.onnx by {dev:.2e} (relative)")
             return ref, new
         kv.n += 1
         return logits, kv

@@ -8,13 +8,8 @@ from pathlib import Path
 
 import numpy as np
 
-from edgevr.decodepack import Decoder, DecoderSpec, rope_tables
+from edgevr.decodepack import HAVE_KERNEL, Decoder, DecoderSpec, rope_tables
 from edgevr.errors import EdgevrError
-
-try:
-    from edgevr import _C
-except ImportError:
-    _C = None
 
 
 class NativeDecode:
@@ -56,7 +51,7 @@ def open_native(root: Path, manifest: dict, providers: list[str], threads: int =
     """The artifact's native step, or None (no section, a reason instead of a file, CUDA, or edgevr._C without
     the kernel). A section that does not fit its file is one EdgevrError line."""
     sec = manifest.get("native_decode") or {}
-    if not sec.get("file") or providers[0] != "CPUExecutionProvider" or not hasattr(_C, "DecodePack"):
+    if not sec.get("file") or providers[0] != "CPUExecutionProvider" or not HAVE_KERNEL:
         return None
     where = f"artifact {root}"
     name = sec["file"]

@@ -119,7 +119,7 @@ def session_options(threads: int = 0) -> ort.SessionOptions:
     # them changes attention weights of ~1e-45 only (the export gate's logits/tokens are unaffected)
     opts.add_session_config_entry("session.set_denormal_as_zero", "1")
     # the pool stops spinning when a run ends: spinning on into the next session's run or the native decode
-    # kernel's OpenMP threads takes their cores (2 threads, 744 KV positions: step graph 10.96 -> 6.73 ms)
+    # kernel's OpenMP threads takes their cores (benchmarks/RESULTS.md, "The same kernel in the torch-free runtime")
     opts.add_session_config_entry("session.force_spinning_stop", "1")
     if threads:
         opts.intra_op_num_threads = threads
